@@ -21,7 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from ddl_jax.model import FCDenseNet, init_variables, model_from_config
+from ddl_jax.model import FCDenseNet, model_from_config, variable_shapes
 
 FORMAT_VERSION = 1
 CONFIG_FILE = "model_config.json"
@@ -124,7 +124,7 @@ def variables_from_state_dict(state: dict[str, np.ndarray], source: str = "check
   """Convert a (prefix-stripped) original state dict into `(model, variables)`."""
   config = infer_config(state, source)
   model = model_from_config(config)
-  shapes = jax.eval_shape(lambda: init_variables(model))
+  shapes = variable_shapes(model)
   name_map = _torch_name_map(config)
   flat = {tuple(p.key for p in path): leaf
           for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]}
@@ -213,7 +213,7 @@ def load_model(ckpt_dir) -> tuple[FCDenseNet, dict]:
     raise CheckpointError(f"{ckpt_dir}: unsupported format_version {meta.get('format_version')}")
   model = model_from_config(meta["model"])
   target = jax.tree_util.tree_map(
-      lambda s: np.zeros(s.shape, s.dtype), jax.eval_shape(lambda: init_variables(model)))
+      lambda s: np.zeros(s.shape, s.dtype), variable_shapes(model))
   try:
     with ocp.StandardCheckpointer() as ckptr:
       tree = ckptr.restore(ckpt_dir / _STATE_DIR, target)

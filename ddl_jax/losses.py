@@ -178,7 +178,8 @@ def _gaussian_targets(tgt_points, h, w, sigma):
   gx, gy = _pixel_grid(h, w)
   tx, ty, _ = _target_xy(tgt_points, h, w)
   d2 = jnp.square(gx - tx[..., None]) + jnp.square(gy - ty[..., None])
-  return jnp.exp(-d2 / (2.0 * sigma ** 2))  # (B, S, HW), peak 1 at the target
+  g = jnp.exp(-d2 / (2.0 * sigma ** 2))
+  return g / jnp.sum(g, axis=-1, keepdims=True)  # (B, S, HW), a distribution over pixels
 
 
 def _softmax_bce_per(desc_src, desc_tgt, src_points, tgt_points, scale, sigma):
@@ -287,7 +288,9 @@ under the spatial softmax of `(scale/2) * cos`) and the target; reduced like RR.
 softmax_bce_loss = _public(_softmax_bce, "softmax_bce_loss", """Spatial softmax + BCE ablation (He et al. 2017 style).
 
 Per-pixel binary cross-entropy between the spatial softmax of `(scale/2) * cos` and a
-Gaussian target heatmap of std `sigma` px (peak 1 at the target), summed over pixels.
+Gaussian target heatmap of std `sigma` px centred at the target and normalised to sum
+to 1 over the image (so both maps are distributions and the minimum is reachable),
+summed over pixels.
 """)
 
 softargmax_bce_loss = _public(_softargmax_bce, "softargmax_bce_loss", """Softargmax + BCE ablation: `softargmax_loss + bce_weight * softmax_bce_loss`.""")

@@ -229,14 +229,36 @@ def count_params(variables) -> int:
   return int(sum(np.prod(p.shape) for p in jax.tree_util.tree_leaves(variables["params"])))
 
 
-def init_variables(model: FCDenseNet, rng: jax.Array | int = 0, height: int | None = None,
-                   width: int | None = None):
-  """Initialise `{'params', 'batch_stats'}` for `model` with a dummy `(1, H, W, C)` input."""
-  if isinstance(rng, int):
-    rng = jax.random.PRNGKey(rng)
+def variable_shapes(model: FCDenseNet):
+  """`{'params', 'batch_stats'}` as a tree of `jax.ShapeDtypeStruct` (nothing computed)."""
   s = model.stride
-  dummy = jnp.zeros((1, height or s, width or s, model.in_channels), jnp.float32)
-  return jax.jit(functools.partial(model.init, train=False))(rng, dummy)
+  dummy = jax.ShapeDtypeStruct((1, s, s, model.in_channels), jnp.float32)
+  return jax.eval_shape(functools.partial(model.init, train=False), jax.random.PRNGKey(0), dummy)
+
+
+def init_variables(model: FCDenseNet, seed: int = 0):
+  """Initialise `{'params', 'batch_stats'}` for `model`, as the original code does.
+
+  Conv kernels ~ Kaiming normal (fan-in, ReLU gain), biases 0, BatchNorm scale 1 and
+  bias 0, running mean 0 and variance 1. Drawn with numpy from `seed` on the host (no
+  XLA compilation, so it is instant); `model.init(key, x)` also works and gives the
+  same structure with JAX random numbers.
+  """
+  if not isinstance(seed, (int, np.integer)):
+    raise TypeError(f"init_variables takes an integer seed, got {type(seed).__name__}")
+  shapes = variable_shapes(model)
+  rng = np.random.default_rng(seed)
+
+  def fill(path, leaf):
+    name = path[-1].key
+    if name == "kernel":
+      fan_in = int(np.prod(leaf.shape[:-1]))
+      return (rng.standard_normal(leaf.shape) * np.sqrt(2.0 / fan_in)).astype(np.float32)
+    if name in ("scale", "var"):
+      return np.ones(leaf.shape, np.float32)
+    return np.zeros(leaf.shape, np.float32)
+
+  return jax.tree_util.tree_map_with_path(fill, shapes)
 
 
 @functools.lru_cache(maxsize=32)

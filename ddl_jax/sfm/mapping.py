@@ -1,0 +1,181 @@
+"""Stage 5: geometric verification and COLMAP incremental mapping (pycolmap 4.x).
+
+* Verification: `pycolmap.geometric_verification` over every matched pair of the database
+  (thread count via GeometricVerifierOptions; RANSAC seeded), with TwoViewGeometryOptions.
+* Mapping: `pycolmap.incremental_mapping` with a fixed random seed (also
+  `pycolmap.set_random_seed`) and thread count; known intrinsics are held constant
+  (no focal / principal point / extra-parameter refinement in BA or absolute pose). All
+  models go to OUT/models/<k>; the largest (most registered images, then most points) is
+  copied to OUT/sparse.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from .common import (SfMInputError, colmap_log_level, is_done, logger, progress, read_sparse_model,
+                     remove_output, write_stamp)
+from .database import check_database, database_summary, open_database
+from .dense import upstream_params
+
+VERIFY_STAGE = "verification"
+MAP_STAGE = "mapping"
+
+
+def _set_fields(obj, overrides: dict | None, what: str):
+    """Apply {'a': v, 'ransac.max_error': v} style overrides to a pycolmap options object."""
+    for key, value in (overrides or {}).items():
+        target = obj
+        parts = key.split(".")
+        for p in parts[:-1]:
+            target = getattr(target, p)
+        if not hasattr(target, parts[-1]):
+            raise ValueError(f"{what} has no option {key!r}")
+        setattr(target, parts[-1], value)
+    return obj
+
+
+def two_view_options(seed: int = 0, num_threads: int = 2, overrides: dict | None = None):
+    """pycolmap.TwoViewGeometryOptions with a seeded RANSAC (+ dotted-name overrides)."""
+    import pycolmap
+
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.random_seed = seed
+    opts.ransac.num_threads = 1
+    return _set_fields(opts, overrides, "TwoViewGeometryOptions")
+
+
+def verify_database(db_path, seed: int = 0, num_threads: int = 2, options: dict | None = None,
+                    verbose: bool = False, overwrite: bool = False) -> Path:
+    """Stage 5a: geometric verification of all matched pairs in db_path (in place).
+
+    Writes db_path.verified as the done-marker (with its stamp). Existing two-view
+    geometries are cleared first. SfMInputError naming the file if the database is corrupt.
+    """
+    import pycolmap
+
+    db_path = Path(db_path)
+    marker = db_path.with_name(db_path.name + ".verified")
+    params = dict(seed=seed, options=options or {}, database=upstream_params(db_path))
+    check_database(db_path)  # validates (read-only) even when skipping
+    if is_done(marker, VERIFY_STAGE, params, overwrite):
+        return marker
+    db = open_database(db_path)
+    try:
+        db.clear_two_view_geometries()
+    finally:
+        db.close()
+    pycolmap.set_random_seed(seed)
+    vopts = pycolmap.GeometricVerifierOptions()
+    vopts.num_threads = num_threads
+    bar = progress(total=1, desc="geometric verification")
+    with colmap_log_level(verbose):
+        pycolmap.geometric_verification(db_path, verifier_options=vopts,
+                                        two_view_geometry_options=two_view_options(seed, num_threads, options))
+    bar.update(1)
+    bar.close()
+    summary = database_summary(db_path)
+    stats = {k: summary[k] for k in ("verified_pairs", "inlier_matches", "matched_pairs")}
+    marker.write_text(str(stats) + "\n")
+    write_stamp(marker, VERIFY_STAGE, params, **stats)
+    logger.info("verification: %s", stats)
+    return marker
+
+
+def mapper_options(seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False,
+                   overrides: dict | None = None):
+    """pycolmap.IncrementalPipelineOptions: seeded, threads, optional constant intrinsics.
+
+    overrides: dotted names, e.g. {'mapper.init_min_tri_angle': 8.0, 'min_model_size': 3}.
+    """
+    import pycolmap
+
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = seed
+    opts.num_threads = num_threads
+    opts.mapper.random_seed = seed
+    opts.mapper.num_threads = num_threads
+    opts.triangulation.random_seed = seed
+    if fix_intrinsics:
+        opts.ba_refine_focal_length = False
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = False
+        opts.mapper.abs_pose_refine_focal_length = False
+        opts.mapper.abs_pose_refine_extra_params = False
+    return _set_fields(opts, overrides, "IncrementalPipelineOptions")
+
+
+def largest_model(models: dict):
+    """(index, Reconstruction) with most registered images, then most points; (None, None) if empty."""
+    if not models:
+        return None, None
+    k = max(models, key=lambda i: (models[i].num_reg_images(), models[i].num_points3D()))
+    return k, models[k]
+
+
+def run_mapping(db_path, image_dir, out_dir, seed: int = 0, num_threads: int = 2,
+                fix_intrinsics: bool = False, options: dict | None = None, verbose: bool = False,
+                overwrite: bool = False) -> Path:
+    """Stage 5b: incremental mapping; returns OUT/sparse (largest model; may be absent if none).
+
+    The database must be verified (verify_database, or COLMAP's matchers). Progress bar
+    counts registered images. Skips when OUT/sparse's stamp matches.
+    """
+    import pycolmap
+
+    db_path, out_dir = Path(db_path), Path(out_dir)
+    best_dir = out_dir / "sparse"
+    verified = db_path.with_name(db_path.name + ".verified")
+    params = dict(seed=seed, num_threads=num_threads, fix_intrinsics=fix_intrinsics, options=options or {},
+                  database=upstream_params(verified if verified.exists() else db_path))
+    summary = database_summary(db_path)  # read-only validation
+    num_images = summary["images"]
+    if summary["verified_pairs"] == 0:
+        logger.warning("database %s has no verified image pairs", db_path)
+    marker = out_dir / "mapping.done"
+    if is_done(marker, MAP_STAGE, params, overwrite):
+        return best_dir
+    for p in (out_dir / "models", best_dir, marker):
+        remove_output(p)
+    (out_dir / "models").mkdir(parents=True, exist_ok=True)
+    pycolmap.set_random_seed(seed)
+    opts = mapper_options(seed, num_threads, fix_intrinsics, options)
+    bar = progress(total=num_images, desc="incremental mapping", unit="img")
+    with colmap_log_level(verbose):
+        models = pycolmap.incremental_mapping(
+            db_path, Path(image_dir), out_dir / "models", opts,
+            initial_image_pair_callback=lambda: bar.update(2),
+            next_image_callback=lambda: bar.update(1))
+    bar.close()
+    k, rec = largest_model(models)
+    info = dict(num_models=len(models), best_model=k,
+                registered=0 if rec is None else rec.num_reg_images(),
+                points=0 if rec is None else rec.num_points3D())
+    if rec is not None:
+        best_dir.mkdir(parents=True, exist_ok=True)
+        rec.write(best_dir)
+    else:
+        logger.warning("mapping produced no model from %s", db_path)
+    marker.write_text(str(info) + "\n")
+    write_stamp(marker, MAP_STAGE, params, **info)
+    return best_dir
+
+
+def load_model(model_dir):
+    """The reconstruction at OUT/sparse, or None when mapping produced no model."""
+    model_dir = Path(model_dir)
+    if not model_dir.exists():
+        return None
+    if not any(model_dir.iterdir()):
+        raise SfMInputError(f"COLMAP model folder {model_dir} is empty")
+    return read_sparse_model(model_dir)
+
+
+def copy_model(src, dst) -> Path:
+    """Copy a model folder (e.g. for exports)."""
+    dst = Path(dst)
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(src, dst)
+    return dst

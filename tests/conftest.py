@@ -1,0 +1,40 @@
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+# Reference vectors of the original PyTorch implementation (copied from shared/testdata;
+# see tests/data/original_parity/README.md). DDL_PARITY_DIR overrides the location.
+PARITY = Path(os.environ.get("DDL_PARITY_DIR",
+                             Path(__file__).resolve().parent / "data" / "original_parity"))
+
+
+@pytest.fixture(scope="session")
+def parity_dir():
+  if not PARITY.is_dir():
+    pytest.fail(f"parity test data not found at {PARITY}; set DDL_PARITY_DIR")
+  return PARITY
+
+
+def nchw_to_nhwc(a):
+  return np.ascontiguousarray(np.moveaxis(a, -3, -1))
+
+
+def to_2d(l, width):
+  l = np.asarray(l)
+  if l.ndim >= 1 and l.shape[-1] == 1 and l.ndim == 3:
+    l = l[..., 0]
+  return np.stack([l % width, l // width], -1).astype(np.float32)
+
+
+TINY = dict(down_blocks=(1, 1), up_blocks=(1, 1), bottleneck_layers=1, growth_rate=4,
+            first_conv_channels=8, feature_length=16)
+
+
+@pytest.fixture(scope="session")
+def tiny_model():
+  """A tiny FCDenseNet (stride 4, 16-d descriptors) and its variables, shared by tests."""
+  import ddl_jax
+  model = ddl_jax.FCDenseNet(**TINY)
+  return model, ddl_jax.init_variables(model, seed=1)

@@ -1,0 +1,444 @@
+"""Tests of the dense-matching-to-COLMAP SfM pipeline (ddl_jax.sfm) on a tiny known scene."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pycolmap
+import pytest
+
+from ddl_jax import sfm
+from ddl_jax.sfm import keypoints as kp_mod
+from ddl_jax.sfm.toy import oracle_describe_fn, write_toy_sequence
+
+os.environ.setdefault("DDL_SFM_NO_PROGRESS", "1")
+THREADS = 2
+
+
+@pytest.fixture(scope="module")
+def toy_seq(tmp_path_factory):
+    """8 frames, 96x128, textured box interior with known poses/depth/K."""
+    return write_toy_sequence(tmp_path_factory.mktemp("toy") / "seq", seed=0, frames=8)
+
+
+@pytest.fixture(scope="module")
+def oracle_run(toy_seq, tmp_path_factory):
+    """Dense pipeline with ground-truth position-code descriptors and the numpy matcher."""
+    out = tmp_path_factory.mktemp("oracle") / "out"
+    t0 = time.perf_counter()
+    stats = sfm.run_sfm(toy_seq, out, method="dense", describe_fn=oracle_describe_fn(toy_seq),
+                        match_fn=sfm.numpy_dense_match, descriptor_tag="oracle", keypoints="dog",
+                        max_keypoints=800, window=30, seed=0, num_threads=THREADS)
+    stats["_wall"] = time.perf_counter() - t0
+    return out, stats
+
+
+def _tracks_from_db(db_path):
+    """Union-find over (image_id, keypoint) nodes of a database's matches -> distinct images per track."""
+    db = sfm.open_database(db_path)
+    parent = {}
+
+    def find(a):
+        while parent.setdefault(a, a) != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    try:
+        ids = sorted(im.image_id for im in db.read_all_images())
+        for a in ids:
+            for b in ids:
+                if a < b and db.exists_matches(a, b):
+                    for k0, k1 in db.read_matches(a, b):
+                        ra, rb = find((a, int(k0))), find((b, int(k1)))
+                        if ra != rb:
+                            parent[ra] = rb
+    finally:
+        db.close()
+    comps = {}
+    for node in list(parent):
+        comps.setdefault(find(node), set()).add(node[0])
+    return [len(v) for v in comps.values()]
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def test_oracle_dense_sfm_registers_all_frames(oracle_run):
+    out, st = oracle_run
+    assert st["registered"] == st["total"] == 8
+    assert st["points"] > 500
+    assert st["rotation_error_deg"] < 2.0
+    assert st["rotation_error_deg_rotation_aligned"] < 0.5
+    assert st["translation_error_relative"] < 0.02
+    assert st["distinct_images_per_track"] > 3.0
+    assert st["track_length"] >= st["distinct_images_per_track"]
+    saved = json.loads((out / "stats.json").read_text())
+    for key in ("registered", "total", "points", "track_length", "distinct_images_per_track",
+                "rotation_error_deg", "translation_error"):
+        assert saved[key] == pytest.approx(st[key])
+    assert len(sfm.evaluate.read_ply_xyz(out / "points.ply")) == st["points"]
+    overlay = cv2.imread(str(out / "reprojection.png"))
+    assert overlay is not None and overlay.shape[0] >= 96
+    print(f"oracle dense run: {st['_wall']:.1f}s, timings {st['timings']}")
+
+
+def test_rerun_skips_finished_stages(oracle_run, toy_seq, monkeypatch):
+    out, st = oracle_run
+    files = ["keypoints.h5", "pairs.txt", "dense_matches.h5", "database.db", "features.h5",
+             "matches.h5", "database.db.verified", "mapping.done"]
+    mtimes = {f: (out / f).stat().st_mtime_ns for f in files}
+
+    def boom(*a, **k):
+        raise AssertionError("stage was re-run")
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", boom)
+    monkeypatch.setattr(pycolmap, "geometric_verification", boom)
+    monkeypatch.setattr(kp_mod, "detect_dog", boom)
+    st2 = sfm.run_sfm(toy_seq, out, method="dense", describe_fn=boom, match_fn=boom,
+                      descriptor_tag="oracle", keypoints="dog", max_keypoints=800, window=30, seed=0,
+                      num_threads=THREADS)
+    assert {f: (out / f).stat().st_mtime_ns for f in files} == mtimes
+    assert st2["registered"] == st["registered"] and st2["points"] == st["points"]
+
+
+def test_changed_parameters_recompute(tmp_path):
+    names = [f"{i:08d}.png" for i in range(6)]
+    p = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
+    assert len(sfm.read_pairs(p, names)) == 5 + 4
+    sfm.make_pairs(names, tmp_path / "pairs.txt", window=1)
+    assert sfm.read_pairs(p, names) == [(i, i + 1) for i in range(5)]
+
+
+# ----------------------------------------------------------------------------- keypoints
+
+
+def test_dog_paper_parameters():
+    s = sfm.opencv_sift(**sfm.DOG_PARAMS)
+    assert s.getNOctaveLayers() == 8
+    assert s.getContrastThreshold() == pytest.approx(5e-5 * 8)  # OpenCV divides by the layers
+    assert s.getEdgeThreshold() == 100 and s.getSigma() == pytest.approx(1.1)
+
+
+def test_dog_dedup_and_mask(toy_seq):
+    img = sfm.common.load_image(toy_seq, "00000000.png")
+    mask = sfm.load_mask(toy_seq, img.shape[:2], margin=3)
+    assert mask.sum() < sfm.load_mask(toy_seq, img.shape[:2]).sum() < mask.size  # circular FOV, eroded
+    raw = sfm.opencv_sift().detect(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
+    raw_pts = np.array([k.pt for k in raw], np.float32)
+    n_unique = len(np.unique(raw_pts, axis=0))
+    assert n_unique < 0.95 * len(raw_pts)  # OpenCV repeats locations (one per orientation)
+    feats = sfm.detect_dog(img, mask)
+    pts = feats["keypoints"]
+    assert len(pts) > 200
+    assert len(np.unique(pts, axis=0)) == len(pts)
+    ix, iy = np.rint(pts).astype(int).T
+    assert mask[iy, ix].all()
+    assert len(pts) <= n_unique
+    grid = sfm.grid_keypoints(mask, step=4)
+    gx, gy = grid.astype(int).T
+    assert mask[gy, gx].all() and np.all(gx % 4 == 2) and np.all(gy % 4 == 2)
+
+
+def test_keypoint_file_layout(oracle_run):
+    out, _ = oracle_run
+    with h5py.File(out / "keypoints.h5", "r") as f:
+        assert f.attrs[sfm.common.FORMAT_KEY] == sfm.FORMAT_VERSION
+        g = f["00000000.png"]
+        assert g["keypoints"].shape[1] == 2 and g["keypoints"].dtype == np.float32
+        assert len(g["keypoints"]) <= 800
+
+
+# ----------------------------------------------------------------------------- database / tracks
+
+
+def test_quantised_keypoints_chain_tracks(toy_seq, tmp_path):
+    """With consecutive pairs only, tracks longer than 2 views need merged target keypoints."""
+    names = sfm.list_images(toy_seq)
+    kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="dog", max_keypoints=600)
+    pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=1)
+    raw = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "raw.h5", describe_fn=oracle_describe_fn(toy_seq),
+                          match_fn=sfm.numpy_dense_match, descriptor_tag="oracle")
+    db_q = sfm.build_database(toy_seq, kp, raw, tmp_path / "q" / "database.db", quantize=True)
+    db_f = sfm.build_database(toy_seq, kp, raw, tmp_path / "f" / "database.db", quantize=False)
+    spans_q, spans_f = _tracks_from_db(db_q), _tracks_from_db(db_f)
+    assert max(spans_f) == 2  # subpixel DoG sources never coincide with matched pixels
+    assert max(spans_q) >= 4 and sum(s > 2 for s in spans_q) > 50
+    with h5py.File(tmp_path / "q" / "features.h5", "r") as f:
+        for n in names:
+            k = f[n]["keypoints"][()]
+            assert np.all(k == np.rint(k)) and len(np.unique(k, axis=0)) == len(k)
+
+
+def test_merge_points_and_one_to_one():
+    a = np.array([[1.2, 2.9], [5.0, 5.0]])
+    b = np.array([[1.0, 3.0], [7.4, 0.2], [5.4, 4.6]])
+    kps, (ia, ib) = sfm.merge_points([a, b], (10, 10), quantize=True)
+    assert kps.tolist() == [[7, 0], [1, 3], [5, 5]]
+    assert ia.tolist() == [1, 2] and ib.tolist() == [1, 0, 2]
+    i0 = np.array([0, 1, 2, 3, 3])
+    i1 = np.array([5, 5, 6, 7, 8])
+    sc = np.array([0.5, 0.9, 0.1, 0.3, 0.4])
+    keep = sfm.one_to_one(i0, i1, sc)
+    assert keep.tolist() == [1, 2, 4]  # many-to-one on 5 -> best (idx 1); one-to-many on 3 -> best (4)
+
+
+def test_database_many_to_one_removed(oracle_run):
+    out, _ = oracle_run
+    db = sfm.open_database(out / "database.db")
+    try:
+        ids = [im.image_id for im in db.read_all_images()]
+        checked = 0
+        for a in ids:
+            for b in ids:
+                if a < b and db.exists_matches(a, b):
+                    m = db.read_matches(a, b)
+                    assert len(np.unique(m[:, 0])) == len(m) and len(np.unique(m[:, 1])) == len(m)
+                    checked += 1
+        assert checked == 28
+    finally:
+        db.close()
+    meta = json.loads((out / "database.db.meta.json").read_text())
+    assert meta["many_to_one_removed"] > 0
+
+
+def test_hloc_layout(oracle_run):
+    out, _ = oracle_run
+    names = [f"{i:08d}.png" for i in range(8)]
+    with h5py.File(out / "features.h5", "r") as ff, h5py.File(out / "matches.h5", "r") as mf:
+        assert ff.attrs[sfm.common.FORMAT_KEY] == sfm.FORMAT_VERSION
+        assert mf.attrs[sfm.common.FORMAT_KEY] == sfm.FORMAT_VERSION
+        kps = {}
+        for n in names:
+            k = ff[n]["keypoints"]
+            assert k.dtype == np.float32 and k.ndim == 2 and k.shape[1] == 2
+            kps[n] = k[()]
+        m = mf[f"{names[0]}/{names[3]}"]
+        m0, s0 = m["matches0"][()], m["matching_scores0"][()]
+        assert m0.shape == (len(kps[names[0]]),) and np.issubdtype(m0.dtype, np.integer)
+        assert s0.shape == m0.shape and np.issubdtype(s0.dtype, np.floating)
+        assert (m0 == -1).any() and (m0 >= 0).any() and m0.max() < len(kps[names[3]])
+    db = sfm.open_database(out / "database.db")
+    try:
+        image = db.read_image_with_name(names[0])
+        other = db.read_image_with_name(names[3])
+        np.testing.assert_allclose(db.read_keypoints(image.image_id)[:, :2], kps[names[0]] + 0.5)
+        dbm = db.read_matches(image.image_id, other.image_id)
+        sel = np.nonzero(m0 >= 0)[0]
+        assert sorted(map(tuple, dbm.tolist())) == sorted(zip(sel.tolist(), m0[sel].tolist()))
+    finally:
+        db.close()
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def test_corrupt_database_error_names_file(tmp_path):
+    bad = tmp_path / "database.db"
+    bad.write_bytes(b"this is not sqlite" * 10)
+    with pytest.raises(sfm.SfMInputError, match="database.db"):
+        sfm.verify_database(bad)
+    with pytest.raises(sfm.SfMInputError, match="corrupt"):
+        sfm.run_mapping(bad, tmp_path, tmp_path / "out")
+    with pytest.raises(sfm.SfMInputError, match="does not exist"):
+        sfm.open_database(tmp_path / "missing.db")
+
+
+def test_missing_frames_error_names_input(toy_seq, tmp_path):
+    seq = tmp_path / "seq"
+    shutil.copytree(toy_seq, seq)
+    (seq / "images" / "00000003.png").unlink()
+    with pytest.raises(sfm.SfMInputError, match=r"00000003\.png") as err:
+        sfm.list_images(seq)
+    assert str(seq / "images") in str(err.value)
+    with pytest.raises(sfm.SfMInputError, match=r"00000003\.png"):
+        sfm.run_sfm(seq, tmp_path / "out", method="sift")
+    # accepting gaps still catches frames that ground_truth.npz lists
+    with pytest.raises(sfm.SfMInputError, match="ground_truth.npz"):
+        sfm.list_images(seq, allow_gaps=True)
+    (seq / "images" / "00000002.png").write_bytes(b"garbage")
+    with pytest.raises(sfm.SfMInputError, match=r"00000002\.png"):
+        sfm.common.load_image(seq, "00000002.png")
+    with pytest.raises(sfm.SfMInputError, match="no images"):
+        sfm.list_images(tmp_path / "nowhere")
+
+
+# ----------------------------------------------------------------------------- matching pieces
+
+
+def test_adaptive_search_beyond_window(tmp_path):
+    """Frame index encoded in the descriptors; the fake matcher's inlier ratio depends on distance."""
+    seq = tmp_path / "seq"
+    (seq / "images").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(8):
+        cv2.imwrite(str(seq / "images" / f"{i:08d}.png"), rng.integers(0, 255, (16, 16, 3), dtype=np.uint8))
+    names = sfm.list_images(seq)
+    lookup = {sfm.common.load_image(seq, n).tobytes(): i for i, n in enumerate(names)}
+    calls = []
+
+    def describe(images):
+        calls.append(len(images))
+        out = np.zeros(images.shape[:3] + (2,), np.float32)
+        for b, im in enumerate(images):
+            out[b, ..., 0] = lookup[im.tobytes()]
+        return out
+
+    ratio = {1: 0.9, 2: 0.8, 3: 0.86, 4: 0.5, 5: 0.95}
+
+    def match(desc_a, desc_b, points_a, cycle_threshold=3.0):
+        d = int(round(float(desc_b[0, 0, 0]) - float(desc_a[0, 0, 0])))
+        n = len(points_a)
+        valid = np.arange(n) < int(round(ratio.get(d, 0.0) * n))
+        return dict(points_b=np.asarray(points_a, np.int32), valid=valid,
+                    cycle_error=np.zeros(n, np.float32), score=np.ones(n, np.float32))
+
+    kp = sfm.extract_keypoints(seq, tmp_path / "kp.h5", method="grid", grid_step=1, mask_margin=0)
+    pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
+    raw = sfm.match_dense(seq, kp, pairs, tmp_path / "raw.h5", describe_fn=describe, match_fn=match,
+                          adaptive=True, pair_batch_size=2, point_bucket=0, descriptor_tag="fake")
+    got = {(r["name0"], r["name1"]) for r in sfm.read_raw_matches(raw)}
+    assert {n1 for n0, n1 in got if n0 == names[0]} == {names[1], names[2], names[3]}
+    assert (names[0], names[4]) not in got and (names[0], names[5]) not in got
+    for r in sfm.read_raw_matches(raw):
+        assert len(r["points0"]) == r["n_valid"] == int(round(ratio[int(r["name1"][:8]) - int(r["name0"][:8])] * 256))
+    n_calls = len(calls)
+    sfm.match_dense(seq, kp, pairs, tmp_path / "raw.h5", describe_fn=describe, match_fn=match,
+                    adaptive=True, pair_batch_size=2, point_bucket=0, descriptor_tag="fake")
+    assert len(calls) == n_calls  # skipped
+
+
+def test_descriptor_cache_is_bounded():
+    described = []
+
+    def describe(images):
+        described.extend(int(im[0, 0, 0]) for im in images)
+        return images.astype(np.float32)
+
+    cache = sfm.DescriptorCache(describe, lambda k: np.full((2, 2, 3), k, np.uint8), num_frames=10,
+                                capacity=3, batch_size=2)
+    for i in range(10):
+        assert float(cache.get(i)[0, 0, 0]) == i
+        assert len(cache._data) <= 3
+    assert described == list(range(10)) and cache.calls == 5
+    assert cache.get(9).dtype == np.float16
+
+
+def test_numpy_matcher_agrees_with_ddl_jax(toy_seq):
+    """The production matcher (ddl_jax.dense_match_batched) through match_dense's batching."""
+    import jax.numpy as jnp
+
+    ddl_jax = pytest.importorskip("ddl_jax")
+    if not hasattr(ddl_jax, "dense_match_batched"):
+        pytest.skip("ddl_jax.dense_match_batched not available")
+    desc = oracle_describe_fn(toy_seq)(np.stack([sfm.common.load_image(toy_seq, n)
+                                                 for n in ("00000000.png", "00000002.png")]))
+    pts = sfm.grid_keypoints(np.ones((96, 128), bool), 8).astype(np.int32)
+    ref = sfm.numpy_dense_match(desc[0], desc[1], pts, cycle_threshold=3.0)
+    got = ddl_jax.dense_match_batched(jnp.asarray(desc[:1]), jnp.asarray(desc[1:]), pts[None],
+                                      cycle_threshold=3.0)
+    np.testing.assert_array_equal(np.asarray(got["valid"][0]), ref["valid"])
+    v = ref["valid"]
+    assert v.mean() > 0.8
+    np.testing.assert_array_equal(np.asarray(got["points_b"][0])[v], ref["points_b"][v])
+
+
+def test_match_dense_with_default_jax_matcher(toy_seq, tmp_path):
+    import jax.numpy as jnp
+
+    oracle = oracle_describe_fn(toy_seq)
+    names = sfm.list_images(toy_seq)
+    kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="grid", grid_step=8)
+    pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
+    raw_jax = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "jax.h5",
+                              describe_fn=lambda im: jnp.asarray(oracle(im)), descriptor_tag="oracle",
+                              pair_batch_size=2)
+    raw_np = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "np.h5", describe_fn=oracle,
+                             match_fn=sfm.numpy_dense_match, descriptor_tag="oracle")
+    a = {(r["name0"], r["name1"]): r for r in sfm.read_raw_matches(raw_jax)}
+    b = {(r["name0"], r["name1"]): r for r in sfm.read_raw_matches(raw_np)}
+    assert a.keys() == b.keys() and len(a) == 13
+    for k in a:
+        assert len(a[k]["points0"]) > 0.5 * a[k]["n_query"]
+        # same float16 storage and float32 matching: identical matches
+        np.testing.assert_array_equal(a[k]["points1"], b[k]["points1"])
+
+
+# ----------------------------------------------------------------------------- baselines
+
+
+def test_sift_baseline_registers(toy_seq, tmp_path):
+    st = sfm.run_sfm(toy_seq, tmp_path / "sift", method="sift", window=30, num_threads=THREADS,
+                     export=False)
+    assert st["registered"] == 8 and st["points"] > 300
+    assert st["rotation_error_deg_rotation_aligned"] < 1.0
+
+
+def test_colmap_sift_baseline_registers(toy_seq, tmp_path):
+    st = sfm.run_sfm(toy_seq, tmp_path / "colmap", method="colmap_sift", window=30, num_threads=THREADS,
+                     export=False)
+    assert st["database"]["keypoints"] > 0
+    assert st["registered"] >= 6 and st["points"] > 50
+
+
+def test_dense_sift_descriptors():
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.standard_normal((256, 330)).astype(np.float32), (0, 0), 2.0)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    img_a = np.repeat(tex[:, :320, None], 3, 2)
+    img_b = np.repeat(tex[:, 3:323, None], 3, 2)  # b(x) = a(x + 3)
+    t0 = time.perf_counter()
+    da = sfm.dense_sift_descriptors(img_a)
+    elapsed = time.perf_counter() - t0
+    db = sfm.dense_sift_descriptors(img_b)
+    assert da.shape == (256, 320, 128) and da.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(da, axis=-1), 1.0, atol=1e-4)
+    assert elapsed < 2.0
+    pts = sfm.grid_keypoints(np.pad(np.ones((216, 280), bool), 20), 10).astype(np.int32)
+    res = sfm.numpy_dense_match(da, db, pts)
+    ok = res["valid"] & np.all(res["points_b"] == pts - np.array([3, 0]), axis=1)
+    assert ok.mean() > 0.8
+    coarse = sfm.dense_sift_descriptors(img_a, step=4)
+    assert coarse.shape == (256, 320, 128)
+    np.testing.assert_allclose(np.linalg.norm(coarse, axis=-1), 1.0, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def test_umeyama_and_pose_errors(toy_seq):
+    rng = np.random.default_rng(1)
+    src = rng.standard_normal((10, 3))
+    rot = cv2.Rodrigues(np.array([0.3, -0.2, 0.5]))[0]
+    dst = 2.5 * src @ rot.T + np.array([1.0, -2.0, 0.5])
+    s, r, t = sfm.umeyama(src, dst)
+    assert s == pytest.approx(2.5) and np.allclose(r, rot) and np.allclose(t, [1.0, -2.0, 0.5])
+    gt = sfm.load_ground_truth(toy_seq)
+    # a similarity-transformed copy of the ground truth has zero error
+    est = {}
+    for n, p in zip(gt["names"], gt["cam_from_world"]):
+        # world' = s R world + t  =>  cam_from_world' = [R_c R^T, s t_c - R_c R^T t] (up to scale)
+        rc, tc = p[:, :3], p[:, 3]
+        est[n] = np.concatenate([rc @ rot.T, (2.5 * tc - rc @ rot.T @ np.array([1.0, -2.0, 0.5]))[:, None]], 1)
+    e = sfm.pose_errors(est, gt["names"], gt["cam_from_world"])
+    assert e["rotation_error_deg"] < 1e-6 and e["translation_error"] < 1e-6
+    assert e["alignment_scale"] == pytest.approx(1 / 2.5)
+    rec = pycolmap.Reconstruction(toy_seq / "sparse" / "0")
+    st = sfm.reconstruction_stats(rec, 8, gt)
+    assert st["registered"] == 8 and st["rotation_error_deg"] < 1e-4
+    assert sfm.reconstruction_stats(None, 8, gt)["registered"] == 0
+
+
+def test_known_camera_conventions(toy_seq):
+    gt = sfm.load_ground_truth(toy_seq)
+    cam = sfm.known_camera(toy_seq, (96, 128), "ground_truth")
+    assert cam.principal_point_x == pytest.approx(gt["K"][0, 2] + 0.5)
+    cam2 = sfm.known_camera(toy_seq, (96, 128), "sparse")
+    np.testing.assert_allclose(cam.params, cam2.params)
