@@ -10,7 +10,9 @@ Every loss has the same signature::
   sampled at the *target* points (as the original code samples its `boundaries`), or
   None (all ones).
 
-All losses reduce with the original code's denominator: `sum(m * l) / (1 + sum(m))`.
+All losses reduce with the original code's denominator: `sum(m * l) / (1 + sum(m))`;
+with `axis_name=...` (inside `shard_map`) both sums run over all devices, so a sharded
+batch gives exactly the loss of the global batch.
 `LOSSES` maps the names used in configs to these functions. Training applies a loss in
 both directions and averages, as the authors did (see `symmetric_loss`).
 """
@@ -118,9 +120,16 @@ def _weights(mask, tgt_points, b: int, s: int, h: int, w: int):
   raise ValueError(f"mask must be (B, S)={b, s} or (B, H, W)={b, h, w}, got {mask.shape}")
 
 
-def _reduce(per_sample, weights):
-  """The original code's masked mean: `sum(m * l) / (1 + sum(m))`."""
-  return jnp.sum(weights * per_sample) / (1.0 + jnp.sum(weights))
+def _reduce(per_sample, weights, axis_name=None):
+  """The original code's masked mean: `sum(m * l) / (1 + sum(m))`.
+
+  With `axis_name` (inside `shard_map`), numerator and denominator are summed over
+  devices first, so the value equals the loss of the whole global batch.
+  """
+  num, den = jnp.sum(weights * per_sample), jnp.sum(weights)
+  if axis_name is not None:
+    num, den = jax.lax.psum((num, den), axis_name)
+  return num / (1.0 + den)
 
 
 def _log_softmax_maps(heatmaps, scale):
@@ -147,7 +156,7 @@ def _target_xy(tgt_points, h, w):
 # ----------------------------------------------------------------------------- the losses
 
 def _rr(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, threshold=0.9,
-        eps=1e-10):
+        eps=1e-10, axis_name=None):
   b, h, w, _ = desc_src.shape
   s = src_points.shape[1]
   logp = _log_softmax_maps(_heatmaps(desc_src, desc_tgt, src_points), scale)
@@ -155,7 +164,7 @@ def _rr(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, thres
   # -log(eps + p) evaluated as -logaddexp(log eps, log p): no underflow for tiny p.
   per = -jnp.logaddexp(jnp.log(eps), _at(logp, idx))
   del threshold  # cancels under the normalisation (see soft_response)
-  return _reduce(per, _weights(mask, tgt_points, b, s, h, w))
+  return _reduce(per, _weights(mask, tgt_points, b, s, h, w), axis_name)
 
 
 def _softargmax_distance(desc_src, desc_tgt, src_points, tgt_points, scale):
@@ -168,10 +177,11 @@ def _softargmax_distance(desc_src, desc_tgt, src_points, tgt_points, scale):
   return jnp.sqrt(jnp.square(ex - tx) + jnp.square(ey - ty) + 1e-6)
 
 
-def _softargmax(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0):
+def _softargmax(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0,
+                axis_name=None):
   b, h, w, _ = desc_src.shape
   per = _softargmax_distance(desc_src, desc_tgt, src_points, tgt_points, scale)
-  return _reduce(per, _weights(mask, tgt_points, b, src_points.shape[1], h, w))
+  return _reduce(per, _weights(mask, tgt_points, b, src_points.shape[1], h, w), axis_name)
 
 
 def _gaussian_targets(tgt_points, h, w, sigma):
@@ -191,22 +201,26 @@ def _softmax_bce_per(desc_src, desc_tgt, src_points, tgt_points, scale, sigma):
   return -jnp.sum(g * logp + (1.0 - g) * log1mp, axis=-1)
 
 
-def _softmax_bce(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, sigma=5.0):
+def _softmax_bce(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, sigma=5.0,
+                 axis_name=None):
   b, h, w, _ = desc_src.shape
   per = _softmax_bce_per(desc_src, desc_tgt, src_points, tgt_points, scale, sigma)
-  return _reduce(per, _weights(mask, tgt_points, b, src_points.shape[1], h, w))
+  return _reduce(per, _weights(mask, tgt_points, b, src_points.shape[1], h, w), axis_name)
 
 
 def _softargmax_bce(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, sigma=5.0,
-                    bce_weight=1.0):
-  return (_softargmax(desc_src, desc_tgt, src_points, tgt_points, mask, scale) + bce_weight *
-          _softmax_bce(desc_src, desc_tgt, src_points, tgt_points, mask, scale, sigma))
+                    bce_weight=1.0, axis_name=None):
+  return (_softargmax(desc_src, desc_tgt, src_points, tgt_points, mask, scale, axis_name) +
+          bce_weight * _softmax_bce(desc_src, desc_tgt, src_points, tgt_points, mask, scale,
+                                    sigma, axis_name))
 
 
 def _rr_softargmax(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0,
-                   threshold=0.9, softargmax_weight=0.1):
-  return (_rr(desc_src, desc_tgt, src_points, tgt_points, mask, scale, threshold) +
-          softargmax_weight * _softargmax(desc_src, desc_tgt, src_points, tgt_points, mask, scale))
+                   threshold=0.9, softargmax_weight=0.1, axis_name=None):
+  return (_rr(desc_src, desc_tgt, src_points, tgt_points, mask, scale, threshold,
+              axis_name=axis_name) +
+          softargmax_weight * _softargmax(desc_src, desc_tgt, src_points, tgt_points, mask, scale,
+                                          axis_name))
 
 
 def _descriptor_distance(cos):
@@ -215,7 +229,7 @@ def _descriptor_distance(cos):
 
 
 def _contrastive(desc_src, desc_tgt, src_points, tgt_points, mask=None, pos_margin=0.1,
-                 neg_margin=1.4, neg_radius=5.0):
+                 neg_margin=1.4, neg_radius=5.0, axis_name=None):
   b, h, w, _ = desc_src.shape
   s = src_points.shape[1]
   fs = sample_descriptors(desc_src, src_points)
@@ -229,11 +243,11 @@ def _contrastive(desc_src, desc_tgt, src_points, tgt_points, mask=None, pos_marg
   neg_w = far * m[:, None, :]  # negatives must themselves be valid correspondences
   neg = jnp.sum(neg_w * jnp.square(jax.nn.relu(neg_margin - d)), -1) / jnp.maximum(
       jnp.sum(neg_w, -1), 1.0)
-  return _reduce(pos + neg, m)
+  return _reduce(pos + neg, m, axis_name)
 
 
 def _hardest_contrastive(desc_src, desc_tgt, src_points, tgt_points, mask=None, pos_margin=0.1,
-                         neg_margin=1.4, diameter=10.0):
+                         neg_margin=1.4, diameter=10.0, axis_name=None):
   b, h, w, _ = desc_src.shape
   s = src_points.shape[1]
   heat = _heatmaps(desc_src, desc_tgt, src_points).reshape(b, s, h * w)
@@ -244,11 +258,11 @@ def _hardest_contrastive(desc_src, desc_tgt, src_points, tgt_points, mask=None, 
   hardest = jnp.max(jnp.where(outside, heat, -2.0), axis=-1)
   d_neg = _descriptor_distance(hardest)
   per = jnp.square(jax.nn.relu(d_pos - pos_margin)) + jnp.square(jax.nn.relu(neg_margin - d_neg))
-  return _reduce(per, _weights(mask, tgt_points, b, s, h, w))
+  return _reduce(per, _weights(mask, tgt_points, b, s, h, w), axis_name)
 
 
 def _public(core: Callable, name: str, doc: str):
-  jitted = jax.jit(core)
+  jitted = jax.jit(core, static_argnames=("axis_name",))
 
   @functools.wraps(core)
   def loss(desc_src, desc_tgt, src_points, tgt_points, mask=None, **hyper):

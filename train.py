@@ -1,0 +1,32 @@
+r"""Train a dense descriptor. Thin entry point: flags -> ddl_jax.train.train_and_evaluate.
+
+  python train.py --config=configs/synthetic.py:quick --workdir=/tmp/run
+  python train.py --config=configs/default.py --workdir=runs/endo --config.optim.lr_max=1e-3
+"""
+from absl import app, flags
+from ml_collections import config_flags
+
+config_flags.DEFINE_config_file("config", None, "Training configuration file.", lock_config=True)
+flags.DEFINE_string("workdir", None, "Directory for checkpoints, logs and metrics.")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def main(argv):
+  del argv
+  import sys
+  from absl import logging
+  if flags.FLAGS["verbosity"].using_default_value:
+    logging.set_verbosity(logging.WARNING)  # Orbax logs every file operation at INFO
+  from ddl_jax.train import ConfigError, train_and_evaluate
+  try:
+    out = train_and_evaluate(flags.FLAGS.config, flags.FLAGS.workdir)
+  except ConfigError as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(2)
+  val = out["val"]
+  print(f"done: step {out['step']}, final loss {out['train'].get('loss', float('nan')):.4f}, "
+        f"nan_skips {out['nan_skips']}" + (", " + ", ".join(f"val {k}={v:.3f}" for k, v in val.items()) if val else ""))
+
+
+if __name__ == "__main__":
+  app.run(main)
