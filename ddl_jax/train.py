@@ -139,7 +139,7 @@ def make_train_step(config, mesh: Mesh):
       return loss, new_vars["batch_stats"]
 
     (loss, new_bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    grad_norm = optax.global_norm(grads)
+    grad_norm = optax.tree.norm(grads)
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     updates, new_opt = tx.update(grads, state.opt_state, state.params)
     new_params = optax.apply_updates(state.params, updates)
@@ -434,3 +434,26 @@ def train_and_evaluate(config, workdir) -> dict:
   return {"train": last, "val": val_pck, "nan_skips": int(state.nan_skips),
           "step": int(state.step), "state": jax.device_get(state)}
 
+
+
+def load_checkpoint_variables(path, step: int | None = None, best: bool = False):
+  """`(model, variables)` from a training workdir (latest step, or the best with `best`).
+
+  `path` may be the workdir (with `config.json`) or its `checkpoints*/` folder.
+  """
+  import orbax.checkpoint as ocp
+  path = Path(path).absolute()
+  workdir = path if (path / "config.json").is_file() else path.parent
+  cfg_file = workdir / "config.json"
+  if not cfg_file.is_file():
+    raise ConfigError(f"{path}: not a training workdir (no config.json)")
+  cfg = ml_collections.ConfigDict(json.loads(cfg_file.read_text()))
+  ckdir = path if path.name.startswith("checkpoints") else workdir / (
+      "checkpoints_best" if best else "checkpoints")
+  with ocp.CheckpointManager(ckdir, options=ocp.CheckpointManagerOptions(read_only=True)) as mgr:
+    step = mgr.latest_step() if step is None else step
+    if step is None:
+      raise ConfigError(f"{ckdir}: no checkpoint")
+    abstract = jax.tree_util.tree_map(np.asarray, jax.device_get(create_train_state(cfg)))
+    state, _ = _restore(mgr, step, abstract)
+  return make_model(cfg), {"params": state.params, "batch_stats": state.batch_stats}

@@ -46,9 +46,9 @@ def make_sequence(root, name: str = "seq", *, n_frames: int = 5, height: int = 6
         p.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(p), cv2.cvtColor(images[k], cv2.COLOR_RGB2BGR))
     m = None
-    if mask == "circle":
+    if isinstance(mask, str) and mask == "circle":
         yy, xx = np.mgrid[:height, :width]
-        m = (((xx - width / 2 + 0.5) / (0.55 * width)) ** 2 + ((yy - height / 2 + 0.5) / (0.55 * height)) ** 2
+        m = (((xx - width / 2 + 0.5) / (0.45 * width)) ** 2 + ((yy - height / 2 + 0.5) / (0.45 * height)) ** 2
              <= 1.0).astype(np.uint8)
     elif isinstance(mask, np.ndarray):
         m = mask.astype(np.uint8)

@@ -18,7 +18,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def seq(tmp_path_factory):
-    return syn.generate_sequence(tmp_path_factory.mktemp("syn") / "seq", seed=1, frames=N, height=H,
+    return syn.generate_sequence(tmp_path_factory.mktemp("syn") / "seq", seed=3, frames=N, height=H,
                                  width=W, num_points=300)
 
 
@@ -37,8 +37,9 @@ def _model(seq_dir):
 
 
 def _bilinear2(field, xy):
-    """Bilinear lookup of field (H, W, C) at xy (2,), with the 4 neighbours."""
-    x0, y0 = int(np.floor(xy[0])), int(np.floor(xy[1]))
+    """Bilinear lookup of field (H, W, C) at xy (2,) inside [0, W-1] x [0, H-1]."""
+    x0 = min(int(np.floor(xy[0])), field.shape[1] - 2)
+    y0 = min(int(np.floor(xy[1])), field.shape[0] - 2)
     fx, fy = xy[0] - x0, xy[1] - y0
     q = field[y0:y0 + 2, x0:x0 + 2].astype(np.float64)
     return (q[0, 0] * (1 - fx) + q[0, 1] * fx) * (1 - fy) + (q[1, 0] * (1 - fx) + q[1, 1] * fx) * fy
@@ -62,7 +63,7 @@ def test_layout(seq):
     r = gt["cam_from_world"][:, :, :3]
     assert np.allclose(r @ r.transpose(0, 2, 1), np.eye(3), atol=1e-9)
     meta = json.loads((seq / "meta.json").read_text())
-    assert meta["format_version"] == syn.FORMAT_VERSION and meta["seed"] == 1
+    assert meta["format_version"] == syn.FORMAT_VERSION and meta["seed"] == 3
     assert meta["num_points"] == 300
     assert not list(seq.parent.glob(".seq.tmp-*"))
 
@@ -117,7 +118,7 @@ def test_model_correspondences_match_dense(seq):
             n_valid = 0
             for k in both:
                 a, b = obs[k, i] - 0.5, obs[k, j] - 0.5
-                x0, y0 = np.floor(a).astype(int)
+                x0, y0 = np.minimum(np.floor(a).astype(int), [W - 2, H - 2])
                 if not valid[y0:y0 + 2, x0:x0 + 2].all():
                     continue
                 n_valid += 1
@@ -149,40 +150,82 @@ def test_dense_correspondences_identity_and_depth(seq):
         syn.dense_correspondences(seq, 0, N)
 
 
+def _ray_cast_ratio(scene, pose, u_cam, xyz):
+    """First wall hit along the ray camera -> point, as a fraction of the point's distance (N,)."""
+    centre = -pose[:, :3].T @ pose[:, 3]
+    ray = xyz - centre
+    dist = np.linalg.norm(ray, axis=1)
+    t_hit, _ = syn.march(scene, centre, ray / dist[:, None], float(u_cam), step_scale=0.3)
+    return t_hit / dist
+
+
+def _in_fov(K, pose, mask, xyz):
+    """Projections (N, 2), z (N,), and in-front-and-inside-image-and-mask flags (N,)."""
+    xy, z = syn.project(K, pose, xyz)
+    inb = (z > 0) & np.all((xy >= -1e-6) & (xy <= [W - 1 + 1e-6, H - 1 + 1e-6]), 1)
+    ix, iy = np.clip(np.rint(np.nan_to_num(xy)), 0, [W - 1, H - 1]).astype(int).T
+    return xy, z, inb & (mask[iy, ix] > 0)
+
+
+def _neighbour_depths(depth, xy):
+    """Depths (N, 4) of the 4 pixels around each xy (N, 2) inside the image."""
+    x0, y0 = np.minimum(np.floor(xy).astype(int), [W - 2, H - 2]).T
+    return np.stack([depth[y0, x0], depth[y0 + 1, x0], depth[y0, x0 + 1], depth[y0 + 1, x0 + 1]], 1)
+
+
+def _clearly_hidden(ratio, depth, xy, z):
+    """Ray blocked well before the point and all 4 neighbouring depths well in front of it."""
+    return (ratio < 0.97) & np.all(_neighbour_depths(depth, xy) < 0.97 * z[:, None], 1)
+
+
 def test_tracks_are_occlusion_correct(seq):
-    """Independent check by casting a ray from each camera to each model point."""
+    """Model tracks checked against an independent ray cast from each camera to each point."""
     meta = json.loads((seq / "meta.json").read_text())
-    scene, poses, _ = syn.build_scene(meta["seed"], N, meta["texture_scarcity"], meta["speed"])
+    scene, poses, u_cam = syn.build_scene(meta["seed"], N, meta["texture_scarcity"], meta["speed"])
     gt = syn.load_ground_truth(seq)
     np.testing.assert_allclose(poses, gt["cam_from_world"])
     _, xyz, _, vis, obs = _model(seq)
     mask = cv2.imread(str(seq / "mask.png"), 0)
-    hidden_seen = 0
     for f in range(N):
         depth = np.load(seq / "depth" / f"{f:08d}.npy").astype(np.float64)
-        xy, z = syn.project(gt["K"], poses[f], xyz)
-        inb = (z > 0) & np.all((xy >= 1) & (xy <= [W - 2, H - 2]), 1)
-        ix, iy = np.rint(xy[inb]).astype(int).T
-        inb[np.flatnonzero(inb)[mask[iy, ix] == 0]] = False
+        xy, z, inb = _in_fov(gt["K"], poses[f], mask, xyz)
         rows = np.flatnonzero(inb)
-        centre = -poses[f][:, :3].T @ poses[f][:, 3]
-        ray = xyz[rows] - centre
-        dist = np.linalg.norm(ray, axis=1)
-        t_hit, _ = syn.march(scene, centre, ray / dist[:, None], float(syn.sdf(scene, centre[None], np.array([2.0]))[1][0]))
-        hidden = t_hit < 0.97 * dist        # the wall is hit well before the point
-        assert not np.any(vis[rows[hidden], f]), "a point hidden behind the wall is in a track"
-        hidden_seen += int(hidden.sum())
-        # every observation agrees with the depth map at its pixel
+        ratio = _ray_cast_ratio(scene, poses[f], u_cam[f], xyz[rows])
+        assert not np.any(vis[rows[ratio < 0.97], f]), "a point hidden behind the wall is in a track"
+        assert np.all(np.abs(ratio[vis[rows, f]] - 1) < 1e-4)
+        # every observation is in the image and mask and agrees with the depth map
         obs_rows = np.flatnonzero(vis[:, f])
+        assert set(obs_rows) <= set(rows)
         d, ok = syn.sample_bilinear(depth, obs[obs_rows, f] - 0.5)
         assert ok.all() and np.all(np.abs(d - z[obs_rows]) <= 0.01 * z[obs_rows])
-        # visible (unoccluded, in the FOV) and on a smooth depth patch -> in the track
-        vis_clear = np.abs(t_hit - dist) < 1e-4 * dist
-        x0, y0 = np.floor(xy[rows]).astype(int).T
-        nb = np.stack([depth[y0, x0], depth[y0 + 1, x0], depth[y0, x0 + 1], depth[y0 + 1, x0 + 1]], 1)
+        # unoccluded and on a smooth depth patch -> in the track
+        nb = _neighbour_depths(depth, xy[rows])
         smooth = np.all(np.abs(nb - z[rows, None]) < 0.003 * z[rows, None], 1)
-        assert np.all(vis[rows[vis_clear & smooth], f])
-    assert hidden_seen > 0, "no occluded point found: the test would not detect a missing occlusion test"
+        assert np.all(vis[rows[(np.abs(ratio - 1) < 1e-4) & smooth], f])
+
+
+def test_visibility_handles_points_behind_folds(seq):
+    """Dense probe: surface seen by the last frame, tested for visibility in the first one.
+
+    Some of it is hidden behind folds / the bending wall from frame 0; those points
+    project inside frame 0 and in front of it, so only the depth test removes them.
+    """
+    meta = json.loads((seq / "meta.json").read_text())
+    scene, poses, u_cam = syn.build_scene(meta["seed"], N, meta["texture_scarcity"], meta["speed"])
+    K, mask = syn.intrinsics(H, W), cv2.imread(str(seq / "mask.png"), 0)
+    d_src = np.load(seq / "depth" / f"{N - 1:08d}.npy").astype(np.float64)
+    d_0 = np.load(seq / "depth" / "00000000.npy").astype(np.float64)
+    ys, xs = np.nonzero(d_src > 0)
+    xyz = syn.backproject(K, poses[N - 1], np.stack([xs, ys], 1).astype(float), d_src[ys, xs])
+    xy, z, inb = _in_fov(K, poses[0], mask, xyz)
+    xy, z, xyz = xy[inb], z[inb], xyz[inb]
+    _, vis = syn.visible_in(K, poses[0], d_0, mask, xyz)
+    ratio = _ray_cast_ratio(scene, poses[0], u_cam[0], xyz)
+    hidden = _clearly_hidden(ratio, d_0, xy, z)
+    assert hidden.sum() >= 5, "no occluded probe point: the test could not catch a missing occlusion test"
+    assert not np.any(vis & hidden)
+    assert not np.any(vis & (ratio < 0.97))
+    assert vis[np.abs(ratio - 1) < 1e-4].mean() > 0.8
 
 
 def test_visible_in_rejects_occluded_point():
@@ -278,16 +321,19 @@ def test_crash_leaves_no_partial_sequence(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_cli_and_preview(tmp_path):
+def test_cli_and_preview(tmp_path, capsys):
     out, png = tmp_path / "cli", tmp_path / "pair.png"
-    cmd = [sys.executable, "-m", "ddl_jax.data.synthetic", "--out", str(out), "--seed", "4",
-           "--frames", "3", "--height", "40", "--width", "48", "--num-points", "40", "--preview", str(png)]
-    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
+    args = ["--out", str(out), "--seed", "4", "--frames", "3", "--height", "40", "--width", "48",
+            "--num-points", "40", "--preview", str(png)]
+    r = subprocess.run([sys.executable, "-m", "ddl_jax.data.synthetic"] + args, cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     img = cv2.imread(str(png))
     assert img is not None and img.shape == (80, 192, 3)
-    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "not empty" in r.stderr
-    bad = cmd[:3] + ["--out", str(tmp_path / "b"), "--seed", "0", "--frames", "1"]
-    r = subprocess.run(bad, cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "frames must be" in r.stderr
+    with pytest.raises(SystemExit) as e:
+        syn.main(args)
+    assert e.value.code == 2 and "not empty" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        syn.main(["--out", str(tmp_path / "b"), "--seed", "0", "--frames", "1"])
+    assert e.value.code == 2 and "frames must be" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()

@@ -206,7 +206,7 @@ def compute_frame_transform(original_size: tuple[int, int], mask: np.ndarray | N
                 n = (full // s) * s
             if n == 0:
                 raise SfmDataError(f"downsampled frame side {full} is smaller than the stride {s}")
-        start = int(round((lo + hi) / 2.0 - n / 2.0))
+        start = int(math.floor((lo + hi) / 2.0 - n / 2.0 + 0.5))
         return int(min(max(start, 0), full - n)), n
 
     tgt = config.target_size or (None, None)

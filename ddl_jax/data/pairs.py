@@ -210,6 +210,9 @@ class ValidationPairs:
         ``max_pairs`` keeps a seeded random subset (in list order) when there are more pairs.
         """
         sequences = list(sequences)
+        sizes = {(q.height, q.width) for q in sequences}
+        if len(sizes) > 1:
+            raise SfmDataError(f"validation sequences have different frame sizes {sorted(sizes)}")
         pairs = build_pair_list(sequences, adjacent_range, min_common)
         rng = np.random.default_rng(seed)
         if max_pairs is not None and pairs.shape[0] > max_pairs:

@@ -200,6 +200,9 @@ def train_loader(sequences: Sequence[SfmSequence], config: PipelineConfig = Pipe
     ``it = iter(train_loader(...))``; ``next(it)`` is a dict of ``(B, ...)`` arrays in the
     CONVENTIONS.md batch format; ``it.get_state()`` / ``it.set_state(state)`` save and restore
     the exact position. Arguments as :func:`train_dataset`.
+
+    The batch stream is the same for any ``num_workers``, but the iterator state's format
+    depends on it: restore a state with the same ``num_workers`` (and seed, sequences, config).
     """
     ds = train_dataset(sequences, config, seed=seed, num_epochs=num_epochs, shard_index=shard_index,
                        shard_count=shard_count, homography_fn=homography_fn, pairs=pairs)

@@ -475,9 +475,9 @@ def surface_normals(scene: TubeScene, p: np.ndarray, u: np.ndarray, eps: float =
 def tissue_albedo(scene: TubeScene, p: np.ndarray):
     """Surface-attached appearance. p (N, 3) world points -> albedo (N, 3) linear RGB, wetness (N,)."""
     lat, ts = scene.lattice, scene.texture_strength
-    base = np.array([0.80, 0.25, 0.17])
-    pale = np.array([0.85, 0.40, 0.27])
-    red = np.array([0.66, 0.12, 0.09])
+    base = np.array([0.80, 0.30, 0.20])
+    pale = np.array([0.85, 0.45, 0.30])
+    red = np.array([0.66, 0.14, 0.10])
     mott = fbm3(lat, p * 1.3, 0, octaves=4) - 0.5            # large soft blotches
     fine = fbm3(lat, p * 9.0, 20, octaves=2) - 0.5           # mucosal grain
     amp = 0.1 + 1.2 * ts
@@ -521,7 +521,9 @@ def shade(scene: TubeScene, p: np.ndarray, n: np.ndarray, view: np.ndarray, dist
     cos_m = np.clip(np.einsum("ij,ij->i", m, view), 0.0, 1.0)
     fall = 1.0 / np.maximum(dist, 0.05) ** 2
     diffuse = albedo * (cos_i * fall)[:, None]
-    spec = wet * (8.0 * cos_m ** 300 + 0.08 * cos_i ** 10) * fall
+    # far glints are smaller than a pixel: damp them (a crude anti-aliasing)
+    glint = 8.0 * cos_m ** 300 / (1.0 + (dist / 1.2) ** 2)
+    spec = wet * (glint + 0.08 * cos_i ** 10) * fall
     ambient = 0.01 * albedo
     return diffuse + spec[:, None] * np.array([1.0, 0.97, 0.93])[None] + ambient
 
@@ -591,7 +593,7 @@ def exposure_gain(radiance: np.ndarray, mask: np.ndarray) -> float:
     """Auto-exposure target gain for one frame (bright 97th percentile -> ~0.85 after tone curve)."""
     lum = radiance[mask > 0][:, 0]
     ref = np.percentile(lum, 97.0) if lum.size else 1.0
-    return float(1.5 / max(ref, 1e-6))
+    return float(1.9 / max(ref, 1e-6))
 
 
 # --------------------------------------------------------------------------
@@ -616,19 +618,26 @@ def backproject(K: np.ndarray, pose: np.ndarray, xy: np.ndarray, z: np.ndarray) 
 def sample_bilinear(img: np.ndarray, xy: np.ndarray):
     """Bilinear lookup of img (H, W) at xy (N, 2).
 
-    Returns values (N,) and ok (N,) bool: inside ``[0, W-1] x [0, H-1]`` and all four
-    neighbours non-zero (depth maps use 0 = no surface).
+    Returns values (N,) and ok (N,) bool: inside ``[0, W-1] x [0, H-1]`` and the
+    neighbours with non-negligible weight (> 1e-6) non-zero (depth maps use 0 = no
+    surface).
     """
     h, w = img.shape
     x, y = xy[:, 0], xy[:, 1]
-    ok = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
-    x0 = np.clip(np.floor(np.where(ok, x, 0)), 0, max(w - 2, 0)).astype(np.int64)
-    y0 = np.clip(np.floor(np.where(ok, y, 0)), 0, max(h - 2, 0)).astype(np.int64)
-    fx, fy = np.where(ok, x, 0) - x0, np.where(ok, y, 0) - y0
+    e = 1e-6
+    ok = np.isfinite(x) & np.isfinite(y) & (x >= -e) & (y >= -e) & (x <= w - 1 + e) & (y <= h - 1 + e)
+    x = np.clip(np.where(ok, x, 0), 0, w - 1)
+    y = np.clip(np.where(ok, y, 0), 0, h - 1)
+    x0 = np.clip(np.floor(x), 0, max(w - 2, 0)).astype(np.int64)
+    y0 = np.clip(np.floor(y), 0, max(h - 2, 0)).astype(np.int64)
+    fx, fy = x - x0, y - y0
     v00, v01 = img[y0, x0], img[y0, x0 + 1]
     v10, v11 = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
-    ok &= (v00 > 0) & (v01 > 0) & (v10 > 0) & (v11 > 0)
-    val = (v00 * (1 - fx) + v01 * fx) * (1 - fy) + (v10 * (1 - fx) + v11 * fx) * fy
+    w00, w01, w10, w11 = (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
+    tiny = 1e-6
+    ok &= ((v00 > 0) | (w00 <= tiny)) & ((v01 > 0) | (w01 <= tiny))
+    ok &= ((v10 > 0) | (w10 <= tiny)) & ((v11 > 0) | (w11 <= tiny))
+    val = v00 * w00 + v01 * w01 + v10 * w10 + v11 * w11
     return val, ok
 
 
@@ -638,16 +647,20 @@ def visible_in(K: np.ndarray, pose: np.ndarray, depth: np.ndarray, mask: np.ndar
 
     xyz (N, 3); depth (H, W) z depth (0 = none); mask (H, W) (non-zero inside).
     Returns xy (N, 2) projections (our convention) and visible (N,) bool: in front
-    of the camera, inside the image and the mask (nearest pixel), and
-    ``|depth(xy) - z| <= occlusion_tol * z`` with bilinear depth.
+    of the camera, inside the image and the mask (nearest pixel),
+    ``|depth(xy) - z| <= occlusion_tol * z`` with bilinear depth, and (to reject
+    points straddling an occluding edge) the nearest pixel's depth within
+    ``3 * occlusion_tol * z``.
     """
     xy, z = project(K, pose, xyz)
-    d, ok = sample_bilinear(depth.astype(np.float64), xy)
+    depth = np.asarray(depth, np.float64)
+    d, ok = sample_bilinear(depth, xy)
     ok &= z > 1e-6
     ix = np.clip(np.rint(np.nan_to_num(xy[:, 0])), 0, mask.shape[1] - 1).astype(np.int64)
     iy = np.clip(np.rint(np.nan_to_num(xy[:, 1])), 0, mask.shape[0] - 1).astype(np.int64)
     ok &= mask[iy, ix] > 0
-    ok &= np.abs(d - z) <= occlusion_tol * np.abs(z)
+    az = np.abs(z)
+    ok &= (np.abs(d - z) <= occlusion_tol * az) & (np.abs(depth[iy, ix] - z) <= 3.0 * occlusion_tol * az)
     return xy, ok
 
 
@@ -692,8 +705,10 @@ def sample_surface_points(rng: np.random.Generator, K, poses, depths, masks, num
         for lst, arr in ((xyz_all, xyz), (src_all, src), (pix_all, pix), (vis_all, vis), (xy_all, xy)):
             lst.append(arr[good])
         have += int(good.sum())
-    cat = [np.concatenate(a)[:num_points] for a in (xyz_all, src_all, pix_all, vis_all, xy_all)]
-    return tuple(cat)
+    if not xyz_all:
+        return (np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 2), np.int64),
+                np.zeros((0, n), bool), np.zeros((0, n, 2)))
+    return tuple(np.concatenate(a)[:num_points] for a in (xyz_all, src_all, pix_all, vis_all, xy_all))
 
 
 def _small_rotation(rng: np.random.Generator, sigma_rad: float) -> np.ndarray:
@@ -769,7 +784,7 @@ def write_colmap_model(path: pathlib.Path, K, poses, height: int, width: int, na
 # Sequence generation.
 # --------------------------------------------------------------------------
 
-def _check_args(seed, frames, height, width, texture_scarcity, num_points, fov_deg, speed):
+def _check_args(seed, frames, height, width, texture_scarcity, num_points, fov_deg, speed, occlusion_tol):
     """Raise ValueError with a clear message for invalid generator arguments."""
     if int(seed) != seed or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
@@ -786,6 +801,8 @@ def _check_args(seed, frames, height, width, texture_scarcity, num_points, fov_d
         raise ValueError(f"fov_deg must be in [20, 150], got {fov_deg!r}")
     if not 0.0 < float(speed) <= 0.5:
         raise ValueError(f"speed must be in (0, 0.5] radius units per frame, got {speed!r}")
+    if not 0.0 < float(occlusion_tol) < 0.5:
+        raise ValueError(f"occlusion_tol must be in (0, 0.5) (relative depth), got {occlusion_tol!r}")
 
 
 def _prepare_out_dir(out_dir: pathlib.Path, overwrite: bool) -> None:
@@ -814,7 +831,7 @@ def generate_sequence(out_dir, seed: int, frames: int = 60, height: int = 256, w
     speed: mean camera advance per frame in tube radii.
     Writes to a temporary sibling folder and renames it at the end.  Returns the path.
     """
-    _check_args(seed, frames, height, width, texture_scarcity, num_points, fov_deg, speed)
+    _check_args(seed, frames, height, width, texture_scarcity, num_points, fov_deg, speed, occlusion_tol)
     frames, height, width, num_points = int(frames), int(height), int(width), int(num_points)
     out_dir = pathlib.Path(out_dir)
     _prepare_out_dir(out_dir, overwrite)
@@ -943,7 +960,7 @@ def dense_correspondences(seq_dir, i: int, j: int, occlusion_tol: float = DEFAUL
 # Preview.
 # --------------------------------------------------------------------------
 
-def save_preview(seq_dir, out_png, i: int = 0, j: int | None = None, num_matches: int = 40,
+def save_preview(seq_dir, out_png, i: int = 0, j: int | None = None, num_matches: int = 30,
                  seed: int = 0, scale: int = 2) -> pathlib.Path:
     """Two frames side by side with lines between COLMAP-model correspondences.
 
@@ -973,13 +990,15 @@ def save_preview(seq_dir, out_png, i: int = 0, j: int | None = None, num_matches
     def to_px(xy, off):
         return tuple(int(round(((v + 0.5) * scale - 0.5 + o) * (1 << sh))) for v, o in zip(xy, (off, 0)))
 
+    lines = canvas.copy()
     for k, (pa, pb) in enumerate(pairs):
         hue = int(180 * k / max(len(pairs), 1))
-        col = cv2.cvtColor(np.uint8([[[hue, 220, 255]]]), cv2.COLOR_HSV2BGR)[0, 0].tolist()
+        col = cv2.cvtColor(np.uint8([[[hue, 230, 255]]]), cv2.COLOR_HSV2BGR)[0, 0].tolist()
         qa, qb = to_px(pa, 0), to_px(pb, w * scale)
-        cv2.line(canvas, qa, qb, col, 1, cv2.LINE_AA, sh)
+        cv2.line(lines, qa, qb, col, 1, cv2.LINE_AA, sh)
         for q in (qa, qb):
-            cv2.circle(canvas, q, 3 << sh, col, 1, cv2.LINE_AA, sh)
+            cv2.circle(canvas, q, 4 << sh, col, 2, cv2.LINE_AA, sh)
+    canvas = cv2.addWeighted(canvas, 0.45, np.maximum(lines, canvas), 0.55, 0.0)
     for text, x0 in ((f"frame {i}", 8), (f"frame {j}", w * scale + 8)):
         cv2.putText(canvas, text, (x0, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
     out_png.parent.mkdir(parents=True, exist_ok=True)

@@ -53,6 +53,14 @@ class SfmPairsConfig(tfds.core.BuilderConfig):
     validation_fraction: float = 0.0
 
 
+def config_description(config: SfmPairsConfig) -> str:
+    """Description stored with a build: the processing and split options as JSON."""
+    return "Processed SfM sequences; options: " + json.dumps(
+        {"processing": dataclasses.asdict(config.processing),
+         "validation_sequences": list(config.validation_sequences),
+         "validation_fraction": config.validation_fraction}, sort_keys=True)
+
+
 def _features() -> tfds.features.FeaturesDict:
     def t(shape, dtype):
         # float64 must be stored as raw bytes: TFDS' default encoding goes through float32.
@@ -185,8 +193,7 @@ class SfmPairs(tfds.core.GeneratorBasedBuilder):
         cfg = self.builder_config
         return tfds.core.DatasetInfo(
             builder=self,
-            description=("Processed SfM sequences; processing: "
-                         + json.dumps(dataclasses.asdict(cfg.processing))),
+            description=config_description(cfg),
             features=_features(),
             disable_shuffling=True,
         )
@@ -210,9 +217,19 @@ class SfmPairs(tfds.core.GeneratorBasedBuilder):
 
 def build_tfds(manual_dir: str | os.PathLike, data_dir: str | os.PathLike,
                config: SfmPairsConfig | None = None) -> SfmPairs:
-    """Build (``download_and_prepare``) ``sfm_pairs`` from ``manual_dir`` into ``data_dir``."""
-    builder = SfmPairs(config=config or SfmPairsConfig(name="default"), data_dir=str(data_dir),
-                       file_format="array_record")
+    """Build (``download_and_prepare``) ``sfm_pairs`` from ``manual_dir`` into ``data_dir``.
+
+    An existing build of the same config name is reused by TFDS; it must have been built
+    with the same options, else :class:`SfmDataError` (use another config name or delete it).
+    """
+    config = config or SfmPairsConfig(name="default")
+    existing = Path(data_dir) / "sfm_pairs" / config.name / VERSION / "dataset_info.json"
+    if existing.is_file():
+        old = json.loads(existing.read_text()).get("description", "")
+        if old.strip() != config_description(config).strip():
+            raise SfmDataError(f"{existing.parent} was built with other options ({old}); choose another "
+                               "config name (--config_name) or delete that folder")
+    builder = SfmPairs(config=config, data_dir=str(data_dir), file_format="array_record")
     builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual_dir)))
     return builder
 

@@ -1,0 +1,26 @@
+# Quickstart targets. Each creates/updates its own virtual environment in .venv.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test venv clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check --upgrade pip
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[test]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+## The main job: held-out synthetic endoscopy sequence -> descriptor + SIFT baselines -> tables, figures
+demo: $(STAMP)
+	$(PY) -m ddl_jax.demo --out demo_out
+
+## The test suite (CPU; about 5 minutes on 2 cores after installation)
+test: $(STAMP)
+	$(PY) -m pytest -q -n 2 --dist loadfile tests
+
+clean:
+	rm -rf $(VENV) demo_out .pytest_cache

@@ -1,0 +1,166 @@
+"""Pair lists, fixed-shape correspondence sampling, examples, augmentation, validation pairs."""
+
+import numpy as np
+import pytest
+
+from data_helpers import expected_observations, make_sequence
+from ddl_jax.data.augment import AugmentConfig, augment_image
+from ddl_jax.data.colmap import SfmDataError, load_sequence
+from ddl_jax.data.pairs import (ValidationPairs, build_pair_list, make_pair_example, round_points,
+                                sample_correspondences)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    gt = make_sequence(tmp_path_factory.mktemp("pairs"), n_frames=8, n_points=60, seed=5)
+    return gt, load_sequence(gt["dir"])
+
+
+def expected_by_point(gt, seq, i, j):
+    """{point id: ((xi, yi), (xj, yj))} rounded ground-truth correspondences (pinhole formula)."""
+    exp = expected_observations(gt, seq.height, seq.width, gt["mask"])
+    ids_i = {pid for (k, pid) in exp if k == i}
+    ids_j = {pid for (k, pid) in exp if k == j}
+    out = {}
+    for pid in ids_i & ids_j:
+        a = np.floor(np.array(exp[(i, pid)]) + 0.5).astype(int)
+        b = np.floor(np.array(exp[(j, pid)]) + 0.5).astype(int)
+        out[pid] = (tuple(int(v) for v in a), tuple(int(v) for v in b))
+    return out
+
+
+def expected_pairs(gt, seq, i, j):
+    """Set of ((xi, yi), (xj, yj)) rounded ground-truth correspondences."""
+    return set(expected_by_point(gt, seq, i, j).values())
+
+
+def test_round_points():
+    np.testing.assert_array_equal(round_points(np.array([[-0.5, 0.49], [2.5, 3.4999]])), [[0, 0], [3, 3]])
+    assert round_points(np.zeros((3, 2))).dtype == np.int32
+
+
+def test_pair_list_respects_range_and_skips_pairs_without_common_points(tmp_path):
+    # Frames 0-2 see points A, frames 3-4 see points B only: pairs across the two groups share nothing.
+    pts = np.array([[0.0, 0.0, 4.0], [0.2, 0.1, 4.0], [-0.2, 0.1, 5.0], [0.1, -0.1, 4.5]])
+    gt = make_sequence(tmp_path, n_frames=5, points=pts, track_prob=1.0, mask=None,
+                       poses=np.repeat(np.eye(3, 4)[None], 5, axis=0))
+    # rewrite tracks: keep only points 0,1 in frames 0-2 and points 2,3 in frames 3-4
+    import pycolmap
+    rec = pycolmap.Reconstruction(str(gt["dir"] / "sparse/0"))
+    for pid, keep in zip(gt["point_ids"], ([0, 1, 2], [0, 1, 2], [3, 4], [3, 4])):
+        elements = [(e.image_id, e.point2D_idx) for e in rec.points3D[int(pid)].track.elements]
+        for image_id, idx in elements:
+            if image_id - 1 not in keep:
+                rec.delete_observation(image_id, idx)
+    rec.write(str(gt["dir"] / "sparse/0"))
+    seq = load_sequence(gt["dir"])
+    pairs = build_pair_list(seq, (1, 50))
+    got = {(int(i), int(j)) for _, i, j, _ in pairs}
+    assert got == {(0, 1), (0, 2), (1, 2), (3, 4)}
+    assert all(c == 2 for c in pairs[:, 3])
+    pairs = build_pair_list(seq, (2, 3))
+    assert {(int(i), int(j)) for _, i, j, _ in pairs} == {(0, 2)}
+    with pytest.raises(SfmDataError, match="no common 3D point"):
+        make_pair_example(seq, 0, 4, 10, np.random.default_rng(0))
+    with pytest.raises(SfmDataError, match="adjacent_range"):
+        build_pair_list(seq, (0, 3))
+
+
+def test_pair_list_counts(scene):
+    gt, seq = scene
+    pairs = build_pair_list(seq, (1, 3), min_common=1)
+    for s, i, j, c in pairs:
+        assert s == 0 and 1 <= j - i <= 3
+        assert c == len(expected_by_point(gt, seq, int(i), int(j)))
+    assert len(pairs) == sum(1 for i in range(8) for j in range(i + 1, min(8, i + 4))
+                             if expected_by_point(gt, seq, i, j))
+    big = build_pair_list(seq, (1, 3), min_common=10 ** 6)
+    assert big.shape == (0, 4)
+
+
+def test_sampling_fixed_shape_padding_and_determinism():
+    xy_a = np.array([[1.2, 2.7], [5.0, 6.49], [9.5, 0.0]])
+    xy_b = xy_a + 10.0
+    ps, pt, valid = sample_correspondences(xy_a, xy_b, 5, np.random.default_rng(0))
+    assert ps.shape == pt.shape == (5, 2) and valid.shape == (5,)
+    assert ps.dtype == pt.dtype == np.int32 and valid.dtype == bool
+    assert valid.tolist() == [True, True, True, False, False]
+    assert {tuple(p) for p in ps[valid]} == {(1, 3), (5, 6), (10, 0)}
+    np.testing.assert_array_equal(pt[valid], ps[valid] + 10)
+    assert (ps[~valid] == 0).all()
+    many = np.random.default_rng(1).uniform(0, 50, (40, 2))
+    a = sample_correspondences(many, many + 1, 10, np.random.default_rng(3))
+    b = sample_correspondences(many, many + 1, 10, np.random.default_rng(3))
+    c = sample_correspondences(many, many + 1, 10, np.random.default_rng(4))
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert a[2].all() and len({tuple(p) for p in a[0]}) == 10
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_example_correspondences_match_projection(scene):
+    gt, seq = scene
+    rng = np.random.default_rng(0)
+    for i, j in [(0, 1), (2, 6), (7, 3)]:
+        ex = make_pair_example(seq, i, j, 16, rng)
+        assert ex["image_src"].shape == (64, 96, 3) and ex["image_src"].dtype == np.uint8
+        assert ex["mask_src"].shape == (64, 96) and ex["mask_src"].dtype == np.uint8
+        np.testing.assert_array_equal(ex["image_src"], gt["images"][i])
+        np.testing.assert_array_equal(ex["image_tgt"], gt["images"][j])
+        exp = expected_pairs(gt, seq, i, j)
+        n_exp = len(expected_by_point(gt, seq, i, j))
+        v = ex["valid"]
+        assert v.sum() == min(16, n_exp) > 0
+        got = [(tuple(a), tuple(b)) for a, b in zip(ex["points_src"][v].tolist(), ex["points_tgt"][v].tolist())]
+        assert set(got) <= exp
+        # sampled points lie inside the mask
+        for x, y in ex["points_src"][v]:
+            assert ex["mask_src"][y, x] == 1
+
+
+def test_augmentation_deterministic_and_optional():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (32, 48, 3), dtype=np.uint8)
+    mask = np.zeros((32, 48), np.uint8)
+    mask[4:28, 6:40] = 1
+    cfg = AugmentConfig(blur_prob=1.0)
+    a = augment_image(img, np.random.default_rng(7), cfg, mask)
+    b = augment_image(img, np.random.default_rng(7), cfg, mask)
+    c = augment_image(img, np.random.default_rng(8), cfg, mask)
+    np.testing.assert_array_equal(a, b)
+    assert a.dtype == np.uint8 and a.shape == img.shape
+    assert not np.array_equal(a, c) and not np.array_equal(a, img)
+    np.testing.assert_array_equal(a[mask == 0], img[mask == 0])
+    off = AugmentConfig(brightness=0, contrast=0, gamma=0, hue=0, saturation=0, blur_prob=0, noise_std=0)
+    np.testing.assert_array_equal(augment_image(img, np.random.default_rng(1), off), img)
+    bright = augment_image(np.full((8, 8, 3), 100, np.uint8), np.random.default_rng(2),
+                           AugmentConfig(brightness=0.2, contrast=0, gamma=0, hue=0, saturation=0, blur_prob=0,
+                                         noise_std=0))
+    assert len(np.unique(bright)) == 1 and bright[0, 0, 0] != 100
+
+
+def test_validation_pairs_are_fixed(scene):
+    gt, seq = scene
+    v1 = ValidationPairs.build([seq], adjacent_range=(1, 2), sampling_size=50, seed=3)
+    v2 = ValidationPairs.build([seq], adjacent_range=(1, 2), sampling_size=50, seed=3)
+    v3 = ValidationPairs.build([seq], adjacent_range=(1, 2), sampling_size=50, seed=4)
+    assert len(v1) == len(v2) > 0
+    np.testing.assert_array_equal(v1.pairs, v2.pairs)
+    np.testing.assert_array_equal(v1.points_src, v2.points_src)
+    assert not np.array_equal(v1.points_src, v3.points_src)
+    assert all(1 <= j - i <= 2 for _, i, j, _ in v1.pairs)
+    assert not v1.valid.all()                    # fewer than 50 common points -> padding
+    ex = v1[0]
+    _, i, j, _ = v1.pairs[0]
+    got = {(tuple(a), tuple(b)) for a, b in zip(ex["points_src"][ex["valid"]].tolist(),
+                                                ex["points_tgt"][ex["valid"]].tolist())}
+    assert got == expected_pairs(gt, seq, int(i), int(j))   # all of them (fewer than 50)
+    assert ex["valid"].sum() == len(expected_by_point(gt, seq, int(i), int(j)))
+    batches = list(v1.batches(4))
+    assert len(batches) == -(-len(v1) // 4)
+    assert all(b["image_src"].shape == (4, 64, 96, 3) and b["valid"].shape == (4, 50) for b in batches)
+    n_pad = 4 * len(batches) - len(v1)
+    if n_pad:
+        assert not batches[-1]["valid"][4 - n_pad:].any()
+    sub = ValidationPairs.build([seq], adjacent_range=(1, 2), sampling_size=5, seed=0, max_pairs=3)
+    assert len(sub) == 3

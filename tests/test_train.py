@@ -1,0 +1,196 @@
+"""Training: end to end on synthetic data, overfitting, multi-device parity, resume, NaN skip."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "configs"))
+import default as default_config  # noqa: E402
+
+from ddl_jax import train as T  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory):
+  return tmp_path_factory.mktemp("synthetic_data")
+
+
+def quick_config(synth_root, **over):
+  c = default_config.get_config("quick")
+  c.progress = False
+  c.data.synthetic.out_dir = str(synth_root)
+  for k, v in over.items():
+    node = c
+    *path, leaf = k.split(".")
+    for p in path:
+      node = node[p]
+    node[leaf] = v
+  return c
+
+
+@pytest.fixture(scope="session")
+def quick_run(synth_root, tmp_path_factory):
+  """One uninterrupted quick run (8 steps): the end-to-end test and the resume reference."""
+  wd = tmp_path_factory.mktemp("quick_run")
+  out = T.train_and_evaluate(quick_config(synth_root), wd)
+  return wd, out
+
+
+def test_quick_config_end_to_end(quick_run):
+  wd, out = quick_run
+  assert out["step"] == 8 and out["nan_skips"] == 0
+  assert set(out["val"]) == {"pck@5", "pck@10", "pck@20"}
+  assert sorted(int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit()) == [4, 8]
+  assert any(p.name.isdigit() for p in (wd / "checkpoints_best").iterdir())
+  lines = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
+  assert [l["step"] for l in lines if "train/loss" in l] == [2, 4, 6, 8]
+  assert any("val/pck@5" in l for l in lines)
+  assert list((wd / "tensorboard").glob("events.out.tfevents.*"))
+  model, variables = T.load_checkpoint_variables(wd)
+  assert model.feature_length == 16
+  np.testing.assert_array_equal(np.asarray(variables["params"]["finalconv"]["bias"]),
+                                np.asarray(out["state"].params["finalconv"]["bias"]))
+
+
+def _fixed_batches(synth_root, n=2):
+  from ddl_jax.inputs import make_inputs
+  inp = make_inputs(quick_config(synth_root), synth_root)
+  return [next(inp.train_iter) for _ in range(n)]
+
+
+def test_overfits_a_fixed_small_set_of_pairs(synth_root):
+  c = quick_config(synth_root)
+  c.optim.lr_min = c.optim.lr_max = 0.05
+  batches = _fixed_batches(synth_root)
+  mesh = T.make_mesh()
+  step = T.make_train_step(c, mesh)
+  state = jax.device_put(T.create_train_state(c))
+  losses = []
+  for k in range(24):
+    state, m = step(state, T.shard_batch(batches[k % 2], mesh))
+    losses.append(float(m["loss"]))
+  first, last = np.mean(losses[:2]), np.mean(losses[-2:])
+  assert last < 0.7 * first, losses
+
+
+def test_nan_batch_is_skipped_and_counted(synth_root):
+  c = quick_config(synth_root)
+  batch = _fixed_batches(synth_root, 1)[0]
+  mesh = T.make_mesh()
+  step = T.make_train_step(c, mesh)
+  state = jax.device_put(T.create_train_state(c))
+  before = jax.device_get(state.params)
+  poisoned = dict(batch, valid=np.where(batch["valid"], np.nan, 0.0).astype(np.float32))
+  state, m = step(state, T.shard_batch(poisoned, mesh))
+  assert int(m["skipped"]) == 1 and int(state.nan_skips) == 1 and not np.isfinite(float(m["loss"]))
+  for a, b in zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(state.params)):
+    np.testing.assert_array_equal(a, np.asarray(b))
+  good = dict(batch, valid=batch["valid"].astype(np.float32))
+  state, m = step(state, T.shard_batch(good, mesh))
+  assert int(m["skipped"]) == 0 and int(state.nan_skips) == 1 and int(state.step) == 2
+  assert any(not np.array_equal(a, np.asarray(b)) for a, b in
+             zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(state.params)))
+
+
+MULTI = textwrap.dedent("""
+    import os, sys, pickle
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    import jax, numpy as np
+    sys.path.insert(0, sys.argv[1])
+    import default
+    from ddl_jax import train as T
+    assert jax.device_count() == 4, jax.devices()
+    batches = pickle.load(open(sys.argv[2], "rb"))
+    c = default.get_config("quick")
+    c.data.batch_size = 4
+    out = {}
+    for n in (1, 4):
+      mesh = T.make_mesh(jax.devices()[:n])
+      step = T.make_train_step(c, mesh)
+      state = jax.device_put(T.create_train_state(c), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+      for b in batches:
+        state, m = step(state, T.shard_batch(b, mesh))
+      out[n] = jax.device_get((state.params, state.batch_stats, float(m["loss"])))
+    pickle.dump(out, open(sys.argv[3], "wb"))
+""")
+
+
+def test_four_devices_equal_one_device(synth_root, tmp_path):
+  import pickle
+  from ddl_jax.inputs import make_inputs
+  c = quick_config(synth_root)
+  c.data.batch_size = 4
+  inp = make_inputs(c, synth_root)
+  batches = [next(inp.train_iter) for _ in range(3)]
+  pickle.dump(batches, open(tmp_path / "b.pkl", "wb"))
+  script = tmp_path / "multi.py"
+  script.write_text(MULTI)
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+  r = subprocess.run([sys.executable, str(script), str(ROOT / "configs"), str(tmp_path / "b.pkl"),
+                      str(tmp_path / "out.pkl")], capture_output=True, text=True, env=env, timeout=600)
+  assert r.returncode == 0, r.stderr[-3000:]
+  out = pickle.load(open(tmp_path / "out.pkl", "rb"))
+  (p1, s1, l1), (p4, s4, l4) = out[1], out[4]
+  assert abs(l1 - l4) < 1e-5 * max(1, abs(l1))
+  for a, b in zip(jax.tree_util.tree_leaves((p1, s1)), jax.tree_util.tree_leaves((p4, s4))):
+    np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
+  # the update is not trivially zero: parameters moved from their initial values
+  init = T.create_train_state(c)
+  assert not np.allclose(np.asarray(init.params["finalconv"]["kernel"]), p4["finalconv"]["kernel"])
+
+
+def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_path):
+  ref_wd, ref = quick_run
+  wd = tmp_path / "killed"
+  cmd = [sys.executable, str(ROOT / "train.py"), f"--config={ROOT / 'configs' / 'default.py'}:quick",
+         f"--workdir={wd}", f"--config.data.synthetic.out_dir={synth_root}", "--config.progress=False"]
+  proc = subprocess.Popen(cmd + ["--config.num_steps=400", "--config.eval_every=1000"],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+  deadline = time.time() + 400
+  ck = wd / "checkpoints"
+  while time.time() < deadline and proc.poll() is None:
+    if ck.is_dir() and any(p.name.isdigit() and int(p.name) >= 4 for p in ck.iterdir()):
+      break
+    time.sleep(0.05)
+  assert proc.poll() is None, proc.stdout.read().decode()[-3000:]
+  os.killpg(proc.pid, signal.SIGKILL)  # no clean shutdown
+  proc.wait()
+  # resume with the reference run's schedule (num_steps 8, eval every 4)
+  r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+  assert r.returncode == 0, r.stderr[-3000:]
+  model, v = T.load_checkpoint_variables(wd)
+  # resumed from a checkpoint at step >= 4: must end at the reference run's final state
+  latest = max(int(p.name) for p in ck.iterdir() if p.name.isdigit())
+  if latest == 8:
+    for a, b in zip(jax.tree_util.tree_leaves(jax.device_get(ref["state"].params)),
+                    jax.tree_util.tree_leaves(v["params"])):
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+  else:  # killed after step 8 already: nothing left to resume; compare at that step
+    pytest.fail(f"the run was killed too late (latest checkpoint {latest}); increase num_steps")
+
+
+@pytest.mark.parametrize("key,value,match", [
+    ("loss.name", "nope", "config.loss.name: unknown loss 'nope'"),
+    ("data.image_height", 70, "config.data.image_height: 70 is not divisible by the network stride 8"),
+    ("data.source", "sequences", "config.data.train_dirs: no training sequence folder"),
+    ("data.tfds_data_dir", "/nonexistent/x", None),
+])
+def test_bad_config_fails_before_compile(synth_root, tmp_path, monkeypatch, key, value, match):
+  c = quick_config(synth_root, **{key: value})
+  if key == "data.tfds_data_dir":
+    c.data.source = "tfds"
+    match = "config.data.tfds_data_dir: '/nonexistent/x': no such directory"
+  monkeypatch.setattr(T, "make_train_step", lambda *a: pytest.fail("compiled despite bad config"))
+  monkeypatch.setattr(T, "create_train_state", lambda *a: pytest.fail("built state despite bad config"))
+  with pytest.raises(T.ConfigError, match=match.replace("(", r"\(").replace(")", r"\)")):
+    T.train_and_evaluate(c, tmp_path)
+  assert not list(tmp_path.iterdir())  # nothing written
