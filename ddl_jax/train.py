@@ -108,8 +108,19 @@ def _tree_select(ok, new, old):
   return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
 
 
+def _step_key(config, mesh: Mesh, kind: str):
+  sub = {k: config[k].to_dict() if hasattr(config[k], "to_dict") else config[k]
+         for k in ("model", "loss", "optim")}
+  return kind, json.dumps(sub, sort_keys=True, default=str), tuple(d.id for d in mesh.devices.flat)
+
+
+_STEP_CACHE: dict = {}
+
+
 def make_train_step(config, mesh: Mesh):
-  """Build the jitted, donated `train_step(state, batch) -> (state, metrics)`.
+  """Build (or reuse, for the same model/loss/optim config and mesh) the jitted step.
+
+  Build the jitted, donated `train_step(state, batch) -> (state, metrics)`.
 
   `batch` is the CONVENTIONS.md training batch with the global batch size, sharded
   (or shardable) along its first axis over `mesh`. Metrics: `loss`, `grad_norm`, `lr`,
@@ -155,8 +166,11 @@ def make_train_step(config, mesh: Mesh):
                "skipped": 1 - ok.astype(jnp.int32), "valid_fraction": n_valid / n_total}
     return new_state, metrics
 
-  sharded = jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=(P(), P()))
-  return jax.jit(sharded, donate_argnums=(0,))
+  key = _step_key(config, mesh, "train")
+  if key not in _STEP_CACHE:
+    sharded = jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=(P(), P()))
+    _STEP_CACHE[key] = jax.jit(sharded, donate_argnums=(0,))
+  return _STEP_CACHE[key]
 
 
 def make_eval_step(config, mesh: Mesh, thresholds=metrics_lib.DEFAULT_PCK_THRESHOLDS):
@@ -177,9 +191,22 @@ def make_eval_step(config, mesh: Mesh, thresholds=metrics_lib.DEFAULT_PCK_THRESH
     correct, count = metrics_lib.pck_counts(pred, batch["points_tgt"], batch["valid"], thresholds)
     return jax.lax.psum(correct, AXIS), jax.lax.psum(count, AXIS)
 
-  sharded = jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=(P(), P()))
-  jitted = jax.jit(sharded)
+  key = _step_key(config, mesh, "eval")
+  if key not in _STEP_CACHE:
+    sharded = jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=(P(), P()))
+    _STEP_CACHE[key] = jax.jit(sharded)
+  jitted = _STEP_CACHE[key]
   return lambda state, batch: jitted(state.variables(), batch)
+
+
+def replicate(tree, mesh: Mesh):
+  """Place a pytree (e.g. the train state) replicated on every device of `mesh`.
+
+  Always pass the state through this before the first step: the step's outputs are
+  replicated `NamedSharding`s, and an input placed differently would make the second
+  call compile the step again.
+  """
+  return jax.device_put(jax.tree_util.tree_map(jnp.asarray, tree), NamedSharding(mesh, P()))
 
 
 def shard_batch(batch: dict, mesh: Mesh) -> dict:
@@ -390,8 +417,7 @@ def train_and_evaluate(config, workdir) -> dict:
     train_step = make_train_step(config, mesh)
     eval_step = make_eval_step(config, mesh)
     writer = Writer(workdir, start)
-    replicated = NamedSharding(mesh, P())
-    state = jax.device_put(jax.tree_util.tree_map(jnp.asarray, state), replicated)
+    state = replicate(state, mesh)
     val_pck, last = {}, {}
     bar = tqdm(total=int(config.num_steps), initial=start, desc="train", unit="step",
                disable=jax.process_index() != 0 or not config.get("progress", True))

@@ -4,6 +4,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# One persistent XLA compilation cache for the whole run (pytest-xdist workers and the
+# subprocesses tests start share it), so identical programs compile once.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
 # Reference vectors of the original PyTorch implementation (copied from shared/testdata;
 # see tests/data/original_parity/README.md). DDL_PARITY_DIR overrides the location.
 PARITY = Path(os.environ.get("DDL_PARITY_DIR",

@@ -68,12 +68,11 @@ def _fixed_batches(synth_root, n=2):
 
 
 def test_overfits_a_fixed_small_set_of_pairs(synth_root):
-  c = quick_config(synth_root)
-  c.optim.lr_min = c.optim.lr_max = 0.05
+  c = quick_config(synth_root)  # same model/loss/optim config: reuses the compiled step
   batches = _fixed_batches(synth_root)
   mesh = T.make_mesh()
   step = T.make_train_step(c, mesh)
-  state = jax.device_put(T.create_train_state(c))
+  state = T.replicate(T.create_train_state(c), mesh)
   losses = []
   for k in range(24):
     state, m = step(state, T.shard_batch(batches[k % 2], mesh))
@@ -87,7 +86,7 @@ def test_nan_batch_is_skipped_and_counted(synth_root):
   batch = _fixed_batches(synth_root, 1)[0]
   mesh = T.make_mesh()
   step = T.make_train_step(c, mesh)
-  state = jax.device_put(T.create_train_state(c))
+  state = T.replicate(T.create_train_state(c), mesh)
   before = jax.device_get(state.params)
   poisoned = dict(batch, valid=np.where(batch["valid"], np.nan, 0.0).astype(np.float32))
   state, m = step(state, T.shard_batch(poisoned, mesh))
@@ -116,7 +115,7 @@ MULTI = textwrap.dedent("""
     for n in (1, 4):
       mesh = T.make_mesh(jax.devices()[:n])
       step = T.make_train_step(c, mesh)
-      state = jax.device_put(T.create_train_state(c), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+      state = T.replicate(T.create_train_state(c), mesh)
       for b in batches:
         state, m = step(state, T.shard_batch(b, mesh))
       out[n] = jax.device_get((state.params, state.batch_stats, float(m["loss"])))
