@@ -6,8 +6,13 @@ r"""Train on generated synthetic endoscopy sequences: no user data at all.
 Sequences are rendered on first use into WORKDIR/synthetic_data (or
 --config.data.synthetic.out_dir) with seeds seed0, seed0+1, ... (training) and the
 following num_val seeds (validation). Homographic pairs of photographs can be mixed in:
---config.data.homography_prob=0.3 --config.data.homography_photos=DIR.
-Variants as in configs/default.py (quick, natural, loss=NAME).
+--config.data.homography_prob=0.2 --config.data.homography_photos=DIR.
+
+Variants as in configs/default.py (quick, natural, loss=NAME), plus:
+  cpu128   the budget the shipped model was trained with on a 2-core CPU: 128x160 frames,
+           12 training sequences of 40 frames, batch 4, 64 correspondences per pair
+           (more supervision per step than the paper's 10, since steps are expensive here).
+           Launch command and timing: see README ("The shipped model").
 """
 import os
 import sys
@@ -26,4 +31,22 @@ def get_config(arg: str | None = None):
   c.eval_every = 1_000
   c.checkpoint_every = 1_000
   c.image_every = 1_000
-  return default.apply_variant(c, arg)
+  tokens = [t.strip() for t in (arg or "").split(",") if t.strip()]
+  if "cpu128" in tokens:
+    tokens.remove("cpu128")
+    c.num_steps = 1500
+    c.log_every = 25
+    c.eval_every = 250
+    c.checkpoint_every = 250
+    c.image_every = 250
+    c.optim.half_cycle_steps = 250
+    d = c.data
+    d.image_height, d.image_width = 128, 160
+    d.batch_size = 4
+    d.sampling_size = 64
+    d.val_sampling_size = 50
+    d.val_max_pairs = 40
+    d.val_batch_size = 4
+    d.synthetic.update(dict(num_train=12, num_val=2, frames=40, height=128, width=160,
+                            num_points=2000, seed0=1000))
+  return default.apply_variant(c, ",".join(tokens))

@@ -11,7 +11,8 @@ Library pieces, usable on their own:
 Data parallelism is written with `jax.shard_map` over a 1-D `Mesh(('data',))`:
 parameters replicated, the batch sharded, BatchNorm statistics synchronised with
 `axis_name='data'`, and the loss reduced over the *global* batch (numerator and
-denominator `psum`-ed). Its gradient is then the global-batch gradient: under
+denominator `psum`-ed). On a single device the same function runs under plain `jit`
+(no collectives). Its gradient is then the global-batch gradient: under
 `shard_map` (default `check_vma=True`) the gradient of replicated parameters is
 already summed over devices, so no `pmean(grads)` is applied (that would scale it
 by the number of devices).
@@ -128,7 +129,9 @@ def make_train_step(config, mesh: Mesh):
   state and BN statistics are left unchanged and `nan_skips` is incremented) and
   `valid_fraction`.
   """
-  model = make_model(config, axis_name=AXIS)
+  single = mesh.devices.size == 1  # plain jit: same math, no collectives
+  axis = None if single else AXIS
+  model = make_model(config, axis_name=axis)
   loss_core = losses_lib.LOSSES[config.loss.name].core
   hyper = dict(config.loss.get("hparams", {}))
   tx = make_optimizer(config.optim)
@@ -145,8 +148,8 @@ def make_train_step(config, mesh: Mesh):
       desc, new_vars = model.apply({"params": params, "batch_stats": state.batch_stats}, images,
                                    train=True, mutable=["batch_stats"])
       ds, dt = desc[:b], desc[b:]
-      loss = 0.5 * (loss_core(ds, dt, ps, pt, valid, axis_name=AXIS, **hyper) +
-                    loss_core(dt, ds, pt, ps, valid, axis_name=AXIS, **hyper))
+      loss = 0.5 * (loss_core(ds, dt, ps, pt, valid, axis_name=axis, **hyper) +
+                    loss_core(dt, ds, pt, ps, valid, axis_name=axis, **hyper))
       return loss, new_vars["batch_stats"]
 
     (loss, new_bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -160,16 +163,18 @@ def make_train_step(config, mesh: Mesh):
         batch_stats=_tree_select(ok, new_bs, state.batch_stats),
         opt_state=_tree_select(ok, new_opt, state.opt_state),
         nan_skips=state.nan_skips + (1 - ok.astype(jnp.int32)))
-    n_valid = jax.lax.psum(jnp.sum(valid), AXIS)
-    n_total = jax.lax.psum(jnp.asarray(valid.size, jnp.float32), AXIS)
+    n_valid, n_total = jnp.sum(valid), jnp.asarray(valid.size, jnp.float32)
+    if axis is not None:
+      n_valid, n_total = jax.lax.psum((n_valid, n_total), axis)
     metrics = {"loss": loss, "grad_norm": grad_norm, "lr": schedule(state.step),
                "skipped": 1 - ok.astype(jnp.int32), "valid_fraction": n_valid / n_total}
     return new_state, metrics
 
   key = _step_key(config, mesh, "train")
   if key not in _STEP_CACHE:
-    sharded = jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=(P(), P()))
-    _STEP_CACHE[key] = jax.jit(sharded, donate_argnums=(0,))
+    fn = per_shard if single else jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), P(AXIS)),
+                                                out_specs=(P(), P()))
+    _STEP_CACHE[key] = jax.jit(fn, donate_argnums=(0,))
   return _STEP_CACHE[key]
 
 

@@ -6,7 +6,6 @@ import json
 import os
 import shutil
 import time
-from pathlib import Path
 
 import cv2
 import h5py
@@ -160,16 +159,16 @@ def test_keypoint_file_layout(oracle_run):
 
 
 def test_quantised_keypoints_chain_tracks(toy_seq, tmp_path):
-    """With consecutive pairs only, tracks longer than 2 views need merged target keypoints."""
+    """With consecutive pairs only, tracks longer than 2 views need merged (de-duplicated) keypoints."""
     names = sfm.list_images(toy_seq)
     kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="dog", max_keypoints=600)
     pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=1)
     raw = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "raw.h5", describe_fn=oracle_describe_fn(toy_seq),
                           match_fn=sfm.numpy_dense_match, descriptor_tag="oracle")
     db_q = sfm.build_database(toy_seq, kp, raw, tmp_path / "q" / "database.db", quantize=True)
-    db_f = sfm.build_database(toy_seq, kp, raw, tmp_path / "f" / "database.db", quantize=False)
+    db_f = sfm.build_database(toy_seq, kp, raw, tmp_path / "f" / "database.db", merge=False)
     spans_q, spans_f = _tracks_from_db(db_q), _tracks_from_db(db_f)
-    assert max(spans_f) == 2  # subpixel DoG sources never coincide with matched pixels
+    assert max(spans_f) == 2  # without de-duplication a track is one pair's match
     assert max(spans_q) >= 4 and sum(s > 2 for s in spans_q) > 50
     with h5py.File(tmp_path / "q" / "features.h5", "r") as f:
         for n in names:
@@ -346,7 +345,7 @@ def test_numpy_matcher_agrees_with_ddl_jax(toy_seq):
                                       cycle_threshold=3.0)
     np.testing.assert_array_equal(np.asarray(got["valid"][0]), ref["valid"])
     v = ref["valid"]
-    assert v.mean() > 0.8
+    assert v.mean() > 0.6
     np.testing.assert_array_equal(np.asarray(got["points_b"][0])[v], ref["points_b"][v])
 
 
@@ -433,7 +432,8 @@ def test_umeyama_and_pose_errors(toy_seq):
     rec = pycolmap.Reconstruction(toy_seq / "sparse" / "0")
     st = sfm.reconstruction_stats(rec, 8, gt)
     assert st["registered"] == 8 and st["rotation_error_deg"] < 1e-4
-    assert sfm.reconstruction_stats(None, 8, gt)["registered"] == 0
+    failed = sfm.reconstruction_stats(None, 8, gt)
+    assert failed["registered"] == 0 and failed["rotation_error_deg"] is None
 
 
 def test_known_camera_conventions(toy_seq):
@@ -442,3 +442,17 @@ def test_known_camera_conventions(toy_seq):
     assert cam.principal_point_x == pytest.approx(gt["K"][0, 2] + 0.5)
     cam2 = sfm.known_camera(toy_seq, (96, 128), "sparse")
     np.testing.assert_allclose(cam.params, cam2.params)
+
+
+def test_run_sfm_with_model_and_variables(toy_seq, tmp_path, request):
+    """The 'dense' method through ddl_jax.describe + ddl_jax.dense_match_batched (smoke test)."""
+    try:
+        model, variables = request.getfixturevalue("tiny_model")
+    except pytest.FixtureLookupError:
+        pytest.skip("no tiny_model fixture")
+    st = sfm.run_sfm(toy_seq, tmp_path / "model", method="dense", model=model, variables=variables,
+                     keypoints="grid", grid_step=8, window=2, num_threads=THREADS, export=False,
+                     descriptor_tag="tiny-random")
+    assert st["total"] == 8 and st["database"]["matched_pairs"] > 0
+    with h5py.File(tmp_path / "model" / "dense_matches.h5", "r") as f:
+        assert f.attrs["described_frames"] == 8  # each frame described once

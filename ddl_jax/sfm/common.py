@@ -2,10 +2,16 @@
 
 Coordinates follow docs/CONVENTIONS.md: points are (x, y) with integer = pixel centre;
 COLMAP coordinates are ours + 0.5.
+
+pycolmap 4.2.1 wheel quirk: if `import pycolmap` is the first thing to load libz into the
+process, later zlib users (Python's zlib, OpenCV's PNG writer) abort with "free(): invalid
+pointer". Importing zlib / cv2 / h5py / jax (or this package) before pycolmap avoids it;
+this module imports zlib and cv2 first for that reason.
 """
 
 from __future__ import annotations
 
+import zlib  # noqa: F401  (must be loaded before pycolmap, see module docstring)
 import contextlib
 import json
 import logging
@@ -207,6 +213,14 @@ def _jsonable(obj):
     if isinstance(obj, (str, int, float, bool)) or obj is None:
         return obj
     return repr(obj)
+
+
+def params_digest(params: dict) -> str:
+    """sha1 of the canonical JSON of params (stored in HDF5 attributes, which must stay small)."""
+    import hashlib
+
+    text = json.dumps(_jsonable(params), sort_keys=True)
+    return hashlib.sha1(text.encode()).hexdigest()
 
 
 def stamp_path(path) -> Path:

@@ -36,18 +36,24 @@ from .dense import read_raw_matches, upstream_params
 STAGE = "database"
 
 
-def merge_points(point_sets: list[np.ndarray], shape: tuple[int, int], quantize: bool = True):
+def merge_points(point_sets: list[np.ndarray], shape: tuple[int, int], quantize: bool = True,
+                 merge: bool = True):
     """Union of point sets of one image -> (keypoints (K, 2) float32, [index arrays]).
 
     point_sets: list of (M_s, 2) (x, y) arrays. quantize rounds to the nearest pixel (clipped
     to the image) so equal pixels merge; otherwise only exactly equal coordinates merge.
     Returns the unique points (sorted by 1D location l = x + y W when quantised) and, per
-    input set, the (M_s,) index of each of its points in them.
+    input set, the (M_s,) index of each of its points in them. merge=False (ablation) keeps
+    every occurrence as its own keypoint (each pair's points stay separate).
     """
     h, w = shape
     sizes = [len(p) for p in point_sets]
     allp = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in point_sets]) if sizes else np.zeros((0, 2))
-    if quantize:
+    if not merge:
+        kps = np.rint(allp) if quantize else allp
+        inv = np.arange(len(allp))
+        kps = kps.astype(np.float32)
+    elif quantize:
         q = np.rint(allp).astype(np.int64)
         q[:, 0] = np.clip(q[:, 0], 0, w - 1)
         q[:, 1] = np.clip(q[:, 1], 0, h - 1)
@@ -114,7 +120,7 @@ def _write_colmap_db(tmp_path: Path, names: list[str], camera, keypoints: dict, 
 
 def build_database(seq_dir, keypoints_path, raw_matches_path, db_path, features_path=None,
                    hloc_matches_path=None, camera=None, quantize: bool | None = None,
-                   min_matches: int = 0, allow_gaps: bool = False, overwrite: bool = False) -> Path:
+                   merge: bool = True, min_matches: int = 0, allow_gaps: bool = False, overwrite: bool = False) -> Path:
     """Stage 4: COLMAP database + hloc features/matches files from the raw matches.
 
     camera: pycolmap.Camera with known intrinsics (COLMAP convention; its
@@ -134,7 +140,7 @@ def build_database(seq_dir, keypoints_path, raw_matches_path, db_path, features_
     shape = image_size(seq, names)
     cam_desc = None if camera is None else dict(model=camera.model_name, params=list(camera.params),
                                                 prior=bool(camera.has_prior_focal_length))
-    params = dict(camera=cam_desc, quantize=quantize, min_matches=min_matches,
+    params = dict(camera=cam_desc, quantize=quantize, merge=merge, min_matches=min_matches,
                   keypoints=upstream_params(keypoints_path), matches=upstream_params(raw_matches_path))
     if (is_done(db_path, STAGE, params, overwrite) and features_path.exists()
             and hloc_matches_path.exists()):
@@ -162,7 +168,7 @@ def build_database(seq_dir, keypoints_path, raw_matches_path, db_path, features_
         sets[r["name1"]].append(r["points1"])
     keypoints, indices = {}, {}
     for n in progress(names, desc="database: keypoints"):
-        keypoints[n], indices[n] = merge_points(sets[n], shape, quantize)
+        keypoints[n], indices[n] = merge_points(sets[n], shape, quantize, merge)
     # per unordered pair: index pairs, merged over both directions, made one-to-one
     per_pair: dict[tuple[str, str], list] = {}
     for r, (s0, s1) in zip(raw, slots):
@@ -226,8 +232,9 @@ def write_hloc_matches(path, matches: dict, scores: dict, num_keypoints: dict) -
             m0[m[:, 0]] = m[:, 1]
             s0[m[:, 0]] = scores[(a, b)]
             g = f.create_group(pair_key(a, b))
-            g.create_dataset("matches0", data=m0)
-            g.create_dataset("matching_scores0", data=s0)
+            # gzip: matches0 is mostly -1 (K0 ~ all keypoints of image 0, dense unions are large)
+            g.create_dataset("matches0", data=m0, compression="gzip", compression_opts=4)
+            g.create_dataset("matching_scores0", data=s0, compression="gzip", compression_opts=4)
             g.attrs[FORMAT_KEY] = FORMAT_VERSION
     os.replace(tmp, path)
     return path
@@ -236,12 +243,14 @@ def write_hloc_matches(path, matches: dict, scores: dict, num_keypoints: dict) -
 _REQUIRED_TABLES = ("cameras", "images", "keypoints", "matches", "two_view_geometries")
 
 
-def _query_ro(db_path: Path, sql_list: list[str]) -> list:
+def _query_ro(db_path: Path, sql_list: list[str], all_rows: bool = False) -> list:
     """Run read-only queries (the file is not modified: COLMAP's open would touch it)."""
     import sqlite3
 
     con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
     try:
+        if all_rows:
+            return [con.execute(q).fetchall() for q in sql_list]
         return [con.execute(q).fetchone()[0] for q in sql_list]
     finally:
         con.close()
@@ -259,9 +268,10 @@ def check_database(db_path) -> Path:
     if head != b"SQLite format 3\x00":
         raise SfMInputError(f"COLMAP database {db_path} is corrupt (not an SQLite file)")
     try:
-        ok, = _query_ro(db_path, ["PRAGMA quick_check"])
-        tables = {r[0] for r in sqlite3.connect(f"file:{db_path}?mode=ro", uri=True).execute(
-            "SELECT name FROM sqlite_master WHERE type='table'")}
+        ok, rows = _query_ro(db_path, ["PRAGMA quick_check",
+                                       "SELECT name FROM sqlite_master WHERE type='table'"], all_rows=True)
+        ok = ok[0][0]
+        tables = {r[0] for r in rows}
     except sqlite3.Error as exc:
         raise SfMInputError(f"COLMAP database {db_path} is corrupt or unreadable: {exc}") from exc
     if ok != "ok":

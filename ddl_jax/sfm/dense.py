@@ -12,7 +12,8 @@ per pair at hloc's pair name '{name0}/{name1}' with
   points0 (M, 2) source (x, y), points1 (M, 2) target (x, y)   (int32 dense, float32 SIFT)
   scores (M,) float32, cycle_error (M,) float32 (dense only)
   attrs: name0, name1, n_query, n_valid (cycle-consistent), inlier_ratio = n_valid / n_query
-and file attributes: format version, kind ('dense' | 'sift'), params (JSON).
+and file attributes: format version, kind ('dense' | 'sift'), params_sha1 (full params in
+the .meta.json stamp).
 Only kept matches are stored (cycle-consistent and landing inside the target mask).
 """
 
@@ -28,8 +29,8 @@ import h5py
 import numpy as np
 
 from .common import (FORMAT_KEY, FORMAT_VERSION, SfMInputError, image_size, is_done, list_images,
-                     load_image, load_mask, logger, pair_key, progress, remove_output, stamp_path,
-                     write_stamp)
+                     load_image, load_mask, logger, pair_key, params_digest, progress, remove_output,
+                     stamp_path, write_stamp)
 from .pairs import AdaptiveSearch, read_pairs
 
 STAGE = "dense_matches"
@@ -226,11 +227,11 @@ def _write_pair(f: h5py.File, name0: str, name1: str, data: dict, attrs: dict) -
 
 def _open_partial(partial: Path, params: dict) -> h5py.File:
     """Resume a half-written output with the same params, else start a new one."""
-    text = json.dumps(params, sort_keys=True, default=str)
+    text = params_digest(params)
     if partial.exists():
         try:
             f = h5py.File(partial, "a")
-            if f.attrs.get("params") == text:
+            if f.attrs.get("params_sha1") == text:
                 return f
             f.close()
         except OSError:
@@ -238,7 +239,7 @@ def _open_partial(partial: Path, params: dict) -> h5py.File:
         partial.unlink()
     f = h5py.File(partial, "w")
     f.attrs[FORMAT_KEY] = FORMAT_VERSION
-    f.attrs["params"] = text
+    f.attrs["params_sha1"] = text  # full params: the .meta.json stamp
     return f
 
 
@@ -349,7 +350,7 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
     partial = out_path.with_name(out_path.name + ".partial")
     f = _open_partial(partial, params)
     f.attrs["kind"] = "dense"
-    f.attrs["names"] = json.dumps(names)
+    f.attrs["cycle_threshold"] = cycle_threshold
     n_pairs = 0
     try:
         bar = progress(total=len(pairs), desc="dense matching", unit="pair")

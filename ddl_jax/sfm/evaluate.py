@@ -103,11 +103,12 @@ def reconstruction_stats(rec, total: int, ground_truth: dict | None = None) -> d
 
     Keys: registered, total, points, track_length, distinct_images_per_track,
     mean_reprojection_error, observations; rotation_error_deg, translation_error (+ medians,
-    relative error) when ground_truth (load_ground_truth dict) is given.
+    relative error) when ground_truth (load_ground_truth dict) is given. Undefined values
+    (mapping failed, fewer than 3 registered cameras) are None.
     """
     if rec is None:
         stats = dict(registered=0, total=int(total), points=0, track_length=0.0,
-                     distinct_images_per_track=0.0, mean_reprojection_error=float("nan"), observations=0)
+                     distinct_images_per_track=0.0, mean_reprojection_error=None, observations=0)
     else:
         lengths, distinct = [], []
         for p in rec.points3D.values():
@@ -124,7 +125,8 @@ def reconstruction_stats(rec, total: int, ground_truth: dict | None = None) -> d
         errs = pose_errors(est, ground_truth["names"], ground_truth["cam_from_world"])
         errs.pop("per_image", None)
         stats.update(errs)
-    return stats
+    # undefined values (no model, < 3 registered cameras) are None, not NaN (strict JSON)
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in stats.items()}
 
 
 def export_ply(rec, path) -> Path:
@@ -158,9 +160,11 @@ def read_ply_xyz(path) -> np.ndarray:
     return np.stack([arr["x"], arr["y"], arr["z"]], 1)
 
 
-def save_reprojection_overlay(rec, seq_dir, image_name: str, out_png, scale: int | None = None) -> Path:
+def save_reprojection_overlay(rec, seq_dir, image_name: str, out_png, scale: int | None = None,
+                              max_points: int = 1500, seed: int = 0) -> Path:
     """Picture of one registered frame: observed keypoints (green), reprojected 3D points (red),
-    joined by yellow lines; mean reprojection error in the corner. Returns out_png.
+    joined by yellow lines; count and mean reprojection error (over all observations) in the
+    corner. At most `max_points` observations are drawn (random subset). Returns out_png.
 
     Coordinates drawn in our convention (COLMAP's minus 0.5). Small images are upscaled.
     """
@@ -174,22 +178,29 @@ def save_reprojection_overlay(rec, seq_dir, image_name: str, out_png, scale: int
     scale = scale or max(1, int(np.ceil(640 / max(h, w))))
     canvas = cv2.resize(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), (w * scale, h * scale),
                         interpolation=cv2.INTER_NEAREST)
-    errs = []
+    obs, prj = [], []
     for p2d in img.points2D:
         if not p2d.has_point3D():
             continue
         proj = img.project_point(rec.point3D(p2d.point3D_id).xyz)
-        if proj is None:
-            continue
-        # COLMAP x_c = ours + 0.5; pixel centre x of ours is (x + 0.5) * scale - 0.5 upscaled
-        obs = np.asarray(p2d.xy) * scale - 0.5
-        prj = np.asarray(proj).ravel() * scale - 0.5
-        errs.append(float(np.linalg.norm(np.asarray(proj).ravel() - np.asarray(p2d.xy))))
-        o, q = tuple(int(v) for v in np.rint(obs)), tuple(int(v) for v in np.rint(prj))
+        if proj is not None:
+            obs.append(np.asarray(p2d.xy, np.float64).ravel())
+            prj.append(np.asarray(proj, np.float64).ravel())
+    obs, prj = np.array(obs).reshape(-1, 2), np.array(prj).reshape(-1, 2)
+    errs = np.linalg.norm(obs - prj, axis=1)
+    draw = np.arange(len(obs))
+    if len(draw) > max_points:
+        draw = np.sort(np.random.default_rng(seed).choice(len(obs), max_points, replace=False))
+    for k in draw:
+        # COLMAP x_c = ours + 0.5; our pixel centre x lands at (x + 0.5) * scale - 0.5 upscaled
+        o = tuple(int(v) for v in np.rint(obs[k] * scale - 0.5))
+        q = tuple(int(v) for v in np.rint(prj[k] * scale - 0.5))
         cv2.line(canvas, o, q, (0, 255, 255), 1)
         cv2.circle(canvas, o, 2, (0, 255, 0), -1)
         cv2.circle(canvas, q, 1, (0, 0, 255), -1)
-    text = f"{image_name}: {len(errs)} pts, reproj {np.mean(errs) if errs else float('nan'):.2f}px"
+    text = (f"{image_name}: {len(errs)} obs, reproj {errs.mean() if len(errs) else float('nan'):.2f}px"
+            f" (green observed, red reprojected)")
+    cv2.rectangle(canvas, (0, 0), (min(canvas.shape[1], 8 * len(text)), 22), (0, 0, 0), -1)
     cv2.putText(canvas, text, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,8 @@ location; `detect_dog` keeps one (the strongest) per location.
 Output file (HDF5, keypoints.h5): one group per image name with
   keypoints (K, 2) float32 (x, y), our convention (integer = pixel centre)
   size, angle, response (K,) float32, octave (K,) int32   (OpenCV keypoint fields; grid: 0)
-and file attributes: format version, method, params (JSON).
+and file attributes: format version, method, dog (JSON of the DoG parameters, '' for grid),
+grid_step, params_sha1 (full parameters in the .meta.json stamp).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import h5py
 import numpy as np
 
 from .common import (FORMAT_KEY, FORMAT_VERSION, SfMInputError, image_size, is_done, list_images,
-                     load_image, load_mask, progress, remove_output, write_stamp)
+                     load_image, load_mask, params_digest, progress, remove_output, write_stamp)
 
 STAGE = "keypoints"
 
@@ -150,7 +151,7 @@ def extract_keypoints(seq_dir, out_path, method: str = "dog", grid_step: int = 4
     if partial.exists():
         try:
             with h5py.File(partial, "r") as f:
-                if f.attrs.get("params") != json.dumps(params, sort_keys=True):
+                if f.attrs.get("params_sha1") != params_digest(params):
                     mode = "w"
         except OSError:
             mode = "w"
@@ -159,12 +160,18 @@ def extract_keypoints(seq_dir, out_path, method: str = "dog", grid_step: int = 4
     with h5py.File(partial, mode) as f:
         f.attrs[FORMAT_KEY] = FORMAT_VERSION
         f.attrs["method"] = method
-        f.attrs["params"] = json.dumps(params, sort_keys=True)
+        f.attrs["params_sha1"] = params_digest(params)  # full params: the .meta.json stamp
+        f.attrs["dog"] = json.dumps(params["dog"]) if params["dog"] else ""
+        f.attrs["grid_step"] = grid_step if method == "grid" else 0
         for name in progress(names, desc=f"keypoints ({method})"):
             if name in f:
                 continue
             if method == "dog":
-                feats = detect_dog(load_image(seq, name), mask, max_keypoints, **(dog_params or {}))
+                image = load_image(seq, name)
+                if image.shape[:2] != mask.shape:
+                    raise SfMInputError(f"image {seq / 'images' / name} is {image.shape[1]}x{image.shape[0]}, "
+                                        f"the sequence's frames are {mask.shape[1]}x{mask.shape[0]}")
+                feats = detect_dog(image, mask, max_keypoints, **(dog_params or {}))
             else:
                 pts = grid_keypoints(mask, grid_step)
                 z = np.zeros(len(pts), np.float32)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .common import SfMInputError, is_done, write_stamp
+from .common import SfMInputError, is_done, progress, write_stamp
 
 STAGE = "pairs"
 
@@ -19,7 +19,8 @@ def temporal_pairs(num_frames: int, window: int = 30) -> list[tuple[int, int]]:
     """All (i, j) with 0 < j - i <= window, sorted by i then j."""
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
-    return [(i, j) for i in range(num_frames) for j in range(i + 1, min(num_frames, i + window + 1))]
+    return [(i, j) for i in progress(range(num_frames), desc="pairs")
+            for j in range(i + 1, min(num_frames, i + window + 1))]
 
 
 def write_pairs(path, names: list[str], pairs: list[tuple[int, int]]) -> Path:

@@ -65,7 +65,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
             cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
             intrinsics="auto", refine_intrinsics: bool = False, mask_margin: int = 3,
             max_keypoints: int | None = None, pair_batch_size: int = 4, describe_batch_size: int = 4,
-            storage_dtype="float16", descriptor_tag: str | None = None, sift_ratio: float | None = None,
+            storage_dtype="float16", point_bucket: int = 512, match_kwargs: dict | None = None,
+            cache_size: int | None = None, descriptor_tag: str | None = None, sift_ratio: float | None = None,
             colmap_matcher: str = "sequential", colmap_preset: str = "default",
             colmap_extraction: dict | None = None, verification_options: dict | None = None,
             mapper_options: dict | None = None, export: bool = True, overlay_image: str | None = None,
@@ -78,7 +79,12 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     output paths. intrinsics: 'auto' (ground_truth.npz K, else sparse/0), 'ground_truth',
     'sparse', 'none' (estimated), or a pycolmap.Camera; known intrinsics are held constant
     unless refine_intrinsics. mapper_options / verification_options: dotted-name overrides
-    of IncrementalPipelineOptions / TwoViewGeometryOptions.
+    of IncrementalPipelineOptions / TwoViewGeometryOptions (e.g.
+    {'mapper.init_min_tri_angle': 8.0}, {'ransac.max_num_trials': 2000}). Dense-matching
+    knobs (pair_batch_size, describe_batch_size, storage_dtype, point_bucket, cache_size,
+    match_kwargs e.g. {'compute_dtype': 'bfloat16'}) go to `match_dense`; colmap_* to
+    `colmap_sift_database`. descriptor_tag names the descriptor in the stage stamps (pass
+    the checkpoint name: a new model with the same tag reuses old matches).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -100,8 +106,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
 
     db = out / "database.db"
     if method == "colmap_sift":
-        timings_keys = "colmap_sift"
-        timed(timings_keys, colmap_sift_database, seq, db, window=window, camera=camera,
+        timed("colmap_sift", colmap_sift_database, seq, db, window=window, camera=camera,
               matcher=colmap_matcher, num_threads=num_threads, seed=seed, preset=colmap_preset,
               extraction=colmap_extraction,
               verification=verification_options, allow_gaps=allow_gaps, verbose=verbose,
@@ -126,6 +131,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
                         describe_fn=describe_fn, match_fn=match_fn, match_batched_fn=match_batched_fn,
                         cycle_threshold=cycle_threshold, pair_batch_size=pair_batch_size,
                         describe_batch_size=describe_batch_size, storage_dtype=storage_dtype,
+                        point_bucket=point_bucket, match_kwargs=match_kwargs, cache_size=cache_size,
                         adaptive=adaptive, adaptive_max_extra=adaptive_max_extra,
                         descriptor_tag=descriptor_tag, allow_gaps=allow_gaps, overwrite=overwrite)
         timed("database", build_database, seq, kp, raw, db, out / "features.h5", out / "matches.h5",

@@ -92,7 +92,7 @@ def match_sift(seq_dir, keypoints_path, pairs_path, out_path, ratio: float | Non
         if kf.attrs.get("method") != "dog":
             raise SfMInputError(f"SIFT baseline needs DoG keypoints; {keypoints_path} has "
                                 f"{kf.attrs.get('method')!r}")
-        dog = json.loads(kf.attrs["params"]).get("dog")
+        dog = json.loads(kf.attrs["dog"]) if kf.attrs.get("dog") else None
         feats = {n: {k: v[()] for k, v in kf[n].items()} for n in names}
     desc = {}
     for n in progress(names, desc="SIFT descriptors"):
@@ -100,7 +100,6 @@ def match_sift(seq_dir, keypoints_path, pairs_path, out_path, ratio: float | Non
     partial = out_path.with_name(out_path.name + ".partial")
     f = _open_partial(partial, params)
     f.attrs["kind"] = "sift"
-    f.attrs["names"] = json.dumps(names)
     try:
         for i, j in progress(pairs, desc="SIFT MNN matching", unit="pair"):
             a, b = names[i], names[j]
@@ -217,7 +216,7 @@ def dense_sift_descriptors(image: np.ndarray, step: int = 1, bin_size: int = 4,
     (upright, no rotation invariance), pooled over 4x4 spatial cells of `bin_size` px with a
     bilinear (triangle) kernel and a Gaussian window, then SIFT-normalised (L2, clip at
     `clip`, L2). step > 1 computes on a grid and upsamples bilinearly (then renormalises).
-    ~30 ms for 256x320 at step 1.
+    About 0.2 s for 256x320 at step 1 (0.1 s at step 4) on 2 CPU cores.
     """
     gray = to_gray(image).astype(np.float32) / 255.0
     if smoothing > 0:
