@@ -15,8 +15,8 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
   del argv
   from absl import logging
-  if flags.FLAGS["verbosity"].using_default_value:
-    logging.set_verbosity(logging.WARNING)
+  if not any(a.lstrip("-").startswith(("v=", "verbosity")) or a == "-v" for a in sys.argv[1:]):
+    logging.set_verbosity(logging.WARNING)  # Orbax logs every file operation at INFO
   from ddl_jax import evaluation as E
   cfg, workdir = flags.FLAGS.config, flags.FLAGS.workdir
   try:

@@ -3,6 +3,8 @@ r"""Train a dense descriptor. Thin entry point: flags -> ddl_jax.train.train_and
   python train.py --config=configs/synthetic.py:quick --workdir=/tmp/run
   python train.py --config=configs/default.py --workdir=runs/endo --config.optim.lr_max=1e-3
 """
+import sys
+
 from absl import app, flags
 from ml_collections import config_flags
 
@@ -15,7 +17,7 @@ def main(argv):
   del argv
   import sys
   from absl import logging
-  if flags.FLAGS["verbosity"].using_default_value:
+  if not any(a.lstrip("-").startswith(("v=", "verbosity")) or a == "-v" for a in sys.argv[1:]):
     logging.set_verbosity(logging.WARNING)  # Orbax logs every file operation at INFO
   from ddl_jax.train import ConfigError, train_and_evaluate
   try:

@@ -10,7 +10,7 @@ following num_val seeds (validation). Homographic pairs of photographs can be mi
 
 Variants as in configs/default.py (quick, natural, loss=NAME), plus:
   cpu128   the budget the shipped model was trained with on a 2-core CPU: 128x160 frames,
-           12 training sequences of 40 frames, batch 4, 64 correspondences per pair
+           12 training sequences of 40 frames, batch 2, 64 correspondences per pair
            (more supervision per step than the paper's 10, since steps are expensive here).
            Launch command and timing: see README ("The shipped model").
 """
@@ -34,15 +34,16 @@ def get_config(arg: str | None = None):
   tokens = [t.strip() for t in (arg or "").split(",") if t.strip()]
   if "cpu128" in tokens:
     tokens.remove("cpu128")
-    c.num_steps = 1500
+    c.num_steps = 500
     c.log_every = 25
-    c.eval_every = 250
-    c.checkpoint_every = 250
-    c.image_every = 250
-    c.optim.half_cycle_steps = 250
+    c.eval_every = 100
+    c.checkpoint_every = 50
+    c.keep_checkpoints = 20
+    c.image_every = 100
+    c.optim.half_cycle_steps = 100
     d = c.data
     d.image_height, d.image_width = 128, 160
-    d.batch_size = 4
+    d.batch_size = 2
     d.sampling_size = 64
     d.val_sampling_size = 50
     d.val_max_pairs = 40

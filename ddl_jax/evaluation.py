@@ -42,8 +42,15 @@ class EvalError(ValueError):
 # ----------------------------------------------------------------------------- models
 
 def load_any_model(spec: str):
-  """`(model, variables)` from `"pretrained"`, an original `.pt`, a model dir or a training workdir."""
+  """`(model, variables)` from `"pretrained"`, an original `.pt`, a model dir or a training workdir.
+
+  A training workdir gives its best checkpoint (by validation PCK@5), or the latest when
+  there is none; `WORKDIR@STEP` picks a step.
+  """
   from ddl_jax.convert import load_model, load_torch_checkpoint
+  step = None
+  if isinstance(spec, str) and "@" in spec and spec.rsplit("@", 1)[1].isdigit():
+    spec, step = spec.rsplit("@", 1)[0], int(spec.rsplit("@", 1)[1])  # WORKDIR@STEP
   if spec == "pretrained":
     from ddl_jax.pretrained import load_pretrained
     return load_pretrained()
@@ -56,6 +63,8 @@ def load_any_model(spec: str):
   if (p / "model_config.json").is_file():
     return load_model(p)
   from ddl_jax.train import load_checkpoint_variables
+  if step is not None:
+    return load_checkpoint_variables(p, step=step)
   return load_checkpoint_variables(p, best=(p / "checkpoints_best").is_dir())
 
 
@@ -77,10 +86,16 @@ class DescriptorCache:
     return desc
 
 
-def describe_fns(methods, model_spec: str | None, batch_size: int = 4) -> dict:
-  """Dense `describe_fn` per dense method name (`ddl`, `dense_sift`)."""
+def describe_fns(methods, model_spec, batch_size: int = 4) -> dict:
+  """Dense `describe_fn` per dense method name (`ddl`, `dense_sift`).
+
+  `model_spec` is anything `load_any_model` takes, or a callable
+  `describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)` used as the `ddl` descriptor.
+  """
   fns = {}
-  if "ddl" in methods:
+  if "ddl" in methods and callable(model_spec):  # a user's own describe_fn
+    fns["ddl"] = model_spec
+  elif "ddl" in methods:
     import ddl_jax
     model, variables = load_any_model(model_spec or "pretrained")
     fns["ddl"] = lambda imgs: ddl_jax.describe(model, variables, imgs, batch_size=batch_size)
@@ -258,12 +273,12 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
       if m == "ddl":
         st = run_sfm(sd, out, method="dense", describe_fn=fns["ddl"], keypoints=keypoints,
                      grid_step=grid_step, cycle_threshold=cycle_threshold,
-                     descriptor_tag=str(model_spec), **kw)
+                     descriptor_tag=getattr(model_spec, "__qualname__", str(model_spec)), **kw)
       else:
         st = run_sfm(sd, out, method=m, **kw)
       per_seq[m].append(st)
   keys = ("registered", "total", "points", "track_length", "distinct_images_per_track",
-          "rotation_error_deg", "translation_error")
+          "rotation_error_deg", "rotation_error_deg_rotation_aligned", "translation_error")
   res = {}
   for m, stats in per_seq.items():
     if len(stats) == 1:

@@ -1,0 +1,82 @@
+"""Evaluation tasks end to end on a tiny synthetic sequence, with an oracle descriptor."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ddl_jax import evaluation as E
+from ddl_jax.data import synthetic
+from ddl_jax.sfm.toy import oracle_describe_fn
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+  return synthetic.generate_sequence(tmp_path_factory.mktemp("eval") / "s", seed=7, frames=6,
+                                     height=64, width=80, texture_scarcity=0.5, num_points=400)
+
+
+def test_pck_of_an_oracle_is_one(seq, tmp_path):
+  res = E.pck_task([seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
+                   interval=3)
+  assert res["ddl"]["correspondences"] > 100
+  assert res["ddl"]["pck@5"] == 1.0 and res["ddl"]["pck@20"] == 1.0
+  assert (tmp_path / "heatmaps.png").is_file()
+
+
+def test_pck_of_random_descriptors_is_low_and_sift_runs(seq, tmp_path):
+  rng = np.random.default_rng(0)
+
+  def noise(images):
+    d = rng.standard_normal((*np.asarray(images).shape[:3], 8)).astype(np.float32)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+  res = E.pck_task([seq], methods=["ddl", "sift"], model_spec=noise, workdir=None, interval=3)
+  assert res["ddl"]["pck@5"] < 0.2
+  assert 0.0 <= res["sift"]["pck@5"] <= 1.0 and res["sift"]["correspondences"] == res["ddl"]["correspondences"]
+
+
+def test_flow_task_with_oracle(seq, tmp_path):
+  res = E.flow_task([seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
+                    gaps=(1, 2), num_sources=2, step=2)
+  m = res["ddl"]
+  assert m["features"] > 500
+  assert m["precision"] > 0.98 and m["putative_match_ratio"] > 0.8
+  assert abs(m["matching_score"] - m["precision"] * m["putative_match_ratio"]) < 1e-9
+  assert (tmp_path / "flow.png").is_file()
+
+
+def test_sfm_task_registers_all_frames_with_oracle(seq, tmp_path):
+  res = E.sfm_task([seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
+                   window=5)
+  r = res["ddl"]
+  assert r["registered"] == r["total"] == 6
+  assert r["points"] > 50 and r["distinct_images_per_track"] > 2
+  assert r["rotation_error_deg_rotation_aligned"] < 2.0 and np.isfinite(r["rotation_error_deg"])
+  path = E.write_results(tmp_path, "sfm", res)
+  payload = json.loads(path.read_text())
+  assert payload["task"] == "sfm" and set(payload["methods"]["ddl"]) >= {
+      "registered", "total", "points", "track_length", "distinct_images_per_track", "rotation_error_deg"}
+  assert "Registered views" in (tmp_path / "results.md").read_text()
+
+
+def test_eval_cli_bad_input_is_a_clear_error(tmp_path):
+  r = subprocess.run([sys.executable, str(ROOT / "eval.py"), f"--config={ROOT / 'configs' / 'eval.py'}",
+                      "--config.task=pck", f"--config.sequences={tmp_path / 'missing'}",
+                      "--config.methods=sift", f"--workdir={tmp_path / 'out'}"],
+                     capture_output=True, text=True, timeout=300)
+  assert r.returncode == 2 and "missing" in r.stderr and "error:" in r.stderr
+  assert not (tmp_path / "out" / "results.json").exists()
+  r = subprocess.run([sys.executable, str(ROOT / "eval.py"), f"--config={ROOT / 'configs' / 'eval.py'}",
+                      "--config.task=flow", "--config.methods=sift", f"--config.sequences={tmp_path}",
+                      f"--workdir={tmp_path / 'out'}"], capture_output=True, text=True, timeout=300)
+  assert r.returncode == 2 and "do not apply to task 'flow'" in r.stderr
+
+
+def test_unknown_model_spec(tmp_path):
+  with pytest.raises(E.EvalError, match="no such file"):
+    E.load_any_model(str(tmp_path / "nope.pt"))
