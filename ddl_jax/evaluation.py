@@ -187,6 +187,11 @@ def pck_task(seq_dirs, methods=None, model_spec=None, workdir=None, interval: in
           out = ddl_jax.dense_match(caches[m](i), caches[m](j), ps)
           pred = np.asarray(out["points_b"])
           c, n = M.pck_counts(pred, xt, None, thresholds)
+          if m == "ddl" and workdir is not None and not fig_rows and len(ps):
+            d = np.linalg.norm(pred - xt, axis=-1)
+            colors = np.where((d < 5)[:, None], [[0, 255, 0]], [[255, 0, 0]])
+            viz.write_png(Path(workdir) / "matches.png",
+                          viz.match_image(seq.image(i), seq.image(j), ps, pred, colors=colors))
           if m == "ddl" and len(fig_rows) < figures and workdir is not None and len(ps):
             k = len(ps) // 2
             heat = np.einsum("c,hwc->hw", caches[m](i)[ps[k, 1], ps[k, 0]], caches[m](j))
@@ -258,8 +263,17 @@ def flow_task(seq_dirs, methods=None, model_spec=None, workdir=None, gaps=(1, 5,
 
 def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int = 30,
              cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
-             keypoints: str = "dog", grid_step: int = 4) -> dict:
-  """Registered views, sparse points, track lengths (and pose error with ground truth)."""
+             keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog") -> dict:
+  """Registered views, sparse points, track lengths (and pose error with ground truth).
+
+  `rotation_error_deg` is the mean camera rotation error after aligning the estimated
+  rotations to the ground truth with the best global rotation (robust for the nearly
+  straight trajectories of endoscopy, where aligning camera centres alone leaves the roll
+  undetermined); `rotation_error_deg_centre_aligned` is the error after the similarity
+  (Umeyama) alignment of camera centres, which also gives `translation_error`.
+  `colmap_preset="paper_dog"` runs COLMAP's SIFT with the paper's DoG settings (its
+  defaults find almost no features on texture-scarce frames); `"default"` for COLMAP's.
+  """
   from ddl_jax.sfm.pipeline import run_sfm
   methods = _check_methods("sfm", methods)
   if workdir is None:
@@ -275,10 +289,12 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
                      grid_step=grid_step, cycle_threshold=cycle_threshold,
                      descriptor_tag=getattr(model_spec, "__qualname__", str(model_spec)), **kw)
       else:
-        st = run_sfm(sd, out, method=m, **kw)
+        st = run_sfm(sd, out, method=m, colmap_preset=colmap_preset, **kw)
+      st = dict(st, rotation_error_deg=st.get("rotation_error_deg_rotation_aligned"),
+                rotation_error_deg_centre_aligned=st.get("rotation_error_deg"))
       per_seq[m].append(st)
   keys = ("registered", "total", "points", "track_length", "distinct_images_per_track",
-          "rotation_error_deg", "rotation_error_deg_rotation_aligned", "translation_error")
+          "rotation_error_deg", "rotation_error_deg_centre_aligned", "translation_error")
   res = {}
   for m, stats in per_seq.items():
     if len(stats) == 1:
@@ -300,7 +316,9 @@ _LABELS = {"pck@5": "PCK@5", "pck@10": "PCK@10", "pck@20": "PCK@20",
            "matching_score": "Matching score", "registered": "Registered views",
            "total": "Frames", "points": "Sparse points", "track_length": "Mean track length",
            "distinct_images_per_track": "Distinct images / track",
-           "rotation_error_deg": "Rotation error (deg)", "translation_error": "Translation error",
+           "rotation_error_deg": "Rotation error (deg)",
+           "rotation_error_deg_centre_aligned": "Rotation error, centre-aligned (deg)",
+           "translation_error": "Translation error",
            "correspondences": "Correspondences", "features": "#Features"}
 _PERCENT = {"pck@5", "pck@10", "pck@20", "putative_match_ratio", "precision", "matching_score"}
 

@@ -56,7 +56,7 @@ def test_sfm_task_registers_all_frames_with_oracle(seq, tmp_path):
   r = res["ddl"]
   assert r["registered"] == r["total"] == 6
   assert r["points"] > 50 and r["distinct_images_per_track"] > 2
-  assert r["rotation_error_deg_rotation_aligned"] < 2.0 and np.isfinite(r["rotation_error_deg"])
+  assert r["rotation_error_deg"] < 2.0 and np.isfinite(r["rotation_error_deg_centre_aligned"])
   path = E.write_results(tmp_path, "sfm", res)
   payload = json.loads(path.read_text())
   assert payload["task"] == "sfm" and set(payload["methods"]["ddl"]) >= {
