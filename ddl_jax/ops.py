@@ -11,8 +11,8 @@ Convolution implementations (`set_conv_impl`, `conv_impl`, env `DDL_JAX_CONV_IMP
   gradient is a sum of matrix products over the `kh * kw` shifted views of the input
   (im2col-style), instead of XLA's weight-gradient convolution (slow on XLA:CPU). 1x1
   convolutions are plain matrix products in both directions.
-* `"auto"` (default): `"custom"` when the program is lowered for the CPU, `"xla"` on other
-  platforms (chosen per platform with `lax.platform_dependent`).
+* `"auto"` (default): `"custom"` when JAX's default backend is the CPU, `"xla"` otherwise
+  (GPU/TPU convolution gradients are library calls there).
 
 The choice is read when a function is traced: switch it before `jax.jit` traces (or
 retraces) the code that calls `conv2d`.
@@ -76,10 +76,19 @@ def _matmul_1x1(x, kernel):
   return jnp.einsum("bhwc,co->bhwo", x, kernel[0, 0], precision=_HI)
 
 
-def _conv_forward(x, kernel, padding):
-  if kernel.shape[:2] == (1, 1) and padding == 0:
-    return _matmul_1x1(x, kernel)
-  return _conv_xla(x, kernel, padding)
+def _pad_hw(x, padding):
+  if not padding:
+    return x
+  return jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+
+
+def _conv_valid(xp, kernel):
+  return jax.lax.conv_general_dilated(xp, kernel, (1, 1), "VALID", dimension_numbers=_DN,
+                                      precision=_HI)
+
+
+def _is_1x1(kernel, padding):
+  return kernel.shape[:2] == (1, 1) and padding == 0
 
 
 def _input_grad(g, kernel, padding, x_shape):
@@ -96,61 +105,123 @@ def _input_grad(g, kernel, padding, x_shape):
   return dx
 
 
-def _kernel_grad(x, g, kernel_shape, padding):
-  """d conv / d kernel: one matrix product per kernel tap over the shifted input views."""
+# Weight gradients with at least this many input channels per output channel use the
+# shifted-output-gradient matrix product below; narrower ones XLA's own weight gradient.
+_SHIFTED_DW_MIN_RATIO = 2.5
+
+
+def _kernel_grad_shifted(xp, g, kernel_shape):
+  """d conv / d kernel of a VALID convolution of the padded input `xp`, as one matrix product.
+
+  Both arrays are laid out on the padded frame `(B, Hp, Wp)` and flattened to rows
+  (`g` is zero-extended to the frame), so kernel tap `(i, j)` is a shift of the rows by
+  `i * Wp + j`: `dw[i, j] = sum_q xp[q + off] g[q] = xp^T @ g[q - off]`. Stacking the
+  `kh * kw` shifted copies of `g` (the narrow side: `Cout` columns each) gives
+  `dw = xp_rows^T @ G_shifted`, a `(Cin, B*Hp*Wp) x (B*Hp*Wp, kh*kw*Cout)` product, instead
+  of `kh * kw` thin products over strided views (or XLA's transposes + window reduction).
+  """
   kh, kw, cin, cout = kernel_shape
-  b, ho, wo, _ = g.shape
-  g2 = g.reshape(b * ho * wo, cout)
-  if (kh, kw) == (1, 1) and padding == 0:
-    return jnp.dot(x.reshape(-1, cin).T, g2, precision=_HI).reshape(kernel_shape)
-  xp = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-  taps = []
-  for i in range(kh):
-    for j in range(kw):
-      view = xp[:, i:i + ho, j:j + wo, :].reshape(b * ho * wo, cin)
-      taps.append(jnp.dot(view.T, g2, precision=_HI))
+  b, hp, wp, _ = xp.shape
+  n = b * hp * wp
+  xf = xp.reshape(n, cin)
+  gf = jnp.pad(g, ((0, 0), (0, hp - g.shape[1]), (0, wp - g.shape[2]), (0, 0))).reshape(n, cout)
+  offs = [i * wp + j for i in range(kh) for j in range(kw)]
+  m = max(offs)
+  gp = jnp.pad(gf, ((m, 0), (0, 0)))
+  shifted = jnp.concatenate([gp[m - o:m - o + n] for o in offs], axis=1)  # (n, kh*kw*Cout)
+  dw = jnp.dot(xf.T, shifted, precision=_HI)                              # (Cin, kh*kw*Cout)
+  return dw.reshape(cin, kh, kw, cout).transpose(1, 2, 0, 3)
+
+
+def _kernel_grad_taps(xp, g, kernel_shape):
+  """d conv / d kernel as `kh * kw` matrix products over row-shifted views of the frame.
+
+  Same frame layout as `_kernel_grad_shifted`, but tap `(i, j)` is
+  `xp_rows[off:off + L]^T @ g_rows[:L]`: contiguous row ranges, so nothing is copied.
+  """
+  kh, kw, cin, cout = kernel_shape
+  b, hp, wp, _ = xp.shape
+  n = b * hp * wp
+  xf = xp.reshape(n, cin)
+  gf = jnp.pad(g, ((0, 0), (0, hp - g.shape[1]), (0, wp - g.shape[2]), (0, 0))).reshape(n, cout)
+  offs = [i * wp + j for i in range(kh) for j in range(kw)]
+  length = n - max(offs)  # the rows dropped at the end are zero in g (outside the output)
+  gl = gf[:length]
+  taps = [jnp.dot(xf[o:o + length].T, gl, precision=_HI) for o in offs]
   return jnp.stack(taps).reshape(kernel_shape)
+
+
+_NARROW_DW = "xla"  # weight gradient of narrow-ratio 3x3 convolutions: "xla" | "taps" | "shifted"
+
+
+def _kernel_grad(xp, g, kernel_shape):
+  """d conv / d kernel of `_conv_valid(xp, kernel)` (1x1: one matrix product)."""
+  kh, kw, cin, cout = kernel_shape
+  if (kh, kw) == (1, 1):
+    return jnp.dot(xp.reshape(-1, cin).T, g.reshape(-1, cout), precision=_HI).reshape(kernel_shape)
+  if cin >= _SHIFTED_DW_MIN_RATIO * cout or _NARROW_DW == "shifted":
+    return _kernel_grad_shifted(xp, g, kernel_shape)
+  if _NARROW_DW == "taps":
+    return _kernel_grad_taps(xp, g, kernel_shape)
+  # the zero kernel must vary like the data (inside shard_map), or the vjp would insert a
+  # cast whose transpose already sums the weight gradient over devices
+  zero = _match_vma(jnp.zeros(kernel_shape, g.dtype), xp)
+  return jax.vjp(lambda k: _conv_valid(xp, k), zero)[1](g)[0]
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _conv_custom(x, kernel, padding):
-  return _conv_forward(x, kernel, padding)
+  return _conv_custom_fwd(x, kernel, padding)[0]
 
 
 def _conv_custom_fwd(x, kernel, padding):
-  return _conv_forward(x, kernel, padding), (x, kernel)
+  if _is_1x1(kernel, padding):
+    return _matmul_1x1(x, kernel), (x, kernel)
+  # The padded input is the residual: the pad fuses into the producer of `x`, and the
+  # weight gradient needs exactly this frame.
+  xp = _pad_hw(x, padding)
+  return _conv_valid(xp, kernel), (xp, kernel)
 
 
 def _conv_custom_bwd(padding, res, g):
-  x, kernel = res
-  return _input_grad(g, kernel, padding, x.shape), _kernel_grad(x, g, kernel.shape, padding)
+  xp, kernel = res
+  b, hp, wp, cin = xp.shape
+  x_shape = (b, hp - 2 * padding, wp - 2 * padding, cin)
+  dx = _input_grad(g, kernel, padding, x_shape)
+  dk = _kernel_grad(xp, g, kernel.shape)
+  # cotangents must carry their primal's varying axes (inside shard_map)
+  return _match_vma(dx, xp), _match_vma(dk, kernel)
 
 
 _conv_custom.defvjp(_conv_custom_fwd, _conv_custom_bwd)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _conv_auto(x, kernel, padding):
-  return _conv_xla(x, kernel, padding)
+def _match_vma(kernel, x):
+  """Inside `shard_map`, mark a replicated kernel as varying over the axes `x` varies on.
+
+  A `custom_vjp` must return cotangents of the same (varying/unvarying) type as its inputs;
+  the weight gradient of a sharded batch varies over the batch axis. Casting the kernel to
+  varying first makes its cotangent flow back through the cast, whose transpose sums it
+  over devices, exactly as XLA's own convolution gradient does.
+  """
+  def varying(a):
+    t = jax.typeof(a)
+    if hasattr(t, "manual_axis_type"):  # jax >= 0.10
+      return set(t.manual_axis_type.varying)
+    return set(getattr(t, "vma", ()))    # older releases
+
+  missing = tuple(sorted(varying(x) - varying(kernel)))
+  return jax.lax.pcast(kernel, missing, to="varying") if missing else kernel
 
 
-def _conv_auto_fwd(x, kernel, padding):
-  return _conv_auto(x, kernel, padding), (x, kernel)
-
-
-def _conv_auto_bwd(padding, res, g):
-  x, kernel = res
-
-  def custom(x, kernel, g):
-    return _conv_custom_bwd(padding, (x, kernel), g)
-
-  def plain(x, kernel, g):
-    return jax.vjp(lambda a, k: _conv_xla(a, k, padding), x, kernel)[1](g)
-
-  return jax.lax.platform_dependent(x, kernel, g, cpu=custom, default=plain)
-
-
-_conv_auto.defvjp(_conv_auto_fwd, _conv_auto_bwd)
+def resolve_conv_impl(impl: str | None = None) -> str:
+  """`"custom"` or `"xla"`: what `impl` (default: the global choice) means on the default backend."""
+  impl = _conv_impl if impl is None else str(impl).lower()
+  if impl not in CONV_IMPLS:
+    raise ValueError(f"conv impl must be one of {CONV_IMPLS}, got {impl!r}")
+  if impl == "auto":
+    return "custom" if jax.default_backend() == "cpu" else "xla"
+  return impl
 
 
 def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, padding: int,
@@ -167,16 +238,11 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, padding: int
   Returns:
     `(B, H + 2p - kh + 1, W + 2p - kw + 1, Cout)`.
   """
-  impl = _conv_impl if impl is None else str(impl).lower()
   padding = int(padding)
-  if impl == "xla":
-    y = _conv_xla(x, kernel, padding)
-  elif impl == "custom":
-    y = _conv_custom(x, kernel, padding)
-  elif impl == "auto":
-    y = _conv_auto(x, kernel, padding)
+  if resolve_conv_impl(impl) == "custom":
+    y = _conv_custom(x, _match_vma(kernel, x), padding)
   else:
-    raise ValueError(f"conv impl must be one of {CONV_IMPLS}, got {impl!r}")
+    y = _conv_xla(x, kernel, padding)
   if bias is not None:
     y = y + bias
   return y

@@ -111,6 +111,7 @@ MULTI = textwrap.dedent("""
     batches = pickle.load(open(sys.argv[2], "rb"))
     c = default.get_config("quick")
     c.data.batch_size = 4
+    c.optim.lr_min, c.optim.lr_max = 1e-4, 1e-3  # the paper's range (quick uses 10x that)
     out = {}
     for n in (1, 4):
       mesh = T.make_mesh(jax.devices()[:n])

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# PCK of RR vs the ablation losses at the same budget (150 steps each) on held-out synthetic
+# sequences (seeds 5001, 5002; never used in training). Usage: experiments/ablation.sh RUNS_DIR OUT
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUNS=${1:-runs}; OUT=${2:-ablation_out}
+mkdir -p "$OUT"
+SEQS=""
+for seed in 5001 5002; do
+  [ -f "$OUT/seq$seed/meta.json" ] || python -m ddl_jax.data.synthetic --out "$OUT/seq$seed" --seed $seed \
+      --frames 20 --height 128 --width 160 --texture-scarcity 0.7 --num-points 2000 --overwrite
+  SEQS="$SEQS${SEQS:+,}$OUT/seq$seed"
+done
+for run in rr@150 softargmax@150 hardest_contrastive@150 rr@500; do
+  python eval.py --config=configs/eval.py --config.task=pck --config.methods=ddl \
+      --config.pck.interval=10 --config.pck.max_pairs=60 --config.pck.max_points=300 \
+      --config.sequences="$SEQS" --config.model="$RUNS/$run" --workdir="$OUT/${run/@/_}"
+done
+python - "$OUT" <<'PY'
+import json, sys, pathlib
+out = pathlib.Path(sys.argv[1])
+rows = []
+labels = {"rr_150": "rr, 150 steps", "softargmax_150": "softargmax, 150 steps",
+          "hardest_contrastive_150": "hardest_contrastive, 150 steps", "rr_500": "rr, 500 steps (shipped)"}
+for run, label in labels.items():
+    m = json.loads((out / run / "results.json").read_text())["methods"]["ddl"]
+    rows.append(f"| {label} | " + " | ".join(f"{100 * m[k]:.1f}" for k in ("pck@5", "pck@10", "pck@20")) + " |")
+table = "| loss, budget | PCK@5 | PCK@10 | PCK@20 |\n|---|---:|---:|---:|\n" + "\n".join(rows) + "\n"
+(out / "ablation.md").write_text(table)
+print(table)
+PY
