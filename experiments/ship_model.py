@@ -1,0 +1,35 @@
+"""Copy a trained checkpoint into the package as the shipped model (ddl_jax/pretrained/NAME.*).
+
+  python experiments/ship_model.py RUNS/rr --name default [--step N | --best]
+"""
+import argparse
+import json
+import platform
+import subprocess
+from pathlib import Path
+
+from ddl_jax.pretrained import save_pretrained
+from ddl_jax.train import load_checkpoint_variables
+
+
+def main():
+  p = argparse.ArgumentParser()
+  p.add_argument("workdir", type=Path)
+  p.add_argument("--name", default="default")
+  p.add_argument("--step", type=int, default=None)
+  p.add_argument("--best", action="store_true")
+  p.add_argument("--note", default="")
+  a = p.parse_args()
+  model, variables = load_checkpoint_variables(a.workdir, step=a.step, best=a.best)
+  lines = [json.loads(l) for l in (a.workdir / "metrics.jsonl").read_text().splitlines() if l.strip()]
+  val = [l for l in lines if "val/pck@5" in l]
+  cpu = subprocess.run(["bash", "-c", "lscpu | grep 'Model name' | sed 's/.*: *//'"],
+                       capture_output=True, text=True).stdout.strip()
+  meta = {"training_config": json.loads((a.workdir / "config.json").read_text()),
+          "validation": val, "machine": f"{cpu}, {platform.machine()}, 2 cores (CPU only)",
+          "note": a.note}
+  print(save_pretrained(model, variables, a.name, meta))
+
+
+if __name__ == "__main__":
+  main()
