@@ -23,5 +23,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.flow = ml_collections.ConfigDict(dict(gaps=(1, 5, 10), num_sources=3, step=2,
                                           cycle_threshold=6.0, inlier_threshold=10.0))
   c.sfm = ml_collections.ConfigDict(dict(window=30, cycle_threshold=3.0, num_threads=2,
-                                         keypoints="dog", grid_step=4, colmap_preset="paper_dog"))
+                                         keypoints="dog", grid_step=4, colmap_preset="paper_dog",
+                                         max_keypoints=0))
   return c

@@ -263,7 +263,8 @@ def flow_task(seq_dirs, methods=None, model_spec=None, workdir=None, gaps=(1, 5,
 
 def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int = 30,
              cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
-             keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog") -> dict:
+             keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog",
+             max_keypoints: int = 0) -> dict:
   """Registered views, sparse points, track lengths (and pose error with ground truth).
 
   `rotation_error_deg` is the mean camera rotation error after aligning the estimated
@@ -273,6 +274,7 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   (Umeyama) alignment of camera centres, which also gives `translation_error`.
   `colmap_preset="paper_dog"` runs COLMAP's SIFT with the paper's DoG settings (its
   defaults find almost no features on texture-scarce frames); `"default"` for COLMAP's.
+  `max_keypoints` (> 0) keeps the strongest DoG keypoints per frame (all methods).
   """
   from ddl_jax.sfm.pipeline import run_sfm
   methods = _check_methods("sfm", methods)
@@ -283,7 +285,8 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   for sd in seq_dirs:
     for m in methods:
       out = Path(workdir) / "sfm" / Path(sd).name / m
-      kw = dict(window=window, seed=seed, num_threads=num_threads)
+      kw = dict(window=window, seed=seed, num_threads=num_threads,
+                max_keypoints=int(max_keypoints) or None)
       if m == "ddl":
         st = run_sfm(sd, out, method="dense", describe_fn=fns["ddl"], keypoints=keypoints,
                      grid_step=grid_step, cycle_threshold=cycle_threshold,

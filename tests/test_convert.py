@@ -109,3 +109,17 @@ def test_save_load_round_trip(tmp_path, tiny_model):
   import jax
   for a, b in zip(jax.tree_util.tree_leaves(variables), jax.tree_util.tree_leaves(v2)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_shipped_model_loads_and_describes():
+  from ddl_jax import pretrained
+  assert "default" in pretrained.available()
+  model, variables = ddl_jax.load_pretrained()
+  assert model.config()["feature_length"] == 256 and ddl_jax.count_params(variables) == 531_438
+  assert pretrained.info()["validation"]  # provenance is recorded
+  img = np.random.default_rng(0).integers(0, 256, (1, 40, 50, 3), dtype=np.uint8)
+  desc = np.asarray(ddl_jax.describe(model, variables, img))
+  assert desc.shape == (1, 40, 50, 256) and np.all(np.isfinite(desc))
+  np.testing.assert_allclose(np.linalg.norm(desc, axis=-1), 1.0, atol=1e-5)
+  with pytest.raises(FileNotFoundError, match="no shipped model 'nope'"):
+    ddl_jax.load_pretrained("nope")
