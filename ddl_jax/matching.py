@@ -4,9 +4,19 @@ For each query pixel in map A, the target is the arg-max of its heatmap (dot pro
 over map B; the target's descriptor is then matched back into map A, and the query is
 kept when the round trip lands strictly within `cycle_threshold` px of where it started.
 
-The work is two matrix products per chunk of queries plus arg-maxes, inside one jitted
-program that loops over chunks with `lax.map`: peak memory is O(chunk x H x W), never
-O(N x H x W).
+The work is two matrix products per query plus arg-maxes, inside one jitted program:
+
+* queries are processed in chunks (`lax.map`), pixels in blocks (`lax.scan`), so only a
+  `(chunk, pixel_block)` tile of responses exists at a time (a few MB, cache-resident):
+  peak memory is O(chunk x pixel_block), never O(N x H x W);
+* each tile's arg-max is two-level: a max over groups of `_GROUP` adjacent pixels (a
+  cheap vectorised reduction), the arg-max over the group maxima, then the arg-max inside
+  the winning group. This returns exactly the first maximal index, like `jnp.argmax`,
+  at a fraction of the cost of XLA:CPU's variadic arg-max reduction, which is otherwise
+  as expensive as the matrix product itself. Blocks are merged with a strict `>`, so ties
+  keep the lowest pixel index;
+* a NaN anywhere in either map makes the first query's responses NaN there, so it is
+  detected from one row per tile, without an extra pass over the maps.
 """
 from __future__ import annotations
 
@@ -19,14 +29,23 @@ import numpy as np
 from ddl_jax.losses import check_points
 
 _HI = jax.lax.Precision.HIGHEST
-DEFAULT_MAX_CHUNK_BYTES = 96 * 2 ** 20  # per response matrix (forward and backward each)
+DEFAULT_MAX_CHUNK_BYTES = 96 * 2 ** 20  # per (chunk, pixel_block) response tile (upper bound)
+DEFAULT_PIXEL_BLOCK = 2048              # pixels per response tile
+DEFAULT_MAX_CHUNK = 1024                # queries per chunk
 _GRANULE = 16
+_GROUP = 32                             # pixels per group of the two-level arg-max
+_TILE_ELEMENTS = DEFAULT_MAX_CHUNK * DEFAULT_PIXEL_BLOCK  # default tile: 8 MB of float32
+_MAX_AUTO_BLOCK = 16384
 
 
 def auto_chunk_size(num_pixels: int, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> int:
-  """Largest multiple of 16 queries whose `(chunk, H*W)` float32 response fits the budget."""
+  """Largest multiple of 16 queries (at most 1024) whose `(chunk, num_pixels)` float32 tile fits.
+
+  `num_pixels` is the width of one response tile (`pixel_block`, or H*W when the map is
+  smaller than a block).
+  """
   c = max_chunk_bytes // (4 * max(num_pixels, 1))
-  return int(max(_GRANULE, min(1024, c // _GRANULE * _GRANULE)))
+  return int(max(_GRANULE, min(DEFAULT_MAX_CHUNK, c // _GRANULE * _GRANULE)))
 
 
 def query_bucket(n: int, chunk_size: int) -> tuple[int, int]:
@@ -42,25 +61,104 @@ def query_bucket(n: int, chunk_size: int) -> tuple[int, int]:
   return -(-n // chunk_size) * chunk_size, chunk_size
 
 
-def _match_indices(desc_a, desc_b, idx_a, chunk: int, compute_dtype):
-  """Core: `(H,W,C), (H,W,C), (Np,) -> t (Np,), r (Np,), score (Np,)` (1D pixel indices)."""
+def pixel_block_size(num_pixels: int, pixel_block: int | None = None, chunk: int | None = None) -> int:
+  """Pixels per response tile, a multiple of the arg-max group (32).
+
+  Default: about `_TILE_ELEMENTS` responses per tile (2048 pixels for 1024-query chunks,
+  up to 16384 for small chunks, where per-block overheads would otherwise show), and
+  never more than the map (rounded up to a group).
+  """
+  if pixel_block is None:
+    q = DEFAULT_MAX_CHUNK if chunk is None else max(int(chunk), 1)
+    p = min(_MAX_AUTO_BLOCK, max(DEFAULT_PIXEL_BLOCK, _TILE_ELEMENTS // q))
+  else:
+    p = int(pixel_block)
+    if p < 1:
+      raise ValueError(f"pixel_block must be >= 1, got {pixel_block}")
+  p = max(_GROUP, p // _GROUP * _GROUP)
+  return min(p, -(-num_pixels // _GROUP) * _GROUP)
+
+
+# ----------------------------------------------------------------------------- kernels
+
+def _tile_argmax(s, offset):
+  """`(Q, P)` responses (P a multiple of `_GROUP`) -> first arg-max + offset `(Q,)`, max `(Q,)`,
+  and a NaN flag `()`.
+
+  XLA:CPU's vectorised max-reduction does not propagate NaN, so NaNs are detected
+  separately from the sum of the first query's responses: a NaN in the map makes that
+  query's response NaN at that pixel (and a NaN query makes its whole row NaN).
+  """
+  q, p = s.shape
+  g = s.reshape(q, p // _GROUP, _GROUP)
+  gmax = jnp.max(g, axis=-1)                                           # (Q, P / G)
+  k = jnp.argmax(gmax, axis=-1).astype(jnp.int32)                      # first group with the max
+  best = jnp.take_along_axis(gmax, k[:, None], axis=1)[:, 0]
+  inner = jnp.take_along_axis(g, k[:, None, None], axis=1)[:, 0]       # (Q, G)
+  j = jnp.argmax(inner, axis=-1).astype(jnp.int32)                     # first position in it
+  return offset + k * _GROUP + j, best, jnp.isnan(jnp.sum(s[0]))
+
+
+def _merge(acc, new):
+  """Keep the earlier block unless the new one is strictly better (first index on ties)."""
+  (i0, m0, n0), (i1, m1, n1) = acc, new
+  take = m1 > m0
+  return jnp.where(take, i1, i0), jnp.where(take, m1, m0), n0 | n1
+
+
+def _best_match(q, maps, pixel_block: int):
+  """Arg-max over pixels of `q (Q, C) @ maps (HW, C)^T`, blockwise.
+
+  Returns `(Q,) int32` indices, `(Q,) float32` maxima and a `()` NaN flag.
+  """
+  hw, c = maps.shape
+  nq = q.shape[0]
+  nb = hw // pixel_block
+  tail = hw - nb * pixel_block
+
+  def dot(block):
+    return jnp.dot(q, block.T, precision=_HI, preferred_element_type=jnp.float32)
+
+  acc = None
+  if nb == 1:
+    acc = _tile_argmax(dot(maps[:pixel_block]), 0)
+  elif nb > 1:
+    # Blocks are read in place (dynamic slices of the whole map): slicing off the tail
+    # first would copy the map.
+    def body(carry, off):
+      block = jax.lax.dynamic_slice_in_dim(maps, off, pixel_block, axis=0)
+      return _merge(carry, _tile_argmax(dot(block), off)), None
+
+    init = (jnp.zeros((nq,), jnp.int32), jnp.full((nq,), -jnp.inf, jnp.float32),
+            jnp.zeros((), bool))
+    offsets = jnp.arange(nb, dtype=jnp.int32) * pixel_block
+    acc, _ = jax.lax.scan(body, init, offsets)
+  if tail:
+    # Pad the last block to a whole group with copies of the last pixel: a copy can only
+    # tie with it and comes later, so the first-index rule never picks one.
+    last = maps[nb * pixel_block:]
+    pad = (-tail) % _GROUP
+    if pad:
+      last = jnp.concatenate([last, jnp.broadcast_to(maps[-1:], (pad, c))], axis=0)
+    new = _tile_argmax(dot(last), nb * pixel_block)
+    acc = new if acc is None else _merge(acc, new)
+  return acc
+
+
+def _match_indices(desc_a, desc_b, idx_a, chunk: int, compute_dtype, pixel_block: int):
+  """Core: `(H,W,C), (H,W,C), (Np,) -> t, r, score (Np,), has_nan ()` (1D pixel indices)."""
   h, w, c = desc_a.shape
-  a = desc_a.reshape(h * w, c)
-  b = desc_b.reshape(h * w, c)
-  a_c, b_c = a.astype(compute_dtype), b.astype(compute_dtype)
+  a = desc_a.reshape(h * w, c).astype(compute_dtype)
+  b = desc_b.reshape(h * w, c).astype(compute_dtype)
 
   def one_chunk(idx):
-    q = jnp.take(a_c, idx, axis=0)                                       # (chunk, C)
-    fwd = jnp.dot(q, b_c.T, precision=_HI, preferred_element_type=jnp.float32)
-    t = jnp.argmax(fwd, axis=1).astype(jnp.int32)                        # (chunk,)
-    score = jnp.take_along_axis(fwd, t[:, None], axis=1)[:, 0]
-    back = jnp.dot(jnp.take(b_c, t, axis=0), a_c.T, precision=_HI,
-                   preferred_element_type=jnp.float32)
-    r = jnp.argmax(back, axis=1).astype(jnp.int32)
-    return t, r, score
+    t, score, nan_b = _best_match(jnp.take(a, idx, axis=0), b, pixel_block)
+    r, _, nan_a = _best_match(jnp.take(b, t, axis=0), a, pixel_block)
+    return t, r, score, nan_a | nan_b
 
-  t, r, score = jax.lax.map(one_chunk, idx_a.reshape(-1, chunk))
-  return t.reshape(-1), r.reshape(-1), score.reshape(-1)
+  t, r, score, nan = jax.lax.map(one_chunk, idx_a.reshape(-1, chunk))
+  # Every chunk's forward pass sees all of map B and its backward pass all of map A.
+  return t.reshape(-1), r.reshape(-1), score.reshape(-1), jnp.any(nan)
 
 
 def _finish(idx_a, t, r, score, w: int, cycle_threshold):
@@ -72,25 +170,24 @@ def _finish(idx_a, t, r, score, w: int, cycle_threshold):
           "score": score, "points_a_back": xr.astype(jnp.int32)}
 
 
-def _nan_flag(*maps):
-  return functools.reduce(jnp.logical_or, [jnp.isnan(jnp.sum(m)) for m in maps])
-
-
-@functools.partial(jax.jit, static_argnames=("chunk", "compute_dtype"))
-def _dense_match_jit(desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype):
-  t, r, score = _match_indices(desc_a, desc_b, idx_a, chunk, compute_dtype)
+@functools.partial(jax.jit, static_argnames=("chunk", "compute_dtype", "pixel_block"))
+def _dense_match_jit(desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype, pixel_block):
+  t, r, score, nan = _match_indices(desc_a, desc_b, idx_a, chunk, compute_dtype, pixel_block)
   out = _finish(idx_a, t, r, score, desc_a.shape[1], cycle_threshold)
-  out["has_nan"] = _nan_flag(desc_a, desc_b)
+  out["has_nan"] = nan
   return out
 
 
-@functools.partial(jax.jit, static_argnames=("chunk", "compute_dtype"))
-def _dense_match_batched_jit(desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype):
+@functools.partial(jax.jit, static_argnames=("chunk", "compute_dtype", "pixel_block"))
+def _dense_match_batched_jit(desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype,
+                             pixel_block):
   def one(da, db, ia):
-    t, r, score = _match_indices(da, db, ia, chunk, compute_dtype)
-    return _finish(ia, t, r, score, da.shape[1], cycle_threshold)
+    t, r, score, nan = _match_indices(da, db, ia, chunk, compute_dtype, pixel_block)
+    out = _finish(ia, t, r, score, da.shape[1], cycle_threshold)
+    out["has_nan"] = nan
+    return out
   out = jax.vmap(one)(desc_a, desc_b, idx_a)
-  out["has_nan"] = _nan_flag(desc_a, desc_b)
+  out["has_nan"] = jnp.any(out["has_nan"])
   return out
 
 
@@ -118,59 +215,78 @@ def _empty(lead=()):
           "points_a_back": np.zeros((*lead, 0, 2), np.int32)}
 
 
-def _run(jitted, desc_a, desc_b, idx, n, cycle_threshold, chunk_size, max_chunk_bytes, dtype):
+def _run(jitted, desc_a, desc_b, idx, n, cycle_threshold, chunk_size, max_chunk_bytes, dtype,
+         pixel_block):
   h, w = desc_a.shape[-3:-1]
-  chunk = chunk_size or auto_chunk_size(h * w, max_chunk_bytes)
+  if chunk_size is not None and int(chunk_size) < 1:
+    raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+  if chunk_size:
+    chunk = int(chunk_size)
+  else:
+    chunk = auto_chunk_size(pixel_block_size(h * w, pixel_block), max_chunk_bytes)
   padded, chunk = query_bucket(n, chunk)
+  block = pixel_block_size(h * w, pixel_block, chunk)
   pad = [(0, 0)] * (idx.ndim - 1) + [(0, padded - n)]
   idx = np.pad(idx, pad)  # padding queries point at pixel 0 and are cut off below
-  out = jitted(desc_a, desc_b, jnp.asarray(idx), jnp.float32(cycle_threshold), chunk,
-               jnp.dtype(dtype))
+  out = jitted(desc_a, desc_b, jnp.asarray(idx), jnp.float32(cycle_threshold), chunk=chunk,
+               compute_dtype=jnp.dtype(dtype), pixel_block=block)
   if bool(out.pop("has_nan")):
     raise ValueError("dense_match: desc_a or desc_b contains NaN (check the model/variables)")
+  if padded == n:
+    return out
   return {k: v[..., :n, :] if v.ndim == idx.ndim + 1 else v[..., :n] for k, v in out.items()}
 
 
 def dense_match(desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_size: int | None = None,
-                max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES, compute_dtype="float32"):
+                max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES, compute_dtype="float32",
+                pixel_block: int | None = None):
   """Cycle-consistent dense matching of query points from map A into map B.
 
   Args:
     desc_a, desc_b: `(H, W, C)` descriptor maps (unit norm, as from `describe`).
     points_a: `(N, 2)` query (x, y) pixel coordinates in A (rounded to the nearest pixel).
     cycle_threshold: keep a query when the back-match lands strictly closer than this (px).
-    chunk_size: queries per chunk; default from `max_chunk_bytes` per response matrix.
+    chunk_size: queries per chunk; default from `max_chunk_bytes` per response tile
+      (at most 1024).
+    max_chunk_bytes: upper bound on one `(chunk, pixel_block)` float32 response tile.
     compute_dtype: `"float32"` (default) or `"bfloat16"` for the matrix products
       (accumulated in float32).
+    pixel_block: pixels per response tile (a multiple of 32; default about 2M responses
+      per tile: 2048 pixels for 1024-query chunks, up to 16384 for small N).
 
   Returns:
     dict with `points_b (N, 2)` int32 (x, y) arg-max in B, `valid (N,)` bool,
     `cycle_error (N,)` float32 px, `score (N,)` float32 similarity at the match, and
-    `points_a_back (N, 2)` int32. N = 0 gives empty arrays.
+    `points_a_back (N, 2)` int32. N = 0 gives empty arrays. The result does not depend
+    on `chunk_size` or `pixel_block` (ties go to the lowest pixel index).
+
+  Memory: besides the two maps, O(chunk x pixel_block) (about 8 MB by default) at any N.
+  The pixel tiles are cached, so this runs at about the matrix-product rate.
   """
   idx, _, _ = _prepare(desc_a, desc_b, points_a, batched=False)
   n = idx.shape[0]
   if n == 0:
     return _empty()
   return _run(_dense_match_jit, desc_a, desc_b, idx, n, cycle_threshold, chunk_size,
-              max_chunk_bytes, compute_dtype)
+              max_chunk_bytes, compute_dtype, pixel_block)
 
 
 def dense_match_batched(desc_a, desc_b, points_a, cycle_threshold: float = 3.0,
                         chunk_size: int | None = None,
-                        max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES, compute_dtype="float32"):
+                        max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES, compute_dtype="float32",
+                        pixel_block: int | None = None):
   """`dense_match` over P image pairs at once (vmapped).
 
   Shapes: `(P, H, W, C), (P, H, W, C), (P, N, 2) -> dict of (P, N, ...)`. Pad query sets
   of different sizes to a common N yourself and ignore the padded results. Memory is
-  O(P x chunk x H x W).
+  O(P x chunk x pixel_block).
   """
   idx, _, _ = _prepare(desc_a, desc_b, points_a, batched=True)
   n = idx.shape[1]
   if n == 0:
     return _empty((idx.shape[0],))
   return _run(_dense_match_batched_jit, desc_a, desc_b, idx, n, cycle_threshold,
-              chunk_size, max_chunk_bytes, compute_dtype)
+              chunk_size, max_chunk_bytes, compute_dtype, pixel_block)
 
 
 def matching_flops(num_queries: int, height: int, width: int, channels: int) -> float:
@@ -179,4 +295,4 @@ def matching_flops(num_queries: int, height: int, width: int, channels: int) -> 
 
 
 __all__ = ["dense_match", "dense_match_batched", "auto_chunk_size", "query_bucket",
-           "matching_flops"]
+           "pixel_block_size", "matching_flops"]

@@ -6,11 +6,15 @@ touching the model definition.
 Convolution implementations (`set_conv_impl`, `conv_impl`, env `DDL_JAX_CONV_IMPL`):
 
 * `"xla"`: `lax.conv_general_dilated` and XLA's own gradient.
-* `"custom"`: the same forward convolution with a custom VJP: the input gradient is a
-  convolution of the output gradient with the flipped, transposed kernel, and the weight
-  gradient is a sum of matrix products over the `kh * kw` shifted views of the input
-  (im2col-style), instead of XLA's weight-gradient convolution (slow on XLA:CPU). 1x1
-  convolutions are plain matrix products in both directions.
+* `"custom"`: the same forward convolution (on the explicitly padded input, which is kept
+  as the residual) with a custom VJP: the input gradient is a convolution of the output
+  gradient with the flipped, transposed kernel; the weight gradient, where the layer has
+  at least 2.5x more input than output channels (most DenseNet layers: 16..226 -> 10), is
+  one matrix product of the padded input's rows with the `kh * kw` row-shifted copies of
+  the (narrow) output gradient, im2col-style on the small side, instead of XLA's
+  weight-gradient convolution (transposes + a window reduction, slow on XLA:CPU); other
+  layers keep XLA's weight gradient. 1x1 convolutions are plain matrix products in both
+  directions. Same results as `"xla"` to float rounding (tests: float64 to 1e-10).
 * `"auto"` (default): `"custom"` when JAX's default backend is the CPU, `"xla"` otherwise
   (GPU/TPU convolution gradients are library calls there).
 
@@ -133,37 +137,16 @@ def _kernel_grad_shifted(xp, g, kernel_shape):
   return dw.reshape(cin, kh, kw, cout).transpose(1, 2, 0, 3)
 
 
-def _kernel_grad_taps(xp, g, kernel_shape):
-  """d conv / d kernel as `kh * kw` matrix products over row-shifted views of the frame.
-
-  Same frame layout as `_kernel_grad_shifted`, but tap `(i, j)` is
-  `xp_rows[off:off + L]^T @ g_rows[:L]`: contiguous row ranges, so nothing is copied.
-  """
-  kh, kw, cin, cout = kernel_shape
-  b, hp, wp, _ = xp.shape
-  n = b * hp * wp
-  xf = xp.reshape(n, cin)
-  gf = jnp.pad(g, ((0, 0), (0, hp - g.shape[1]), (0, wp - g.shape[2]), (0, 0))).reshape(n, cout)
-  offs = [i * wp + j for i in range(kh) for j in range(kw)]
-  length = n - max(offs)  # the rows dropped at the end are zero in g (outside the output)
-  gl = gf[:length]
-  taps = [jnp.dot(xf[o:o + length].T, gl, precision=_HI) for o in offs]
-  return jnp.stack(taps).reshape(kernel_shape)
-
-
-_NARROW_DW = "xla"  # weight gradient of narrow-ratio 3x3 convolutions: "xla" | "taps" | "shifted"
-
-
 def _kernel_grad(xp, g, kernel_shape):
   """d conv / d kernel of `_conv_valid(xp, kernel)` (1x1: one matrix product)."""
   kh, kw, cin, cout = kernel_shape
   if (kh, kw) == (1, 1):
     return jnp.dot(xp.reshape(-1, cin).T, g.reshape(-1, cout), precision=_HI).reshape(kernel_shape)
-  if cin >= _SHIFTED_DW_MIN_RATIO * cout or _NARROW_DW == "shifted":
+  if cin >= _SHIFTED_DW_MIN_RATIO * cout:
     return _kernel_grad_shifted(xp, g, kernel_shape)
-  if _NARROW_DW == "taps":
-    return _kernel_grad_taps(xp, g, kernel_shape)
-  # the zero kernel must vary like the data (inside shard_map), or the vjp would insert a
+  # Narrow layers (about as many inputs as outputs): XLA's weight gradient is as fast as
+  # the alternatives measured (shifted copies of the wider side, or per-tap products).
+  # The zero kernel must vary like the data (inside shard_map), or the vjp would insert a
   # cast whose transpose already sums the weight gradient over devices
   zero = _match_vma(jnp.zeros(kernel_shape, g.dtype), xp)
   return jax.vjp(lambda k: _conv_valid(xp, k), zero)[1](g)[0]

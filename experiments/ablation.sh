@@ -12,6 +12,8 @@ for seed in 5001 5002; do
   SEQS="$SEQS${SEQS:+,}$OUT/seq$seed"
 done
 for run in rr@150 softargmax@150 hardest_contrastive@150 rr@500; do
+  [ -f "$OUT/${run/@/_}/results.json" ] && continue   # already evaluated
+  [ -d "$RUNS/${run%@*}/checkpoints/${run#*@}" ] || { echo "skip $run: no checkpoint yet"; continue; }
   python eval.py --config=configs/eval.py --config.task=pck --config.methods=ddl \
       --config.pck.interval=10 --config.pck.max_pairs=60 --config.pck.max_points=300 \
       --config.sequences="$SEQS" --config.model="$RUNS/$run" --workdir="$OUT/${run/@/_}"
@@ -23,6 +25,8 @@ rows = []
 labels = {"rr_150": "rr, 150 steps", "softargmax_150": "softargmax, 150 steps",
           "hardest_contrastive_150": "hardest_contrastive, 150 steps", "rr_500": "rr, 500 steps (shipped)"}
 for run, label in labels.items():
+    if not (out / run / "results.json").is_file():
+        continue
     m = json.loads((out / run / "results.json").read_text())["methods"]["ddl"]
     rows.append(f"| {label} | " + " | ".join(f"{100 * m[k]:.1f}" for k in ("pck@5", "pck@10", "pck@20")) + " |")
 table = "| loss, budget | PCK@5 | PCK@10 | PCK@20 |\n|---|---:|---:|---:|\n" + "\n".join(rows) + "\n"
