@@ -7,6 +7,7 @@ For each number of queries N (each size in its own subprocess):
   process: a plain jitted `jnp.dot((N, C), (C, H*W))`, timed twice per repeat (forward
   and backward are the same shape). For N above `--floor-max-n` the product is timed
   at N = `--floor-max-n` and scaled linearly (the full output would not fit in memory);
+* for reference, the ratio to the same work at the rate of a 2048^3 float32 `jnp.dot`;
 * peak extra memory: the process's peak RSS during the timed calls minus its RSS
   before them (kernel high-water mark reset first), i.e. everything `dense_match`
   allocates beyond the two maps.
@@ -69,6 +70,11 @@ def _child_jax(a):
   # Interleave one more round of both to reduce the effect of load changes.
   t2 = C.time_calls(run, a.repeats, warmup=0)
   f2 = C.time_calls(floor, a.repeats, warmup=0)
+  # The machine's best float32 matmul rate, from a large square product (for reference).
+  sq = jnp.asarray(rng.standard_normal((2048, 2048), dtype=np.float32))
+  sqdot = jax.jit(lambda x: jnp.dot(x, x, precision=jax.lax.Precision.HIGHEST))
+  t_sq = C.time_calls(lambda: jax.block_until_ready(sqdot(sq)), a.repeats, warmup=1)
+  peak_gflops = 2 * 2048 ** 3 / t_sq["min_s"] / 1e9
   match_s = min(t_match["median_s"], t2["median_s"])
   floor_s = min(t_floor["median_s"], f2["median_s"]) * scale
   flops = matching.matching_flops(a.n, a.height, a.width, a.channels)
@@ -79,6 +85,7 @@ def _child_jax(a):
       "floor_s": floor_s, "floor_detail": [t_floor, f2], "floor_measured_n": nf,
       "ratio_to_floor": match_s / floor_s, "gflops": flops / match_s / 1e9,
       "floor_gflops": flops / floor_s / 1e9, "extra_peak_mb": mem.extra_mb,
+      "peak_matmul_gflops": peak_gflops, "ratio_to_peak_floor": match_s / (flops / peak_gflops / 1e9),
       "rss_before_mb": mem.start_mb, "kept": int(valid.sum()),
   }
   if a.check_file:
@@ -168,9 +175,10 @@ def main(argv=None):
       torch_results.append(t)
       print(f"  torch: {t['time_s']:.3f} s, extra {t['extra_peak_mb']:.0f} MB, "
             f"same result: {t.get('same_as_ddl_jax')}", flush=True)
-  hdr = ["N", "dense_match (s)", "floor 2x jnp.dot (s)", "ratio", "GFLOP/s", "extra peak RSS (MB)"]
-  rows = [[r["n"], r["time_s"], r["floor_s"], r["ratio_to_floor"], r["gflops"], r["extra_peak_mb"]]
-          for r in results]
+  hdr = ["N", "dense_match (s)", "floor: 2x jnp.dot same shape (s)", "ratio", "GFLOP/s",
+         "ratio to 2048^3-matmul rate", "extra peak RSS (MB)"]
+  rows = [[r["n"], r["time_s"], r["floor_s"], r["ratio_to_floor"], r["gflops"],
+           r["ratio_to_peak_floor"], r["extra_peak_mb"]] for r in results]
   print()
   table = C.print_table(hdr, rows)
   ttable = ""

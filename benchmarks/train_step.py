@@ -7,7 +7,9 @@ loss is applied in both directions and averaged (`sampling_size` correspondences
 pair), and SGD with momentum 0.9 updates the parameters. The JAX step is one jitted
 program with donated state. Each configuration runs in its own subprocess:
 
-* time: median of `--repeats` steps after two warm-up steps (compilation excluded);
+* time: median of `--repeats` steps after two warm-up steps (compilation excluded); the
+  ddl_jax and PyTorch processes alternate `--rounds` times and their steps are pooled, so
+  both see the same (shared, varying) machine load;
 * images/s counts all 2B images of a step; pairs/s = steps/s x B;
 * peak RSS: the process's resident-memory high-water mark during the timed steps
   (reset before them), and `extra` = that minus the RSS just before them.
@@ -49,7 +51,8 @@ def _data(a):
   return imgs, pts, tgt
 
 
-def _child_jax(a):
+def _build_jax(a):
+  """Compile the JAX step; returns `(run, info)` where `run()` does one blocking step."""
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -92,19 +95,28 @@ def _child_jax(a):
     state[:] = out[:3]
     losses_seen.append(float(out[3]))  # blocks until the step is done
 
+  return run, {"compile_s": compile_s, "losses": losses_seen,
+               "conv_impl": ops.resolve_conv_impl(a.impl)}
+
+
+def _child_jax(a):
+  import numpy as np
+  run, info = _build_jax(a)
+  b = a.batch
   run()
   run()
   with C.PeakRSS() as mem:
     t = C.time_calls(run, a.repeats, warmup=0)
-  return {"impl": "ddl_jax", "conv_impl": ops.resolve_conv_impl(a.impl), "batch": b,
+  losses_seen = info["losses"]
+  return {"impl": "ddl_jax", "conv_impl": info["conv_impl"], "batch": b,
           "images_per_step": 2 * b, "time_s": t["median_s"], "time_detail": t,
           "steps_per_s": 1.0 / t["median_s"], "images_per_s": 2 * b / t["median_s"],
           "pairs_per_s": b / t["median_s"], "peak_rss_mb": mem.peak_mb,
-          "extra_peak_mb": mem.extra_mb, "compile_s": compile_s,
+          "extra_peak_mb": mem.extra_mb, "compile_s": info["compile_s"],
           "loss_first": losses_seen[0], "finite": bool(np.isfinite(losses_seen).all())}
 
 
-def _child_torch(a):
+def _build_torch(a):
   import numpy as np
   import torch
 
@@ -132,6 +144,13 @@ def _child_torch(a):
     opt.step()
     losses_seen.append(float(loss))
 
+  return run, {"losses": losses_seen}
+
+
+def _child_torch(a):
+  import numpy as np
+  run, info = _build_torch(a)
+  b = a.batch
   run()
   run()
   with C.PeakRSS() as mem:
@@ -140,7 +159,7 @@ def _child_torch(a):
           "time_s": t["median_s"], "time_detail": t, "steps_per_s": 1.0 / t["median_s"],
           "images_per_s": 2 * b / t["median_s"], "pairs_per_s": b / t["median_s"],
           "peak_rss_mb": mem.peak_mb, "extra_peak_mb": mem.extra_mb,
-          "finite": bool(np.isfinite(losses_seen).all())}
+          "finite": bool(np.isfinite(info["losses"]).all())}
 
 
 def main(argv=None):
@@ -155,6 +174,9 @@ def main(argv=None):
   p.add_argument("--threads", default="2,1",
                  help="torch thread counts to time (comma list; 2 = the machine's cores)")
   p.add_argument("--no-torch", action="store_true")
+  p.add_argument("--rounds", type=int, default=2,
+                 help="alternate the ddl_jax and PyTorch (first --threads value) processes this "
+                      "many times per batch and pool their step times (fair under varying load)")
   p.add_argument("--tiny", action="store_true", help="smoke run: tiny network, 32x32, batch 1")
   p.add_argument("--out", default=None)
   p.add_argument("--_child", action="store_true", help=argparse.SUPPRESS)
@@ -170,27 +192,47 @@ def main(argv=None):
   if a.tiny:
     a.height, a.width, a.batches, a.repeats, a.samples = 32, 32, "1", 2, 4
     a.impls, a.threads = "auto", str(a.threads).split(",")[0]
+    a.rounds = 1
   threads = [int(t) for t in str(a.threads).split(",") if t]
   common = ["--height", str(a.height), "--width", str(a.width), "--samples", str(a.samples),
             "--repeats", str(a.repeats)] + (["--tiny"] if a.tiny else [])
   xla_b = {int(s) for s in a.xla_batches.split(",") if s}
   results = []
+  def pooled(runs):
+    """Merge repeated runs of one configuration: median over all their timed steps."""
+    import numpy as np
+    r = dict(runs[-1])
+    steps = [x for run in runs for x in run["time_detail"]["all_s"]]
+    r["time_s"] = float(np.median(steps))
+    r["time_runs_s"] = [run["time_s"] for run in runs]
+    r["peak_rss_mb"] = max(run["peak_rss_mb"] for run in runs)
+    r["extra_peak_mb"] = max(run["extra_peak_mb"] for run in runs)
+    r["steps_per_s"] = 1.0 / r["time_s"]
+    r["images_per_s"] = r["images_per_step"] / r["time_s"]
+    r["pairs_per_s"] = r["batch"] / r["time_s"]
+    r["finite"] = all(run["finite"] for run in runs)
+    return r
+
   for b in [int(s) for s in a.batches.split(",") if s]:
-    row = {"batch": b}
-    for impl in [s for s in a.impls.split(",") if s]:
-      if impl == "xla" and b not in xla_b:
-        continue
-      r = C.run_child(__file__, common + ["--batch", str(b), "--impl", impl])
-      row[f"jax_{impl}"] = r
-      print(f"B={b} ddl_jax[{impl}->{r['conv_impl']}]: {r['time_s']:.3f} s/step, "
-            f"{r['images_per_s']:.2f} img/s, peak RSS {r['peak_rss_mb']:.0f} MB", flush=True)
-    row["torch"] = []
-    if not a.no_torch:
-      for th in threads:
+    runs = {}
+    for rnd in range(max(1, a.rounds)):
+      for impl in [s for s in a.impls.split(",") if s]:
+        if impl == "xla" and (b not in xla_b or rnd > 0):
+          continue
+        r = C.run_child(__file__, common + ["--batch", str(b), "--impl", impl])
+        runs.setdefault(f"jax_{impl}", []).append(r)
+        print(f"B={b} ddl_jax[{impl}->{r['conv_impl']}]: {r['time_s']:.3f} s/step, "
+              f"{r['images_per_s']:.2f} img/s, peak RSS {r['peak_rss_mb']:.0f} MB", flush=True)
+      for th in (threads if rnd == 0 else threads[:1]) if not a.no_torch else []:
         t = C.run_child(__file__, common + ["--batch", str(b), "--_impl", "torch", "--threads", str(th)])
-        row["torch"].append(t)
+        runs.setdefault(f"torch_{th}", []).append(t)
         print(f"B={b} torch ({th} threads): {t['time_s']:.3f} s/step, "
               f"peak RSS {t['peak_rss_mb']:.0f} MB", flush=True)
+    row = {"batch": b, "torch": []}
+    for k, v in runs.items():
+      if k.startswith("jax_"):
+        row[k] = pooled(v)
+    row["torch"] = [pooled(runs[f"torch_{th}"]) for th in threads if f"torch_{th}" in runs]
     results.append(row)
   ref = f"PyTorch {threads[0]} threads" if threads and not a.no_torch else "PyTorch"
   hdr = ["pairs/step (images)", "implementation", "s/step", "steps/s", "images/s",

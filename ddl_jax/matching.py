@@ -35,7 +35,7 @@ DEFAULT_MAX_CHUNK = 1024                # queries per chunk
 _GRANULE = 16
 _GROUP = 32                             # pixels per group of the two-level arg-max
 _TILE_ELEMENTS = DEFAULT_MAX_CHUNK * DEFAULT_PIXEL_BLOCK  # default tile: 8 MB of float32
-_MAX_AUTO_BLOCK = 16384
+_MAX_AUTO_BLOCK = 4096
 
 
 def auto_chunk_size(num_pixels: int, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> int:
@@ -65,7 +65,7 @@ def pixel_block_size(num_pixels: int, pixel_block: int | None = None, chunk: int
   """Pixels per response tile, a multiple of the arg-max group (32).
 
   Default: about `_TILE_ELEMENTS` responses per tile (2048 pixels for 1024-query chunks,
-  up to 16384 for small chunks, where per-block overheads would otherwise show), and
+  4096 for chunks of up to 512 queries, where per-block overheads show), and
   never more than the map (rounded up to a group).
   """
   if pixel_block is None:
@@ -252,7 +252,7 @@ def dense_match(desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_si
     compute_dtype: `"float32"` (default) or `"bfloat16"` for the matrix products
       (accumulated in float32).
     pixel_block: pixels per response tile (a multiple of 32; default about 2M responses
-      per tile: 2048 pixels for 1024-query chunks, up to 16384 for small N).
+      per tile: 2048 pixels for 1024-query chunks, 4096 for small N).
 
   Returns:
     dict with `points_b (N, 2)` int32 (x, y) arg-max in B, `valid (N,)` bool,

@@ -9,11 +9,11 @@ Convolution implementations (`set_conv_impl`, `conv_impl`, env `DDL_JAX_CONV_IMP
 * `"custom"`: the same forward convolution (on the explicitly padded input, which is kept
   as the residual) with a custom VJP: the input gradient is a convolution of the output
   gradient with the flipped, transposed kernel; the weight gradient, where the layer has
-  at least 2.5x more input than output channels (most DenseNet layers: 16..226 -> 10), is
-  one matrix product of the padded input's rows with the `kh * kw` row-shifted copies of
-  the (narrow) output gradient, im2col-style on the small side, instead of XLA's
-  weight-gradient convolution (transposes + a window reduction, slow on XLA:CPU); other
-  layers keep XLA's weight gradient. 1x1 convolutions are plain matrix products in both
+  at least as many input as output channels (all DenseNet layers but the first: 16..226
+  -> 10, 30 -> 30), is one matrix product of the padded input's rows with the `kh * kw`
+  row-shifted copies of the (narrower) output gradient, im2col-style on the small side,
+  instead of XLA's weight-gradient convolution (transposes + a window reduction, slow on
+  XLA:CPU); other layers keep XLA's weight gradient. 1x1 convolutions are plain matrix products in both
   directions. Same results as `"xla"` to float rounding (tests: float64 to 1e-10).
 * `"auto"` (default): `"custom"` when JAX's default backend is the CPU, `"xla"` otherwise
   (GPU/TPU convolution gradients are library calls there).
@@ -109,9 +109,11 @@ def _input_grad(g, kernel, padding, x_shape):
   return dx
 
 
-# Weight gradients with at least this many input channels per output channel use the
-# shifted-output-gradient matrix product below; narrower ones XLA's own weight gradient.
-_SHIFTED_DW_MIN_RATIO = 2.5
+# 3x3 weight gradients with at least this many input channels per output channel use the
+# shifted-output-gradient matrix product below (every 3x3 layer of the default network
+# but the first); the others XLA's own weight gradient. Measured in the full train step:
+# 1.0 was 6-9 % faster than 2.5 (which left the 30 -> 30 up-sampling convolutions to XLA).
+_SHIFTED_DW_MIN_RATIO = 1.0
 
 
 def _kernel_grad_shifted(xp, g, kernel_shape):
@@ -144,8 +146,8 @@ def _kernel_grad(xp, g, kernel_shape):
     return jnp.dot(xp.reshape(-1, cin).T, g.reshape(-1, cout), precision=_HI).reshape(kernel_shape)
   if cin >= _SHIFTED_DW_MIN_RATIO * cout:
     return _kernel_grad_shifted(xp, g, kernel_shape)
-  # Narrow layers (about as many inputs as outputs): XLA's weight gradient is as fast as
-  # the alternatives measured (shifted copies of the wider side, or per-tap products).
+  # More outputs than inputs (the first layer, 3 -> 16): shifting the wider output
+  # gradient would copy more than XLA's weight gradient costs there.
   # The zero kernel must vary like the data (inside shard_map), or the vjp would insert a
   # cast whose transpose already sums the weight gradient over devices
   zero = _match_vma(jnp.zeros(kernel_shape, g.dtype), xp)

@@ -14,9 +14,10 @@ from conftest import TINY
 # ----------------------------------------------------------------------------- convolutions
 
 CONV_CASES = [  # (batch, H, W, Cin, Cout, k, padding)
-    (2, 8, 12, 5, 3, 3, 1),    # narrow ratio: XLA weight gradient
-    (1, 7, 9, 12, 4, 3, 1),    # Cin >= 2.5 Cout: shifted-gradient product
-    (2, 6, 5, 3, 7, 3, 1),     # Cin < Cout
+    (2, 8, 12, 5, 3, 3, 1),    # Cin > Cout: shifted-gradient product
+    (1, 7, 9, 12, 4, 3, 1),    # Cin = 3 Cout
+    (2, 6, 5, 3, 7, 3, 1),     # Cin < Cout: XLA weight gradient
+    (1, 6, 7, 4, 4, 3, 1),     # Cin = Cout (the 30 -> 30 up-sampling layers): shifted product
     (1, 5, 6, 6, 4, 1, 0),     # 1x1: matrix products
     (1, 9, 7, 10, 3, 3, 0),    # VALID 3x3
     (1, 6, 6, 8, 2, 3, 2),     # over-padded
@@ -182,7 +183,7 @@ def test_blocked_matching_detects_nan_anywhere():
 
 def test_pixel_block_and_chunk_defaults():
   assert matching.pixel_block_size(256 * 320, None, 1024) == 2048
-  assert matching.pixel_block_size(256 * 320, None, 112) == 16384
+  assert matching.pixel_block_size(256 * 320, None, 112) == 4096
   assert matching.pixel_block_size(100, None, 16) == 128  # whole map, rounded to a group
   assert matching.pixel_block_size(256 * 320, 1000) == 992
   with pytest.raises(ValueError):
