@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# PCK of RR vs the ablation losses at the same budget (150 steps each) on held-out synthetic
-# sequences (seeds 5001, 5002; never used in training). Usage: experiments/ablation.sh RUNS_DIR OUT
+# PCK of RR vs the ablation losses at the same budgets (150 and 500 steps each) on held-out
+# synthetic sequences (seeds 5001, 5002; never used in training), plus the shipped RR model.
+# Usage: experiments/ablation.sh RUNS_DIR OUT   (RUNS_DIR as written by experiments/train_shipped.sh;
+# RUN@STEP below reads RUNS_DIR/RUN's checkpoint at STEP; rr_long is the shipped run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-runs}; OUT=${2:-ablation_out}
@@ -11,19 +13,22 @@ for seed in 5001 5002; do
       --frames 20 --height 128 --width 160 --texture-scarcity 0.7 --num-points 2000 --overwrite
   SEQS="$SEQS${SEQS:+,}$OUT/seq$seed"
 done
-for run in rr@150 softargmax@150 hardest_contrastive@150 rr@500; do
+RUNS_LIST=${RUNS_LIST:-"rr@150 softargmax@150 hardest_contrastive@150 rr@500 softargmax@500 hardest_contrastive@500 rr_long@2000"}
+for run in $RUNS_LIST; do
   [ -f "$OUT/${run/@/_}/results.json" ] && continue   # already evaluated
   [ -d "$RUNS/${run%@*}/checkpoints/${run#*@}" ] || { echo "skip $run: no checkpoint yet"; continue; }
   python eval.py --config=configs/eval.py --config.task=pck --config.methods=ddl \
       --config.pck.interval=10 --config.pck.max_pairs=60 --config.pck.max_points=300 \
       --config.sequences="$SEQS" --config.model="$RUNS/$run" --workdir="$OUT/${run/@/_}"
 done
-python - "$OUT" <<'PY'
+python - "$OUT" $RUNS_LIST <<'PY'
 import json, sys, pathlib
 out = pathlib.Path(sys.argv[1])
 rows = []
-labels = {"rr_150": "rr, 150 steps", "softargmax_150": "softargmax, 150 steps",
-          "hardest_contrastive_150": "hardest_contrastive, 150 steps", "rr_500": "rr, 500 steps (shipped)"}
+labels = {}
+for r in sys.argv[2:]:
+    name, step = r.split("@")
+    labels[f"{name}_{step}"] = f"{'rr' if name == 'rr_long' else name}, {step} steps" + (" (shipped)" if name == "rr_long" else "")
 for run, label in labels.items():
     if not (out / run / "results.json").is_file():
         continue

@@ -8,9 +8,14 @@ DATA=${DATA:-$RUNS/synthetic_128x160}
 PHOTOS=${PHOTOS:-/usr/share/doc/opencv-doc/examples/data}   # Debian's opencv-doc photographs
 export DDL_JAX_CONV_IMPL=custom
 COMMON="--config.data.synthetic.out_dir=$DATA --config.data.homography_prob=0.2 --config.data.homography_photos=$PHOTOS --config.progress=False"
-# 1. the shipped RR model: 500 steps (sequences seeds 1000-1011 train, 1012-1013 validation)
+# 1. RR: 500 steps (sequences seeds 1000-1011 train, 1012-1013 validation); its checkpoints at
+#    150 and 500 steps are the ablation's RR rows
 python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr --config.num_steps=500 $COMMON
-# 2. ablations with the same budget as RR's checkpoint at step 150
+# 2. the shipped model: that run continued (a copy of its workdir, resumed) to 2000 steps
+[ -d $RUNS/rr_long ] || cp -r $RUNS/rr $RUNS/rr_long
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_long --config.num_steps=2000 $COMMON
+python experiments/ship_model.py $RUNS/rr_long --best
+# 3. ablations with the same budgets as RR (checkpoints at 150 and 500 steps)
 for loss in softargmax hardest_contrastive; do
-  python train.py --config=configs/synthetic.py:cpu128,loss=$loss --workdir=$RUNS/$loss --config.num_steps=150 $COMMON
+  python train.py --config=configs/synthetic.py:cpu128,loss=$loss --workdir=$RUNS/$loss --config.num_steps=500 $COMMON
 done
