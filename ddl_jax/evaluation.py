@@ -21,6 +21,7 @@ Every task returns `{method: {metric: value}}` and writes figures into its work 
 from __future__ import annotations
 
 import collections
+import hashlib
 import json
 from pathlib import Path
 from typing import Callable
@@ -68,6 +69,23 @@ def load_any_model(spec: str):
   return load_checkpoint_variables(p, best=(p / "checkpoints_best").is_dir())
 
 
+def weights_digest(variables) -> str:
+  """Short SHA-1 of a model's variables (names, shapes, dtypes and values).
+
+  Names a model's weights in the SfM stage stamps, so that re-running a pipeline after the
+  weights behind a name (e.g. `pretrained` or a workdir) changed recomputes the matches
+  instead of reusing the old ones.
+  """
+  import jax
+  h = hashlib.sha1()
+  leaves = jax.tree_util.tree_flatten_with_path(variables)[0]
+  for path, leaf in sorted(leaves, key=lambda kv: jax.tree_util.keystr(kv[0])):
+    a = np.ascontiguousarray(np.asarray(leaf))
+    h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape};".encode())
+    h.update(a.tobytes())
+  return h.hexdigest()[:16]
+
+
 class DescriptorCache:
   """Descriptors of a sequence's frames, computed once each, least recently used first out."""
 
@@ -91,6 +109,7 @@ def describe_fns(methods, model_spec, batch_size: int = 4) -> dict:
 
   `model_spec` is anything `load_any_model` takes, or a callable
   `describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)` used as the `ddl` descriptor.
+  A loaded model's function carries `descriptor_tag` = `"SPEC#<weights_digest>"`.
   """
   fns = {}
   if "ddl" in methods and callable(model_spec):  # a user's own describe_fn
@@ -98,7 +117,12 @@ def describe_fns(methods, model_spec, batch_size: int = 4) -> dict:
   elif "ddl" in methods:
     import ddl_jax
     model, variables = load_any_model(model_spec or "pretrained")
-    fns["ddl"] = lambda imgs: ddl_jax.describe(model, variables, imgs, batch_size=batch_size)
+
+    def ddl_describe(imgs):
+      return ddl_jax.describe(model, variables, imgs, batch_size=batch_size)
+
+    ddl_describe.descriptor_tag = f"{model_spec or 'pretrained'}#{weights_digest(variables)}"
+    fns["ddl"] = ddl_describe
   if "dense_sift" in methods:
     from ddl_jax.sfm.sift import dense_sift_describe_fn
     fns["dense_sift"] = dense_sift_describe_fn()
@@ -290,7 +314,8 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
       if m == "ddl":
         st = run_sfm(sd, out, method="dense", describe_fn=fns["ddl"], keypoints=keypoints,
                      grid_step=grid_step, cycle_threshold=cycle_threshold,
-                     descriptor_tag=getattr(model_spec, "__qualname__", str(model_spec)), **kw)
+                     descriptor_tag=getattr(fns["ddl"], "descriptor_tag", None)
+                     or getattr(model_spec, "__qualname__", str(model_spec)), **kw)
       else:
         st = run_sfm(sd, out, method=m, colmap_preset=colmap_preset, **kw)
       st = dict(st, rotation_error_deg=st.get("rotation_error_deg_rotation_aligned"),

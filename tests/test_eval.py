@@ -80,3 +80,23 @@ def test_eval_cli_bad_input_is_a_clear_error(tmp_path):
 def test_unknown_model_spec(tmp_path):
   with pytest.raises(E.EvalError, match="no such file"):
     E.load_any_model(str(tmp_path / "nope.pt"))
+
+
+def test_descriptor_tag_follows_the_weights_behind_a_name(tmp_path):
+  """Re-running SfM after the weights behind a model name changed must not reuse old matches:
+  the stage stamps name the model by spec + a digest of its variables."""
+  import ddl_jax
+  from conftest import TINY
+  model = ddl_jax.FCDenseNet(**TINY)
+  v1, v2 = ddl_jax.init_variables(model, seed=1), ddl_jax.init_variables(model, seed=2)
+  assert E.weights_digest(v1) == E.weights_digest(ddl_jax.init_variables(model, seed=1))
+  assert E.weights_digest(v1) != E.weights_digest(v2)
+  tags = []
+  import shutil
+  for v in (v1, v2, v1):
+    shutil.rmtree(tmp_path / "m", ignore_errors=True)
+    ddl_jax.save_model(tmp_path / "m", model, v)  # the same path, other weights
+    fn = E.describe_fns(["ddl"], str(tmp_path / "m"))["ddl"]
+    tags.append(fn.descriptor_tag)
+  assert tags[0] != tags[1] and tags[0] == tags[2]
+  assert tags[0] == f"{tmp_path / 'm'}#{E.weights_digest(v1)}"
