@@ -13,7 +13,7 @@ for seed in 5001 5002; do
       --frames 20 --height 128 --width 160 --texture-scarcity 0.7 --num-points 2000 --overwrite
   SEQS="$SEQS${SEQS:+,}$OUT/seq$seed"
 done
-RUNS_LIST=${RUNS_LIST:-"rr@150 softargmax@150 hardest_contrastive@150 rr@500 softargmax@500 hardest_contrastive@500 rr_long@2000"}
+RUNS_LIST=${RUNS_LIST:-"rr@150 softargmax@150 hardest_contrastive@150 rr@500 softargmax@500 hardest_contrastive@500 rr_long@3000"}
 for run in $RUNS_LIST; do
   [ -f "$OUT/${run/@/_}/results.json" ] && continue   # already evaluated
   [ -d "$RUNS/${run%@*}/checkpoints/${run#*@}" ] || { echo "skip $run: no checkpoint yet"; continue; }

@@ -11,9 +11,10 @@ COMMON="--config.data.synthetic.out_dir=$DATA --config.data.homography_prob=0.2 
 # 1. RR: 500 steps (sequences seeds 1000-1011 train, 1012-1013 validation); its checkpoints at
 #    150 and 500 steps are the ablation's RR rows
 python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr --config.num_steps=500 $COMMON
-# 2. the shipped model: that run continued (a copy of its workdir, resumed) to 2000 steps
+# 2. the shipped model: that run continued (a copy of its workdir, resumed) to 3000 steps
+#    (it was resumed twice, at 500 and at 2000 steps)
 [ -d $RUNS/rr_long ] || cp -r $RUNS/rr $RUNS/rr_long
-python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_long --config.num_steps=2000 $COMMON
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_long --config.num_steps=3000 $COMMON
 python experiments/ship_model.py $RUNS/rr_long --best
 # 3. ablations with the same budgets as RR (checkpoints at 150 and 500 steps)
 for loss in softargmax hardest_contrastive; do
