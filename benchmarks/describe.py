@@ -19,9 +19,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-TINY_MODEL = dict(down_blocks=(1, 1), up_blocks=(1, 1), bottleneck_layers=1, growth_rate=4,
-                  first_conv_channels=8, feature_length=16)
-
 
 def _images(a):
   import numpy as np
@@ -37,7 +34,7 @@ def _child_jax(a):
   import ddl_jax  # noqa: F401
   from ddl_jax.model import FCDenseNet, init_variables
 
-  model = FCDenseNet(**(TINY_MODEL if a.tiny else {}))
+  model = FCDenseNet(**(C.TINY_MODEL if a.tiny else {}))
   variables = init_variables(model)
   x = jnp.asarray(_images(a))
   fwd = jax.jit(lambda v, x: model.apply(v, x, train=False))
@@ -56,7 +53,7 @@ def _child_torch(a):
   from _torch_ref import TorchFCDenseNet
 
   torch.set_num_threads(a.threads)
-  model = TorchFCDenseNet(**(TINY_MODEL if a.tiny else {})).eval()
+  model = TorchFCDenseNet(**(C.TINY_MODEL if a.tiny else {})).eval()
   x = torch.from_numpy(_images(a).transpose(0, 3, 1, 2).copy())
 
   def run():

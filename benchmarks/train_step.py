@@ -30,12 +30,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-TINY_MODEL = dict(down_blocks=(1, 1), up_blocks=(1, 1), bottleneck_layers=1, growth_rate=4,
-                  first_conv_channels=8, feature_length=16)
-
 
 def _model_kwargs(a):
-  return TINY_MODEL if a.tiny else {}
+  return C.TINY_MODEL if a.tiny else {}
 
 
 def _data(a):
@@ -99,21 +96,26 @@ def _build_jax(a):
                "conv_impl": ops.resolve_conv_impl(a.impl)}
 
 
-def _child_jax(a):
-  import numpy as np
-  run, info = _build_jax(a)
+def _timed_steps(run, a, **fields) -> dict:
+  """Two warm-up steps, then `a.repeats` timed steps under a peak-RSS probe."""
   b = a.batch
   run()
   run()
   with C.PeakRSS() as mem:
     t = C.time_calls(run, a.repeats, warmup=0)
+  return {**fields, "batch": b, "images_per_step": 2 * b, "time_s": t["median_s"],
+          "time_detail": t, "steps_per_s": 1.0 / t["median_s"],
+          "images_per_s": 2 * b / t["median_s"], "pairs_per_s": b / t["median_s"],
+          "peak_rss_mb": mem.peak_mb, "extra_peak_mb": mem.extra_mb}
+
+
+def _child_jax(a):
+  import numpy as np
+  run, info = _build_jax(a)
+  r = _timed_steps(run, a, impl="ddl_jax", conv_impl=info["conv_impl"])
   losses_seen = info["losses"]
-  return {"impl": "ddl_jax", "conv_impl": info["conv_impl"], "batch": b,
-          "images_per_step": 2 * b, "time_s": t["median_s"], "time_detail": t,
-          "steps_per_s": 1.0 / t["median_s"], "images_per_s": 2 * b / t["median_s"],
-          "pairs_per_s": b / t["median_s"], "peak_rss_mb": mem.peak_mb,
-          "extra_peak_mb": mem.extra_mb, "compile_s": info["compile_s"],
-          "loss_first": losses_seen[0], "finite": bool(np.isfinite(losses_seen).all())}
+  return r | {"compile_s": info["compile_s"], "loss_first": losses_seen[0],
+              "finite": bool(np.isfinite(losses_seen).all())}
 
 
 def _build_torch(a):
@@ -150,16 +152,8 @@ def _build_torch(a):
 def _child_torch(a):
   import numpy as np
   run, info = _build_torch(a)
-  b = a.batch
-  run()
-  run()
-  with C.PeakRSS() as mem:
-    t = C.time_calls(run, a.repeats, warmup=0)
-  return {"impl": "torch", "batch": b, "threads": a.threads, "images_per_step": 2 * b,
-          "time_s": t["median_s"], "time_detail": t, "steps_per_s": 1.0 / t["median_s"],
-          "images_per_s": 2 * b / t["median_s"], "pairs_per_s": b / t["median_s"],
-          "peak_rss_mb": mem.peak_mb, "extra_peak_mb": mem.extra_mb,
-          "finite": bool(np.isfinite(info["losses"]).all())}
+  r = _timed_steps(run, a, impl="torch", threads=a.threads)
+  return r | {"finite": bool(np.isfinite(info["losses"]).all())}
 
 
 def main(argv=None):
