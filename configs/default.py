@@ -34,6 +34,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.keep_checkpoints = 3
   c.image_every = 2_000
   c.progress = True
+  c.init_from = ""  # fine-tune: start from "pretrained", a .pt, a model dir or a workdir[@STEP]
   c.distributed = "auto"  # "auto": jax.distributed.initialize() when a cluster env is found
 
   c.model = ml_collections.ConfigDict(dict(

@@ -288,7 +288,7 @@ def flow_task(seq_dirs, methods=None, model_spec=None, workdir=None, gaps=(1, 5,
 def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int = 30,
              cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
              keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog",
-             max_keypoints: int = 0) -> dict:
+             max_keypoints: int = 0, subpixel: bool = True, threshold_scale="auto") -> dict:
   """Registered views, sparse points, track lengths (and pose error with ground truth).
 
   `rotation_error_deg` is the mean camera rotation error after aligning the estimated
@@ -299,6 +299,9 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   `colmap_preset="paper_dog"` runs COLMAP's SIFT with the paper's DoG settings (its
   defaults find almost no features on texture-scarce frames); `"default"` for COLMAP's.
   `max_keypoints` (> 0) keeps the strongest DoG keypoints per frame (all methods).
+  `subpixel` refines the learned descriptor's dense targets to sub-pixel precision;
+  `threshold_scale` sets COLMAP's pixel thresholds for every method ("auto": scaled to
+  the image size, "colmap": COLMAP's defaults; `ddl_jax.sfm.pixel_thresholds`).
   """
   from ddl_jax.sfm.pipeline import run_sfm
   methods = _check_methods("sfm", methods)
@@ -310,10 +313,10 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
     for m in methods:
       out = Path(workdir) / "sfm" / Path(sd).name / m
       kw = dict(window=window, seed=seed, num_threads=num_threads,
-                max_keypoints=int(max_keypoints) or None)
+                max_keypoints=int(max_keypoints) or None, threshold_scale=threshold_scale)
       if m == "ddl":
         st = run_sfm(sd, out, method="dense", describe_fn=fns["ddl"], keypoints=keypoints,
-                     grid_step=grid_step, cycle_threshold=cycle_threshold,
+                     grid_step=grid_step, cycle_threshold=cycle_threshold, subpixel=subpixel,
                      descriptor_tag=getattr(fns["ddl"], "descriptor_tag", None)
                      or getattr(model_spec, "__qualname__", str(model_spec)), **kw)
       else:

@@ -289,10 +289,56 @@ def dense_match_batched(desc_a, desc_b, points_a, cycle_threshold: float = 3.0,
               chunk_size, max_chunk_bytes, compute_dtype, pixel_block)
 
 
+def refine_subpixel(desc_a, desc_b, points_a, points_b) -> np.ndarray:
+  """Sub-pixel targets: a parabola through the responses around each integer match.
+
+  Args:
+    desc_a, desc_b: `(H, W, C)` descriptor maps; points_a `(N, 2)` (x, y) queries in A
+      (rounded to the pixel, as in `dense_match`); points_b `(N, 2)` integer (x, y)
+      targets in B (`dense_match`'s `points_b`).
+
+  Returns:
+    `(N, 2)` float32 (x, y): per axis, the vertex of the parabola through the query's
+    responses at target - 1, target, target + 1 (offsets clipped to +-0.5 px; none at the
+    image border or where the three responses are not peaked).
+  """
+  if getattr(desc_a, "ndim", None) != 3 or getattr(desc_b, "ndim", None) != 3:
+    raise ValueError(f"desc_a, desc_b must be (H, W, C), got {getattr(desc_a, 'shape', None)}, "
+                     f"{getattr(desc_b, 'shape', None)}")
+  pa = np.rint(np.asarray(points_a)).astype(np.int64).reshape(-1, 2)
+  pb = np.rint(np.asarray(points_b)).astype(np.int64).reshape(-1, 2)
+  if len(pa) != len(pb):
+    raise ValueError(f"points_a {pa.shape} and points_b {pb.shape} must have the same length")
+  h, w = desc_b.shape[:2]
+  check_points(pa, *desc_a.shape[:2], "points_a")
+  check_points(pb, h, w, "points_b")
+  out = pb.astype(np.float32)
+  if len(pa) == 0:
+    return out
+  # gather on the maps' own device (jax arrays stay there: only 5 descriptors per match move)
+  xp = jnp if isinstance(desc_b, jax.Array) or isinstance(desc_a, jax.Array) else np
+  q = xp.asarray(desc_a)[pa[:, 1], pa[:, 0]].astype(xp.float32)           # (N, C)
+  db = xp.asarray(desc_b)
+
+  def resp(dx, dy):
+    x, y = np.clip(pb[:, 0] + dx, 0, w - 1), np.clip(pb[:, 1] + dy, 0, h - 1)
+    return np.asarray(xp.einsum("nc,nc->n", q, db[y, x].astype(xp.float32)), np.float64)
+
+  r0 = resp(0, 0)
+  for axis, size in ((0, w), (1, h)):
+    step = (1, 0) if axis == 0 else (0, 1)
+    rm, rp = resp(-step[0], -step[1]), resp(*step)
+    curv = rm - 2 * r0 + rp
+    ok = (pb[:, axis] > 0) & (pb[:, axis] < size - 1) & (curv < 0)
+    off = np.where(ok, 0.5 * (rm - rp) / np.where(ok, curv, -1.0), 0.0)
+    out[:, axis] += np.clip(off, -0.5, 0.5).astype(np.float32)
+  return out
+
+
 def matching_flops(num_queries: int, height: int, width: int, channels: int) -> float:
   """Floating-point operations of the two matrix products of `dense_match`."""
   return 2 * 2.0 * num_queries * channels * height * width
 
 
-__all__ = ["dense_match", "dense_match_batched", "auto_chunk_size", "query_bucket",
+__all__ = ["dense_match", "dense_match_batched", "refine_subpixel", "auto_chunk_size", "query_bucket",
            "pixel_block_size", "matching_flops"]

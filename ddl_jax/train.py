@@ -97,6 +97,34 @@ def create_train_state(config, model: FCDenseNet | None = None) -> TrainState:
                     opt_state=tx.init(params), nan_skips=jnp.zeros((), jnp.int32))
 
 
+def init_from_model(state: TrainState, spec: str) -> TrainState:
+  """`state` with its params and batch statistics taken from a trained model (fine-tuning).
+
+  spec: anything `ddl_jax.evaluation.load_any_model` accepts ("pretrained", an original
+  `.pt`, a converted model dir, a training workdir[@STEP]). The step and the optimizer
+  state stay fresh (a new optimizer's state does not depend on the parameter values).
+  ConfigError naming `spec` when its variables do not fit `config.model`.
+  """
+  from ddl_jax.evaluation import load_any_model
+  _, variables = load_any_model(spec)
+  new = {}
+  for group in ("params", "batch_stats"):
+    ours = jax.tree_util.tree_flatten_with_path(getattr(state, group))
+    theirs = {jax.tree_util.keystr(k): v
+              for k, v in jax.tree_util.tree_flatten_with_path(variables.get(group, {}))[0]}
+    names = [jax.tree_util.keystr(k) for k, _ in ours[0]]
+    bad = [n for n, (_, v) in zip(names, ours[0])
+           if n not in theirs or np.shape(theirs[n]) != np.shape(v)]
+    extra = sorted(set(theirs) - set(names))
+    if bad or extra:
+      raise ConfigError(f"config.init_from: the {group} of {spec!r} do not fit config.model: "
+                        f"{len(bad)} missing or differently shaped (e.g. {group}{(bad or extra)[0]}), "
+                        f"{len(extra)} unexpected")
+    leaves = [jnp.asarray(theirs[n], v.dtype) for n, (_, v) in zip(names, ours[0])]
+    new[group] = jax.tree_util.tree_unflatten(ours[1], leaves)
+  return state.replace(params=new["params"], batch_stats=new["batch_stats"])
+
+
 # ----------------------------------------------------------------------------- steps
 
 def make_mesh(devices=None) -> Mesh:
@@ -412,6 +440,8 @@ def train_and_evaluate(config, workdir) -> dict:
   latest, best = _managers(workdir, config)
   start = 0
   try:
+    if latest.latest_step() is None and config.get("init_from"):
+      state = init_from_model(state, str(config.init_from))
     if latest.latest_step() is not None:
       start = int(latest.latest_step())
       abstract = jax.tree_util.tree_map(np.asarray, jax.device_get(state))

@@ -98,3 +98,47 @@ def test_bad_inputs(ref):
     ddl_jax.dense_match(f1[None], f2[None], pts)
   with pytest.raises(ValueError, match=r"\(N, 2\)"):
     ddl_jax.dense_match(f1, f2, pts[:, :1])
+
+
+def _quadratic_maps(h, w, x0, y0):
+  """desc_b (H, W, 5) and a query whose responses are -(x - x0)^2 - (y - y0)^2 + 100."""
+  ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+  desc_b = np.stack([np.ones_like(xs), xs, ys, xs ** 2, ys ** 2], -1)
+  q = np.array([100.0 - x0 ** 2 - y0 ** 2, 2 * x0, 2 * y0, -1.0, -1.0])
+  desc_a = np.zeros((h, w, 5))
+  desc_a[2, 3] = q
+  return desc_a.astype(np.float32), desc_b.astype(np.float32)
+
+
+@pytest.mark.parametrize("x0,y0", [(7.3, 4.8), (6.55, 5.0), (10.0, 3.45)])
+def test_refine_subpixel_recovers_a_quadratic_peak(x0, y0):
+  from ddl_jax.matching import refine_subpixel
+  desc_a, desc_b = _quadratic_maps(12, 16, x0, y0)
+  pa = np.array([[3, 2]])
+  pb = np.array([[int(np.floor(x0 + 0.5)), int(np.floor(y0 + 0.5))]])  # the integer arg-max
+  ref = refine_subpixel(desc_a, desc_b, pa, pb)
+  np.testing.assert_allclose(ref, [[x0, y0]], atol=1e-3)
+  assert ref.dtype == np.float32
+
+
+def test_refine_subpixel_leaves_borders_and_flat_responses():
+  from ddl_jax.matching import refine_subpixel
+  desc_a, desc_b = _quadratic_maps(12, 16, 0.3, 5.2)
+  ref = refine_subpixel(desc_a, desc_b, [[3, 2]], [[0, 5]])  # x at the border: no x offset
+  np.testing.assert_allclose(ref, [[0.0, 5.2]], atol=1e-3)
+  flat = np.ones((12, 16, 4), np.float32)
+  np.testing.assert_array_equal(refine_subpixel(flat, flat, [[3, 2]], [[5, 6]]), [[5, 6]])
+  assert refine_subpixel(flat, flat, np.zeros((0, 2)), np.zeros((0, 2))).shape == (0, 2)
+  with pytest.raises(ValueError, match="points_b"):
+    refine_subpixel(flat, flat, [[3, 2]], [[16, 2]])
+  with pytest.raises(ValueError, match="same length"):
+    refine_subpixel(flat, flat, [[3, 2]], [[1, 2], [2, 2]])
+
+
+def test_refine_subpixel_same_on_device_arrays():
+  import jax.numpy as jnp
+  from ddl_jax.matching import refine_subpixel
+  desc_a, desc_b = _quadratic_maps(12, 16, 7.3, 4.8)
+  ref = refine_subpixel(desc_a, desc_b, [[3, 2]], [[7, 5]])
+  dev = refine_subpixel(jnp.asarray(desc_a), jnp.asarray(desc_b), [[3, 2]], [[7, 5]])
+  np.testing.assert_allclose(dev, ref, atol=1e-5)

@@ -84,6 +84,10 @@ def test_oracle_dense_sfm_registers_all_frames(oracle_run):
                 "rotation_error_deg", "translation_error"):
         assert saved[key] == pytest.approx(st[key])
     assert len(sfm.evaluate.read_ply_xyz(out / "points.ply")) == st["points"]
+    # COLMAP's pixel thresholds scaled to the 128 px frames (128 / 640 of the defaults)
+    assert saved["params"]["threshold_scale"] == "auto"
+    assert saved["params"]["mapper_options"]["mapper.abs_pose_max_error"] == pytest.approx(12.0 * 128 / 640)
+    assert saved["params"]["verification_options"]["ransac.max_error"] == pytest.approx(4.0 * 128 / 640)
     overlay = cv2.imread(str(out / "reprojection.png"))
     assert overlay is not None and overlay.shape[0] >= 96
     print(f"oracle dense run: {st['_wall']:.1f}s, timings {st['timings']}")
@@ -456,3 +460,79 @@ def test_run_sfm_with_model_and_variables(toy_seq, tmp_path, request):
     assert st["total"] == 8 and st["database"]["matched_pairs"] > 0
     with h5py.File(tmp_path / "model" / "dense_matches.h5", "r") as f:
         assert f.attrs["described_frames"] == 8  # each frame described once
+
+
+def _project(seq_dir, i, j, points):
+    """Ground-truth location in frame j of frame i's pixels `points` (N, 2) int (x, y)."""
+    from ddl_jax.sfm.toy import world_points
+
+    gt = np.load(os.path.join(seq_dir, "ground_truth.npz"))
+    world, _ = world_points(seq_dir, i)
+    xyz = world[points[:, 1], points[:, 0]]
+    cam = xyz @ gt["cam_from_world"][j][:, :3].T + gt["cam_from_world"][j][:, 3]
+    uv = cam @ gt["K"].T
+    return uv[:, :2] / uv[:, 2:]
+
+
+def test_subpixel_dense_targets_are_closer_to_the_truth(toy_seq, tmp_path):
+    names = sfm.list_images(toy_seq)
+    kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="dog", max_keypoints=600)
+    pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
+    kw = dict(describe_fn=oracle_describe_fn(toy_seq), match_fn=sfm.numpy_dense_match, descriptor_tag="oracle")
+    raw_i = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "int.h5", **kw)
+    raw_s = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "sub.h5", subpixel=True, **kw)
+    with h5py.File(raw_s, "r") as f:
+        assert bool(f.attrs["subpixel"])
+    err_i, err_s = [], []
+    ri = {(r["name0"], r["name1"]): r for r in sfm.read_raw_matches(raw_i)}
+    for r in sfm.read_raw_matches(raw_s):
+        a = ri[(r["name0"], r["name1"])]
+        np.testing.assert_array_equal(a["points0"], r["points0"])  # same kept matches
+        assert r["points1"].dtype == np.float32 and a["points1"].dtype == np.int32
+        np.testing.assert_array_less(np.abs(r["points1"] - a["points1"]), 0.5 + 1e-6)
+        truth = _project(toy_seq, names.index(r["name0"]), names.index(r["name1"]), r["points0"])
+        err_i.append(np.linalg.norm(a["points1"] - truth, axis=1))
+        err_s.append(np.linalg.norm(r["points1"] - truth, axis=1))
+    err_i, err_s = np.concatenate(err_i), np.concatenate(err_s)
+    good = err_i < 2
+    assert good.sum() > 1000
+    assert np.median(err_s[good]) < 0.8 * np.median(err_i[good])
+    # the database keeps the sub-pixel locations (means of what fell into a pixel) and still chains tracks
+    db = sfm.build_database(toy_seq, kp, raw_s, tmp_path / "db" / "database.db")
+    with h5py.File(tmp_path / "db" / "features.h5", "r") as f:
+        k = f[names[1]]["keypoints"][()]
+    assert np.mean(k != np.rint(k)) > 0.3
+    assert max(_tracks_from_db(db)) >= 4
+
+
+def test_merge_points_average():
+    a = np.array([[2.0, 3.0], [6.0, 1.0]])
+    b = np.array([[2.3, 3.2], [1.9, 2.7], [8.6, 8.9]])
+    kps, (ia, ib) = sfm.merge_points([a, b], (10, 10), quantize=True, average=True)
+    np.testing.assert_allclose(kps, [[6, 1], [(2 + 2.3 + 1.9) / 3, (3 + 3.2 + 2.7) / 3], [8.6, 8.9]], rtol=1e-6)
+    assert ia.tolist() == [1, 0] and ib.tolist() == [1, 1, 2]
+
+
+def test_pixel_thresholds_scale_colmaps_defaults():
+    ver, mapping = sfm.pixel_thresholds((1080, 1920))
+    tv, inc = pycolmap.TwoViewGeometryOptions(), pycolmap.IncrementalPipelineOptions()
+
+    def get(obj, key):
+        for part in key.split("."):
+            obj = getattr(obj, part)
+        return obj
+
+    for key, value in ver.items():  # from 640 px up: COLMAP's own defaults
+        assert value == pytest.approx(get(tv, key))
+    for key, value in mapping.items():
+        assert value == pytest.approx(get(inc, key))
+    ver, mapping = sfm.pixel_thresholds((128, 160))
+    assert ver == {"ransac.max_error": pytest.approx(get(tv, "ransac.max_error") / 4)}
+    assert mapping["mapper.abs_pose_max_error"] == pytest.approx(get(inc, "mapper.abs_pose_max_error") / 4)
+    assert sfm.pixel_thresholds((128, 160), "colmap") == ({}, {})
+    assert sfm.pixel_thresholds((128, 160), 0.5)[0]["ransac.max_error"] == pytest.approx(get(tv, "ransac.max_error") / 2)
+    with pytest.raises(ValueError, match="scale"):
+        sfm.pixel_thresholds((128, 160), -1)
+    # every override names a real option
+    sfm.mapper_options(overrides=mapping)
+    sfm.mapping.two_view_options(overrides=ver)

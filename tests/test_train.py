@@ -194,3 +194,26 @@ def test_bad_config_fails_before_compile(synth_root, tmp_path, monkeypatch, key,
   with pytest.raises(T.ConfigError, match=match.replace("(", r"\(").replace(")", r"\)")):
     T.train_and_evaluate(c, tmp_path)
   assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_init_from_copies_a_trained_model_and_rejects_a_mismatched_one(synth_root, quick_run, tmp_path,
+                                                                      monkeypatch):
+  ref_wd, _ = quick_run
+  _, ref = T.load_checkpoint_variables(ref_wd)
+  state = T.create_train_state(quick_config(synth_root, seed=7))
+  new = T.init_from_model(state, str(ref_wd))
+  for group in ("params", "batch_stats"):
+    a = jax.tree_util.tree_leaves(getattr(new, group))
+    b = jax.tree_util.tree_leaves(ref[group])
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+             zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(new.params)))
+  assert int(new.step) == 0
+  # a model with another descriptor length: clear error, before anything is compiled
+  c = quick_config(synth_root, init_from=str(ref_wd))
+  c.model.feature_length = 8
+  monkeypatch.setattr(T, "make_train_step", lambda *a: pytest.fail("compiled despite bad init_from"))
+  with pytest.raises(T.ConfigError, match=r"config.init_from: the params of .* do not fit config.model"):
+    T.train_and_evaluate(c, tmp_path / "wd")

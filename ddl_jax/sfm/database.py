@@ -5,7 +5,9 @@ matched into it, quantised to the pixel (when `quantize`) and de-duplicated: a p
 is a target of several source frames, or also a source keypoint, becomes one keypoint,
 so COLMAP's correspondence graph chains matches into tracks spanning many views
 (without it, target locations of different pairs stay distinct keypoints and tracks
-cannot grow through the target frames). Keypoints are written with +0.5 (COLMAP's
+cannot grow through the target frames). With sub-pixel dense targets (raw file attribute
+`subpixel`), a merged keypoint lies at the mean of the locations that fell into its pixel
+(source keypoints counted at their pixel centre, where they were matched from). Keypoints are written with +0.5 (COLMAP's
 pixel-corner origin). Per pair, matches become keypoint index pairs and are made
 one-to-one: exact duplicates are dropped and of several matches sharing a keypoint only
 the best-scoring one is kept ("many-to-one removal").
@@ -37,7 +39,7 @@ STAGE = "database"
 
 
 def merge_points(point_sets: list[np.ndarray], shape: tuple[int, int], quantize: bool = True,
-                 merge: bool = True):
+                 merge: bool = True, average: bool = False):
     """Union of point sets of one image -> (keypoints (K, 2) float32, [index arrays]).
 
     point_sets: list of (M_s, 2) (x, y) arrays. quantize rounds to the nearest pixel (clipped
@@ -45,6 +47,8 @@ def merge_points(point_sets: list[np.ndarray], shape: tuple[int, int], quantize:
     Returns the unique points (sorted by 1D location l = x + y W when quantised) and, per
     input set, the (M_s,) index of each of its points in them. merge=False (ablation) keeps
     every occurrence as its own keypoint (each pair's points stay separate).
+    average=True (with quantize) places each merged keypoint at the mean of the points that
+    fell into its pixel instead of the pixel centre (sub-pixel dense targets).
     """
     h, w = shape
     sizes = [len(p) for p in point_sets]
@@ -59,7 +63,15 @@ def merge_points(point_sets: list[np.ndarray], shape: tuple[int, int], quantize:
         q[:, 1] = np.clip(q[:, 1], 0, h - 1)
         loc = q[:, 1] * w + q[:, 0]
         uniq, inv = np.unique(loc, return_inverse=True)
-        kps = np.stack([uniq % w, uniq // w], 1).astype(np.float32)
+        kps = np.stack([uniq % w, uniq // w], 1).astype(np.float64)
+        if average and len(allp):
+            inv1 = inv.reshape(-1)
+            cnt = np.bincount(inv1, minlength=len(uniq))
+            for c in range(2):
+                kps[:, c] = np.bincount(inv1, weights=allp[:, c], minlength=len(uniq)) / cnt
+            kps[:, 0] = np.clip(kps[:, 0], 0, w - 1)
+            kps[:, 1] = np.clip(kps[:, 1], 0, h - 1)
+        kps = kps.astype(np.float32)
     else:
         a32 = allp.astype(np.float32)
         kps, inv = np.unique(a32, axis=0, return_inverse=True)
@@ -135,6 +147,7 @@ def build_database(seq_dir, keypoints_path, raw_matches_path, db_path, features_
     names = list_images(seq, allow_gaps=allow_gaps)
     with h5py.File(raw_matches_path, "r") as f:
         kind = f.attrs.get("kind", "dense")
+        subpixel = bool(f.attrs.get("subpixel", False))
     if quantize is None:
         quantize = kind == "dense"
     shape = image_size(seq, names)
@@ -160,7 +173,9 @@ def build_database(seq_dir, keypoints_path, raw_matches_path, db_path, features_
         for n in names:
             if n not in kf:
                 raise SfMInputError(f"keypoints file {keypoints_path} has no image {n}")
-            sets[n].append(kf[n]["keypoints"][()])
+            kp = kf[n]["keypoints"][()]
+            # sub-pixel dense targets: a source keypoint was matched from its pixel centre
+            sets[n].append(np.rint(kp) if subpixel and quantize else kp)
     slots = []
     for r in raw:
         slots.append((len(sets[r["name0"]]), len(sets[r["name1"]])))
@@ -168,7 +183,7 @@ def build_database(seq_dir, keypoints_path, raw_matches_path, db_path, features_
         sets[r["name1"]].append(r["points1"])
     keypoints, indices = {}, {}
     for n in progress(names, desc="database: keypoints"):
-        keypoints[n], indices[n] = merge_points(sets[n], shape, quantize, merge)
+        keypoints[n], indices[n] = merge_points(sets[n], shape, quantize, merge, average=subpixel)
     # per unordered pair: index pairs, merged over both directions, made one-to-one
     per_pair: dict[tuple[str, str], list] = {}
     for r, (s0, s1) in zip(raw, slots):

@@ -9,7 +9,8 @@ float16 by default (numpy or device arrays alike).
 
 Raw matches file (HDF5, "dense_matches.h5"; also written by the SIFT baseline): one group
 per pair at hloc's pair name '{name0}/{name1}' with
-  points0 (M, 2) source (x, y), points1 (M, 2) target (x, y)   (int32 dense, float32 SIFT)
+  points0 (M, 2) source (x, y), points1 (M, 2) target (x, y)   (int32 dense, float32 SIFT
+        and dense with subpixel=True: targets refined by `ddl_jax.matching.refine_subpixel`)
   scores (M,) float32, cycle_error (M,) float32 (dense only)
   attrs: name0, name1, n_query, n_valid (cycle-consistent), inlier_ratio = n_valid / n_query
 and file attributes: format version, kind ('dense' | 'sift'), params_sha1 (full params in
@@ -252,7 +253,7 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
                 describe_batch_size: int = 4, cache_size: int | None = None,
                 storage_dtype="float16", match_dtype=None, adaptive: bool = False,
                 adaptive_max_extra: int = 30, point_bucket: int = 512, match_kwargs: dict | None = None,
-                descriptor_tag: str | None = None, allow_gaps: bool = False,
+                descriptor_tag: str | None = None, subpixel: bool = False, allow_gaps: bool = False,
                 overwrite: bool = False) -> Path:
     """Stage 3: dense matches of every pair -> raw matches HDF5 (layout in the module docs).
 
@@ -266,6 +267,9 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
     half-written file pair by pair; skips when done. Descriptors are passed to the matcher
     in `storage_dtype` unless `match_dtype` is given (ddl_jax.dense_match casts to its
     compute dtype inside the jitted program; the numpy reference casts to float32).
+    subpixel=True refines each kept target to sub-pixel precision (a parabola through the
+    source descriptor's responses around it, `ddl_jax.matching.refine_subpixel`) and
+    stores points1 as float32.
     """
     seq, out_path = Path(seq_dir), Path(out_path)
     names = list_images(seq, allow_gaps=allow_gaps)
@@ -279,6 +283,8 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
                   adaptive_max_extra=adaptive_max_extra if adaptive else None,
                   descriptor=tag, match_kwargs=match_kwargs or {},
                   keypoints=upstream_params(keypoints_path), pairs=[list(p) for p in pairs])
+    if subpixel:  # only when on, so outputs of earlier versions stay valid
+        params["subpixel"] = True
     if is_done(out_path, STAGE, params, overwrite):
         return out_path
     remove_output(out_path)
@@ -320,11 +326,17 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
             stack_a = _stack([desc_a] * len(full))
             res = match_batched_fn(stack_a, stack_b, np.broadcast_to(padded, (len(full),) + padded.shape), **kw)
             res = {k: np.asarray(v) for k, v in res.items()}
-            return [{k: v[b, :n] for k, v in res.items()} for b in range(p)]
-        outs = []
-        for d_b in descs_b:
-            res = match_fn(desc_a, d_b, padded, **kw)
-            outs.append({k: np.asarray(v)[:n] for k, v in res.items()})
+            outs = [{k: v[b, :n] for k, v in res.items()} for b in range(p)]
+        else:
+            outs = []
+            for d_b in descs_b:
+                res = match_fn(desc_a, d_b, padded, **kw)
+                outs.append({k: np.asarray(v)[:n] for k, v in res.items()})
+        if subpixel:
+            from ddl_jax.matching import refine_subpixel  # numpy and jax arrays alike
+
+            for out, d_b in zip(outs, descs_b):
+                out["points_b_subpixel"] = refine_subpixel(desc_a, d_b, pts, out["points_b"])
         return outs
 
     def keep(i: int, res: dict | None) -> tuple[dict, dict]:
@@ -342,7 +354,8 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
         inside[inside] = tgt_mask[pb[inside, 1], pb[inside, 0]]
         sel = valid & inside
         ratio = float(valid.mean()) if len(valid) else 0.0
-        return (dict(points0=pts[sel].astype(np.int32), points1=pb[sel].astype(np.int32),
+        p1 = res["points_b_subpixel"][sel].astype(np.float32) if subpixel else pb[sel].astype(np.int32)
+        return (dict(points0=pts[sel].astype(np.int32), points1=p1,
                      scores=res["score"][sel].astype(np.float32),
                      cycle_error=res["cycle_error"][sel].astype(np.float32)),
                 dict(n_query=len(pts), n_valid=int(valid.sum()), inlier_ratio=ratio))
@@ -351,6 +364,7 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
     f = _open_partial(partial, params)
     f.attrs["kind"] = "dense"
     f.attrs["cycle_threshold"] = cycle_threshold
+    f.attrs["subpixel"] = bool(subpixel)
     n_pairs = 0
     try:
         bar = progress(total=len(pairs), desc="dense matching", unit="pair")

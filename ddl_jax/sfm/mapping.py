@@ -7,6 +7,12 @@
   (no focal / principal point / extra-parameter refinement in BA or absolute pose). All
   models go to OUT/models/<k>; the largest (most registered images, then most points) is
   copied to OUT/sparse.
+* Pixel thresholds: COLMAP's defaults (RANSAC 4 px, absolute pose 12 px, reprojection
+  filters 4 px) are meant for photographs of a thousand pixels and more. `pixel_thresholds`
+  scales them with the image size: by max(H, W) / 640 below 640 px (so 1 px RANSAC and
+  reprojection, 3 px absolute pose at 160 px), unchanged from 640 px up. Chosen on
+  development sequences (synthetic seeds 6000-6003), where at 128x160 it lowered the
+  rotation error of both dense and SIFT reconstructions and kept every view registered.
 """
 
 from __future__ import annotations
@@ -18,6 +24,17 @@ from .common import (SfMInputError, colmap_log_level, is_done, logger, progress,
                      remove_output, write_stamp)
 from .database import check_database, database_summary, open_database
 from .dense import upstream_params
+
+#: COLMAP's default pixel thresholds: option -> default, per options object
+COLMAP_PIXEL_THRESHOLDS = {
+    "verification": {"ransac.max_error": 4.0},
+    "mapping": {"mapper.init_max_error": 4.0, "mapper.abs_pose_max_error": 12.0,
+                "mapper.filter_max_reproj_error": 4.0,
+                "triangulation.merge_max_reproj_error": 4.0,
+                "triangulation.complete_max_reproj_error": 4.0},
+}
+#: image size (longest side, px) from which COLMAP's pixel thresholds are used unchanged
+REFERENCE_SIZE = 640
 
 VERIFY_STAGE = "verification"
 MAP_STAGE = "mapping"
@@ -34,6 +51,23 @@ def _set_fields(obj, overrides: dict | None, what: str):
             raise ValueError(f"{what} has no option {key!r}")
         setattr(target, parts[-1], value)
     return obj
+
+
+def pixel_thresholds(shape: tuple[int, int], scale="auto") -> tuple[dict, dict]:
+    """(verification, mapping) overrides of COLMAP's pixel thresholds for (H, W) images.
+
+    scale: "auto" = min(1, max(H, W) / REFERENCE_SIZE); a number multiplies the defaults;
+    None or "colmap" keeps COLMAP's defaults (empty overrides).
+    """
+    if scale is None or scale == "colmap":
+        return {}, {}
+    if scale == "auto":
+        scale = min(1.0, max(shape) / REFERENCE_SIZE)
+    scale = float(scale)
+    if not scale > 0:
+        raise ValueError(f"pixel threshold scale must be > 0, 'auto' or 'colmap', got {scale}")
+    return tuple({k: v * scale for k, v in COLMAP_PIXEL_THRESHOLDS[g].items()}
+                 for g in ("verification", "mapping"))
 
 
 def two_view_options(seed: int = 0, num_threads: int = 2, overrides: dict | None = None):

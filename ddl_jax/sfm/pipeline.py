@@ -28,7 +28,7 @@ from .database import build_database, database_summary
 from .dense import match_dense
 from .evaluate import export_ply, reconstruction_stats, save_reprojection_overlay
 from .keypoints import extract_keypoints
-from .mapping import load_model, run_mapping, verify_database
+from .mapping import load_model, pixel_thresholds, run_mapping, verify_database
 from .pairs import make_pairs
 from .sift import colmap_sift_database, dense_sift_describe_fn, match_sift
 
@@ -66,10 +66,11 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
             intrinsics="auto", refine_intrinsics: bool = False, mask_margin: int = 3,
             max_keypoints: int | None = None, pair_batch_size: int = 4, describe_batch_size: int = 4,
             storage_dtype="float16", point_bucket: int = 512, match_kwargs: dict | None = None,
-            cache_size: int | None = None, descriptor_tag: str | None = None, sift_ratio: float | None = None,
+            cache_size: int | None = None, descriptor_tag: str | None = None, subpixel: bool = False,
+            sift_ratio: float | None = None,
             colmap_matcher: str = "sequential", colmap_preset: str = "default",
             colmap_extraction: dict | None = None, verification_options: dict | None = None,
-            mapper_options: dict | None = None, export: bool = True, overlay_image: str | None = None,
+            mapper_options: dict | None = None, threshold_scale="auto", export: bool = True, overlay_image: str | None = None,
             allow_gaps: bool = False, verbose: bool = False, overwrite: bool = False) -> dict:
     """Run every stage of `method` on SEQ, write OUT/stats.json and return the stats dict.
 
@@ -80,11 +81,14 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     'sparse', 'none' (estimated), or a pycolmap.Camera; known intrinsics are held constant
     unless refine_intrinsics. mapper_options / verification_options: dotted-name overrides
     of IncrementalPipelineOptions / TwoViewGeometryOptions (e.g.
-    {'mapper.init_min_tri_angle': 8.0}, {'ransac.max_num_trials': 2000}). Dense-matching
+    {'mapper.init_min_tri_angle': 8.0}, {'ransac.max_num_trials': 2000}); they win over
+    the pixel thresholds that `threshold_scale` sets for every method ("auto": COLMAP's
+    defaults scaled to the image size, see `mapping.pixel_thresholds`; "colmap": unscaled). Dense-matching
     knobs (pair_batch_size, describe_batch_size, storage_dtype, point_bucket, cache_size,
     match_kwargs e.g. {'compute_dtype': 'bfloat16'}) go to `match_dense`; colmap_* to
     `colmap_sift_database`. descriptor_tag names the descriptor in the stage stamps (pass
-    the checkpoint name: a new model with the same tag reuses old matches).
+    the checkpoint name: a new model with the same tag reuses old matches). subpixel=True
+    refines the dense targets to sub-pixel precision (`match_dense`).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -96,6 +100,9 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     shape = image_size(seq, names)
     camera = _resolve_camera(intrinsics, seq, shape)
     fix = camera is not None and not refine_intrinsics
+    scaled_v, scaled_m = pixel_thresholds(shape, threshold_scale)
+    verification_options = {**scaled_v, **(verification_options or {})} or None
+    mapper_options = {**scaled_m, **(mapper_options or {})} or None
     timings: dict[str, float] = {}
 
     def timed(stage, fn, *a, **kw):
@@ -133,7 +140,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
                         describe_batch_size=describe_batch_size, storage_dtype=storage_dtype,
                         point_bucket=point_bucket, match_kwargs=match_kwargs, cache_size=cache_size,
                         adaptive=adaptive, adaptive_max_extra=adaptive_max_extra,
-                        descriptor_tag=descriptor_tag, allow_gaps=allow_gaps, overwrite=overwrite)
+                        descriptor_tag=descriptor_tag, subpixel=subpixel, allow_gaps=allow_gaps,
+                        overwrite=overwrite)
         timed("database", build_database, seq, kp, raw, db, out / "features.h5", out / "matches.h5",
               camera=camera, allow_gaps=allow_gaps, overwrite=overwrite)
         timed("verification", verify_database, db, seed=seed, num_threads=num_threads,
@@ -155,7 +163,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
                            num_threads=num_threads, intrinsics_fixed=fix,
                            camera=None if camera is None else dict(model=camera.model_name,
                                                                    params=list(camera.params)),
-                           descriptor_tag=descriptor_tag, mapper_options=mapper_options,
+                           descriptor_tag=descriptor_tag, subpixel=subpixel, threshold_scale=threshold_scale,
+                           mapper_options=mapper_options,
                            verification_options=verification_options)
     (out / "stats.json").write_text(json.dumps(stats, indent=1, default=str))
     logger.info("%s on %s: %d/%d registered, %d points, track %.2f", method, seq, stats["registered"],
