@@ -288,7 +288,7 @@ def flow_task(seq_dirs, methods=None, model_spec=None, workdir=None, gaps=(1, 5,
 def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int = 30,
              cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
              keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog",
-             max_keypoints: int = 0, subpixel: bool = True, threshold_scale="auto") -> dict:
+             max_keypoints: int = 0, subpixel: bool = False, threshold_scale="auto") -> dict:
   """Registered views, sparse points, track lengths (and pose error with ground truth).
 
   `rotation_error_deg` is the mean camera rotation error after aligning the estimated

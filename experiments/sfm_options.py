@@ -1,0 +1,75 @@
+"""SfM settings study on development sequences (never the evaluation seeds 5000-5002).
+
+  python experiments/sfm_options.py --seeds 6000,6001,6002,6003 --out /work/scratch/dev \\
+      --methods dense,sift --variants colmap,auto,auto_subpixel
+
+Renders each held-out synthetic sequence as the demo does (20 frames, 128x160), runs
+`ddl_jax.sfm.run_sfm` for every method and variant with the shipped model, and prints one
+row per run: registered views, sparse points, rotation error (deg, after the best global
+rotation) and the median / worst consecutive-pair relative rotation error. Variants share
+the matches where they can (only the changed stages rerun). This is how the pipeline's
+`threshold_scale="auto"` default was chosen (README, "Evaluation").
+"""
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from relative_rotations import consecutive_errors  # noqa: E402
+
+VARIANTS = {  # name -> run_sfm keyword arguments
+    "colmap": dict(threshold_scale="colmap"),          # COLMAP's pixel thresholds
+    "auto": dict(threshold_scale="auto"),              # scaled to the image size (default)
+    "auto_subpixel": dict(threshold_scale="auto", subpixel=True),
+    "auto_window30": dict(threshold_scale="auto", window=30),
+}
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("--seeds", default="6000,6001,6002,6003")
+  p.add_argument("--methods", default="dense,sift")
+  p.add_argument("--variants", default="colmap,auto")
+  p.add_argument("--model", default="pretrained")
+  p.add_argument("--out", type=Path, default=Path("dev_sfm"))
+  args = p.parse_args(argv)
+  from ddl_jax import demo
+  from ddl_jax.evaluation import describe_fns
+  from ddl_jax.sfm.pipeline import run_sfm
+  seeds = [int(s) for s in args.seeds.split(",")]
+  if any(5000 <= s <= 5002 for s in seeds):
+    raise SystemExit("seeds 5000-5002 are the evaluation sequences: choose others")
+  methods, variants = args.methods.split(","), args.variants.split(",")
+  fns = describe_fns(["ddl"], args.model) if "dense" in methods else {}
+  rows = ["| seed | method | variant | registered | points | rotation error | rel. median | rel. worst |",
+          "|---:|---|---|---:|---:|---:|---:|---:|"]
+  for seed in seeds:
+    seq = demo._sequence(args.out, seed, 20, 128, 160)
+    for m in methods:
+      for v in variants:
+        kw = dict(window=8, seed=0, num_threads=2, **VARIANTS[v])
+        tag = "".join(f"_{k}{val}" for k, val in sorted(kw.items())
+                      if k in ("subpixel", "window") and val not in (False, 8))
+        out = args.out / f"sfm{seed}" / (m + tag)
+        if m == "dense":
+          st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"],
+                       descriptor_tag=fns["ddl"].descriptor_tag, **kw)
+        else:
+          kw.pop("subpixel", None)
+          st = run_sfm(seq, out, method=m, colmap_preset="paper_dog", **kw)
+        try:
+          names, errs = consecutive_errors(seq, out / "sparse")
+          rel = f"{np.median(errs):.2f} | {max(errs):.2f}"
+        except (OSError, ValueError):
+          rel = "- | -"
+        row = (f"| {seed} | {m} | {v} | {st['registered']}/{st['total']} | {st['points']} | "
+               f"{st.get('rotation_error_deg_rotation_aligned', float('nan')):.2f} | {rel} |")
+        rows.append(row)
+        print(row, flush=True)
+  print("\n".join(rows))
+
+
+if __name__ == "__main__":
+  main()
