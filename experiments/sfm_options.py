@@ -24,6 +24,8 @@ VARIANTS = {  # name -> run_sfm keyword arguments
     "auto": dict(threshold_scale="auto"),              # scaled to the image size (default)
     "auto_subpixel": dict(threshold_scale="auto", subpixel=True),
     "auto_window30": dict(threshold_scale="auto", window=30),
+    "auto_bidirectional": dict(threshold_scale="auto", bidirectional=True),
+    "auto_window4": dict(threshold_scale="auto", window=4),
 }
 
 
@@ -49,15 +51,16 @@ def main(argv=None):
     seq = demo._sequence(args.out, seed, 20, 128, 160)
     for m in methods:
       for v in variants:
-        kw = dict(window=8, seed=0, num_threads=2, **VARIANTS[v])
+        kw = {"window": 8, "seed": 0, "num_threads": 2, **VARIANTS[v]}
         tag = "".join(f"_{k}{val}" for k, val in sorted(kw.items())
-                      if k in ("subpixel", "window") and val not in (False, 8))
+                      if k in ("subpixel", "window", "bidirectional") and val not in (False, 8))
         out = args.out / f"sfm{seed}" / (m + tag)
         if m == "dense":
           st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"],
                        descriptor_tag=fns["ddl"].descriptor_tag, **kw)
         else:
           kw.pop("subpixel", None)
+          kw.pop("bidirectional", None)
           st = run_sfm(seq, out, method=m, colmap_preset="paper_dog", **kw)
         try:
           names, errs = consecutive_errors(seq, out / "sparse")

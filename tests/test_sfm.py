@@ -536,3 +536,18 @@ def test_pixel_thresholds_scale_colmaps_defaults():
     # every override names a real option
     sfm.mapper_options(overrides=mapping)
     sfm.mapping.two_view_options(overrides=ver)
+
+
+def test_bidirectional_pairs_merge_into_one_database_pair(toy_seq, tmp_path):
+    names = sfm.list_images(toy_seq)
+    fwd = sfm.read_pairs(sfm.make_pairs(names, tmp_path / "f.txt", window=2), names)
+    both = sfm.read_pairs(sfm.make_pairs(names, tmp_path / "b.txt", window=2, bidirectional=True), names)
+    assert sorted(both) == sorted(fwd + [(j, i) for i, j in fwd]) and len(fwd) == 13
+    kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="dog", max_keypoints=300)
+    raw = sfm.match_dense(toy_seq, kp, tmp_path / "b.txt", tmp_path / "raw.h5",
+                          describe_fn=oracle_describe_fn(toy_seq), match_fn=sfm.numpy_dense_match,
+                          descriptor_tag="oracle")
+    assert len(sfm.read_raw_matches(raw)) == 26
+    db = sfm.build_database(toy_seq, kp, raw, tmp_path / "db" / "database.db")
+    summary = sfm.database_summary(db)
+    assert summary["matched_pairs"] == 13  # both directions of a pair: one COLMAP pair

@@ -47,12 +47,22 @@ def read_pairs(path, names: list[str]) -> list[tuple[int, int]]:
     return out
 
 
-def make_pairs(names: list[str], out_path, window: int = 30, overwrite: bool = False) -> Path:
-    """Stage 2: write the in-window pairs of the frames `names` to `out_path` (skips if done)."""
+def make_pairs(names: list[str], out_path, window: int = 30, bidirectional: bool = False,
+               overwrite: bool = False) -> Path:
+    """Stage 2: write the in-window pairs of the frames `names` to `out_path` (skips if done).
+
+    bidirectional=True also lists each pair reversed (j, i), so the dense matcher matches
+    the later frame's keypoints back into the earlier frame too.
+    """
     params = dict(window=window, names=list(names))
+    if bidirectional:  # only when on, so earlier outputs stay valid
+        params["bidirectional"] = True
     if is_done(out_path, STAGE, params, overwrite):
         return Path(out_path)
-    write_pairs(out_path, names, temporal_pairs(len(names), window))
+    pairs = temporal_pairs(len(names), window)
+    if bidirectional:
+        pairs = sorted(pairs + [(j, i) for i, j in pairs])
+    write_pairs(out_path, names, pairs)
     write_stamp(out_path, STAGE, params)
     return Path(out_path)
 

@@ -67,6 +67,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
             max_keypoints: int | None = None, pair_batch_size: int = 4, describe_batch_size: int = 4,
             storage_dtype="float16", point_bucket: int = 512, match_kwargs: dict | None = None,
             cache_size: int | None = None, descriptor_tag: str | None = None, subpixel: bool = False,
+            bidirectional: bool = False,
             sift_ratio: float | None = None,
             colmap_matcher: str = "sequential", colmap_preset: str = "default",
             colmap_extraction: dict | None = None, verification_options: dict | None = None,
@@ -88,7 +89,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     match_kwargs e.g. {'compute_dtype': 'bfloat16'}) go to `match_dense`; colmap_* to
     `colmap_sift_database`. descriptor_tag names the descriptor in the stage stamps (pass
     the checkpoint name: a new model with the same tag reuses old matches). subpixel=True
-    refines the dense targets to sub-pixel precision (`match_dense`).
+    refines the dense targets to sub-pixel precision (`match_dense`); bidirectional=True
+    matches every dense pair in both directions (`make_pairs`).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -123,7 +125,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
         kp = timed("keypoints", extract_keypoints, seq, out / "keypoints.h5", method=kp_method,
                    grid_step=grid_step, mask_margin=mask_margin, max_keypoints=max_keypoints,
                    allow_gaps=allow_gaps, overwrite=overwrite)
-        pairs = timed("pairs", make_pairs, names, out / "pairs.txt", window=window, overwrite=overwrite)
+        pairs = timed("pairs", make_pairs, names, out / "pairs.txt", window=window,
+                      bidirectional=bidirectional and method != "sift", overwrite=overwrite)
         if method == "sift":
             raw = timed("matching", match_sift, seq, kp, pairs, out / "sift_matches.h5", ratio=sift_ratio,
                         allow_gaps=allow_gaps, overwrite=overwrite)
@@ -163,7 +166,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
                            num_threads=num_threads, intrinsics_fixed=fix,
                            camera=None if camera is None else dict(model=camera.model_name,
                                                                    params=list(camera.params)),
-                           descriptor_tag=descriptor_tag, subpixel=subpixel, threshold_scale=threshold_scale,
+                           descriptor_tag=descriptor_tag, subpixel=subpixel, bidirectional=bidirectional,
+                           threshold_scale=threshold_scale,
                            mapper_options=mapper_options,
                            verification_options=verification_options)
     (out / "stats.json").write_text(json.dumps(stats, indent=1, default=str))
