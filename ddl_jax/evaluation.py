@@ -285,6 +285,10 @@ def flow_task(seq_dirs, methods=None, model_spec=None, workdir=None, gaps=(1, 5,
 
 # ----------------------------------------------------------------------------- SfM
 
+#: COLMAP's default sequential-matching overlap (SequentialPairingOptions.overlap)
+COLMAP_SEQUENTIAL_OVERLAP = 10
+
+
 def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int = 30,
              cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
              keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog",
@@ -301,7 +305,9 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   `max_keypoints` (> 0) keeps the strongest DoG keypoints per frame (all methods).
   `subpixel` refines the learned descriptor's dense targets to sub-pixel precision;
   `threshold_scale` sets COLMAP's pixel thresholds for every method ("auto": scaled to
-  the image size, "colmap": COLMAP's defaults; `ddl_jax.sfm.pixel_thresholds`).
+  the image size, "colmap": COLMAP's defaults; `ddl_jax.sfm.pixel_thresholds`) for ddl,
+  sift and dense_sift; `colmap_sift` is COLMAP's own pipeline as a COLMAP user runs it:
+  COLMAP's pixel thresholds and a sequential overlap of at least COLMAP's default (10).
   """
   from ddl_jax.sfm.pipeline import run_sfm
   methods = _check_methods("sfm", methods)
@@ -319,6 +325,9 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
                      grid_step=grid_step, cycle_threshold=cycle_threshold, subpixel=subpixel,
                      descriptor_tag=getattr(fns["ddl"], "descriptor_tag", None)
                      or getattr(model_spec, "__qualname__", str(model_spec)), **kw)
+      elif m == "colmap_sift":  # COLMAP's own pipeline: its pixel thresholds, >= its overlap
+        kw.update(window=max(window, COLMAP_SEQUENTIAL_OVERLAP), threshold_scale="colmap")
+        st = run_sfm(sd, out, method=m, colmap_preset=colmap_preset, **kw)
       else:
         st = run_sfm(sd, out, method=m, colmap_preset=colmap_preset, **kw)
       st = dict(st, rotation_error_deg=st.get("rotation_error_deg_rotation_aligned"),
