@@ -26,6 +26,10 @@ VARIANTS = {  # name -> run_sfm keyword arguments
     "auto_window30": dict(threshold_scale="auto", window=30),
     "auto_bidirectional": dict(threshold_scale="auto", bidirectional=True),
     "auto_window4": dict(threshold_scale="auto", window=4),
+    "auto_window4_kp800": dict(threshold_scale="auto", window=4, max_keypoints=800),
+    "auto_window4_grid2": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=2),
+    "auto_window4_grid3": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=3),
+    "auto_window4_kp400": dict(threshold_scale="auto", window=4, max_keypoints=400),
 }
 
 
@@ -53,7 +57,7 @@ def main(argv=None):
       for v in variants:
         kw = {"window": 8, "seed": 0, "num_threads": 2, **VARIANTS[v]}
         tag = "".join(f"_{k}{val}" for k, val in sorted(kw.items())
-                      if k in ("subpixel", "window", "bidirectional") and val not in (False, 8))
+                      if k in ("subpixel", "window", "bidirectional", "max_keypoints", "keypoints", "grid_step") and val not in (False, 8, "dog"))
         out = args.out / f"sfm{seed}" / (m + tag)
         if m == "dense":
           st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"],
