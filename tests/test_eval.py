@@ -100,3 +100,14 @@ def test_descriptor_tag_follows_the_weights_behind_a_name(tmp_path):
     tags.append(fn.descriptor_tag)
   assert tags[0] != tags[1] and tags[0] == tags[2]
   assert tags[0] == f"{tmp_path / 'm'}#{E.weights_digest(v1)}"
+
+
+def test_sfm_task_runs_colmap_sift_as_colmap_does(seq, tmp_path):
+  """COLMAP's own baseline keeps COLMAP's pixel thresholds and at least its sequential overlap."""
+  E.sfm_task([seq], methods=["colmap_sift", "sift"], workdir=tmp_path, window=3)
+  p_colmap = json.loads((tmp_path / "sfm" / Path(seq).name / "colmap_sift" / "stats.json").read_text())["params"]
+  p_sift = json.loads((tmp_path / "sfm" / Path(seq).name / "sift" / "stats.json").read_text())["params"]
+  assert p_colmap["window"] == E.COLMAP_SEQUENTIAL_OVERLAP == 10
+  assert p_colmap["threshold_scale"] == "colmap" and p_colmap["verification_options"] is None
+  assert p_sift["window"] == 3 and p_sift["threshold_scale"] == "auto"
+  assert p_sift["verification_options"]["ransac.max_error"] == pytest.approx(4.0 * 80 / 640)
