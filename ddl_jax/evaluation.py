@@ -304,9 +304,9 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   defaults find almost no features on texture-scarce frames); `"default"` for COLMAP's.
   `max_keypoints` (> 0) keeps the strongest DoG keypoints per frame (all methods).
   `subpixel` refines the learned descriptor's dense targets to sub-pixel precision;
-  `threshold_scale` sets COLMAP's pixel thresholds for every method ("auto": scaled to
-  the image size, "colmap": COLMAP's defaults; `ddl_jax.sfm.pixel_thresholds`) for ddl,
-  sift and dense_sift; `colmap_sift` is COLMAP's own pipeline as a COLMAP user runs it:
+  `threshold_scale` sets COLMAP's pixel thresholds for ddl, sift and dense_sift ("auto":
+  scaled to the image size, "colmap": COLMAP's defaults; `ddl_jax.sfm.pixel_thresholds`);
+  `colmap_sift` is COLMAP's own pipeline as a COLMAP user runs it:
   COLMAP's pixel thresholds and a sequential overlap of at least COLMAP's default (10).
   """
   from ddl_jax.sfm.pipeline import run_sfm
@@ -325,10 +325,9 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
                      grid_step=grid_step, cycle_threshold=cycle_threshold, subpixel=subpixel,
                      descriptor_tag=getattr(fns["ddl"], "descriptor_tag", None)
                      or getattr(model_spec, "__qualname__", str(model_spec)), **kw)
-      elif m == "colmap_sift":  # COLMAP's own pipeline: its pixel thresholds, >= its overlap
-        kw.update(window=max(window, COLMAP_SEQUENTIAL_OVERLAP), threshold_scale="colmap")
-        st = run_sfm(sd, out, method=m, colmap_preset=colmap_preset, **kw)
       else:
+        if m == "colmap_sift":  # COLMAP's own pipeline: its pixel thresholds, >= its overlap
+          kw.update(window=max(window, COLMAP_SEQUENTIAL_OVERLAP), threshold_scale="colmap")
         st = run_sfm(sd, out, method=m, colmap_preset=colmap_preset, **kw)
       st = dict(st, rotation_error_deg=st.get("rotation_error_deg_rotation_aligned"),
                 rotation_error_deg_centre_aligned=st.get("rotation_error_deg"))

@@ -7,8 +7,8 @@ so COLMAP's correspondence graph chains matches into tracks spanning many views
 (without it, target locations of different pairs stay distinct keypoints and tracks
 cannot grow through the target frames). With sub-pixel dense targets (raw file attribute
 `subpixel`), a merged keypoint lies at the mean of the locations that fell into its pixel
-(source keypoints counted at their pixel centre, where they were matched from). Keypoints are written with +0.5 (COLMAP's
-pixel-corner origin). Per pair, matches become keypoint index pairs and are made
+(source keypoints counted at their pixel centre, where they were matched from).
+Keypoints are written with +0.5 (COLMAP's pixel-corner origin). Per pair, matches become keypoint index pairs and are made
 one-to-one: exact duplicates are dropped and of several matches sharing a keypoint only
 the best-scoring one is kept ("many-to-one removal").
 

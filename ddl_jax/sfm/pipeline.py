@@ -67,11 +67,11 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
             max_keypoints: int | None = None, pair_batch_size: int = 4, describe_batch_size: int = 4,
             storage_dtype="float16", point_bucket: int = 512, match_kwargs: dict | None = None,
             cache_size: int | None = None, descriptor_tag: str | None = None, subpixel: bool = False,
-            bidirectional: bool = False,
-            sift_ratio: float | None = None,
+            bidirectional: bool = False, sift_ratio: float | None = None,
             colmap_matcher: str = "sequential", colmap_preset: str = "default",
             colmap_extraction: dict | None = None, verification_options: dict | None = None,
-            mapper_options: dict | None = None, threshold_scale="auto", export: bool = True, overlay_image: str | None = None,
+            mapper_options: dict | None = None, threshold_scale="auto", export: bool = True,
+            overlay_image: str | None = None,
             allow_gaps: bool = False, verbose: bool = False, overwrite: bool = False) -> dict:
     """Run every stage of `method` on SEQ, write OUT/stats.json and return the stats dict.
 
@@ -84,8 +84,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     of IncrementalPipelineOptions / TwoViewGeometryOptions (e.g.
     {'mapper.init_min_tri_angle': 8.0}, {'ransac.max_num_trials': 2000}); they win over
     the pixel thresholds that `threshold_scale` sets for every method ("auto": COLMAP's
-    defaults scaled to the image size, see `mapping.pixel_thresholds`; "colmap": unscaled). Dense-matching
-    knobs (pair_batch_size, describe_batch_size, storage_dtype, point_bucket, cache_size,
+    defaults scaled to the image size, see `mapping.pixel_thresholds`; "colmap": unscaled).
+    Dense-matching knobs (pair_batch_size, describe_batch_size, storage_dtype, point_bucket, cache_size,
     match_kwargs e.g. {'compute_dtype': 'bfloat16'}) go to `match_dense`; colmap_* to
     `colmap_sift_database`. descriptor_tag names the descriptor in the stage stamps (pass
     the checkpoint name: a new model with the same tag reuses old matches). subpixel=True
