@@ -9,7 +9,8 @@ Sources (`config.data.source`):
 * `synthetic`: synthetic endoscopy sequences generated on first use into
   `config.data.synthetic.out_dir` (default `WORKDIR/synthetic_data`), then read as
   `sequences`; seeds `seed0 .. seed0 + n - 1` for training and the next ones for
-  validation.
+  validation, plus `extra_train` more training sequences seeded `extra_seed0 ..` (to grow
+  the training set while the validation sequences stay the same).
 
 Homographic photo pairs are mixed in with probability `config.data.homography_prob`
 from the photos in `config.data.homography_photos`.
@@ -43,17 +44,24 @@ def synthetic_dirs(config, workdir: Path) -> tuple[list[Path], list[Path]]:
   root = Path(sc.out_dir) if sc.get("out_dir") else Path(workdir) / "synthetic_data"
   root.mkdir(parents=True, exist_ok=True)
   n_train, n_val = int(sc.num_train), int(sc.num_val)
+  n_extra = int(sc.get("extra_train", 0) or 0)
   scarcities = np.linspace(sc.texture_scarcity_min, sc.texture_scarcity_max, max(n_train, 1))
+  extra = np.linspace(sc.texture_scarcity_min, sc.texture_scarcity_max, max(n_extra, 1))
+  jobs = [(int(sc.seed0) + k, float(scarcities[k]), True) for k in range(n_train)]
+  jobs += [(int(sc.seed0) + n_train + k, float(np.mean(scarcities)), False) for k in range(n_val)]
+  jobs += [(int(sc.extra_seed0) + k, float(extra[k]), True) for k in range(n_extra)]
+  seeds = [j[0] for j in jobs]
+  if len(set(seeds)) != len(seeds):
+    raise ConfigError(f"config.data.synthetic: extra_seed0={sc.extra_seed0} makes the extra "
+                      f"training sequences overlap seeds {int(sc.seed0)}..{int(sc.seed0) + n_train + n_val - 1}")
   out_train, out_val = [], []
-  for k in range(n_train + n_val):
-    seed = int(sc.seed0) + k
+  for seed, ts, is_train in jobs:
     d = root / f"synth_{seed:05d}"
-    ts = float(scarcities[k]) if k < n_train else float(np.mean(scarcities))
     if not (d / "meta.json").exists():
       synthetic.generate_sequence(d, seed=seed, frames=int(sc.frames), height=int(sc.height),
                                   width=int(sc.width), texture_scarcity=ts,
                                   num_points=int(sc.num_points), overwrite=True)
-    (out_train if k < n_train else out_val).append(d)
+    (out_train if is_train else out_val).append(d)
   return out_train, out_val
 
 

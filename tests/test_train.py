@@ -217,3 +217,31 @@ def test_init_from_copies_a_trained_model_and_rejects_a_mismatched_one(synth_roo
   monkeypatch.setattr(T, "make_train_step", lambda *a: pytest.fail("compiled despite bad init_from"))
   with pytest.raises(T.ConfigError, match=r"config.init_from: the params of .* do not fit config.model"):
     T.train_and_evaluate(c, tmp_path / "wd")
+
+
+def test_synthetic_extra_training_sequences(tmp_path, monkeypatch):
+  """extra_train grows the training set from extra_seed0 and leaves validation as it was."""
+  from ddl_jax import inputs
+  from ddl_jax.data import synthetic
+  made = []
+
+  def fake_generate(d, seed, texture_scarcity, **kw):
+    d.mkdir(parents=True)
+    (d / "meta.json").write_text(json.dumps({"seed": seed}))
+    made.append((seed, texture_scarcity))
+
+  monkeypatch.setattr(synthetic, "generate_sequence", fake_generate)
+  c = quick_config(tmp_path, **{"data.synthetic.num_train": 2, "data.synthetic.num_val": 1})
+  train0, val0 = inputs.synthetic_dirs(c, tmp_path)
+  c.data.synthetic.extra_train, c.data.synthetic.extra_seed0 = 3, 2000
+  train1, val1 = inputs.synthetic_dirs(c, tmp_path)
+  assert val1 == val0 and train1[:2] == train0
+  assert [d.name for d in train1[2:]] == ["synth_02000", "synth_02001", "synth_02002"]
+  seed0 = c.data.synthetic.seed0
+  assert [s for s, _ in made] == [seed0, seed0 + 1, seed0 + 2, 2000, 2001, 2002]
+  scarcity = dict(made)
+  assert scarcity[2000] == c.data.synthetic.texture_scarcity_min
+  assert scarcity[2002] == c.data.synthetic.texture_scarcity_max
+  c.data.synthetic.extra_seed0 = seed0 + 1   # overlaps the configured sequences
+  with pytest.raises(T.ConfigError, match="extra_seed0"):
+    inputs.synthetic_dirs(c, tmp_path)
