@@ -31,6 +31,8 @@ VARIANTS = {  # name -> run_sfm keyword arguments
     "auto_window4_grid3": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=3),
     "auto_window4_grid1": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=1),
     "auto_window4_kp400": dict(threshold_scale="auto", window=4, max_keypoints=400),
+    # half the scaled thresholds (RANSAC 0.5 px at 128x160)
+    "half_window4_grid2": dict(threshold_scale=0.125, window=4, keypoints="grid", grid_step=2),
 }
 
 
@@ -59,6 +61,8 @@ def main(argv=None):
         kw = {"window": 8, "seed": 0, "num_threads": 2, **VARIANTS[v]}
         tag = "".join(f"_{k}{val}" for k, val in sorted(kw.items())
                       if k in ("subpixel", "window", "bidirectional", "max_keypoints", "keypoints", "grid_step") and val not in (False, 8, "dog"))
+        if not isinstance(kw.get("threshold_scale"), str):   # a number: its own folder
+          tag += f"_thr{kw['threshold_scale']}"
         out = args.out / f"sfm{seed}" / (m + tag)
         if m == "dense":
           st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"],

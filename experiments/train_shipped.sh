@@ -11,12 +11,20 @@ COMMON="--config.data.synthetic.out_dir=$DATA --config.data.homography_prob=0.2 
 # 1. RR: 500 steps (sequences seeds 1000-1011 train, 1012-1013 validation); its checkpoints at
 #    150 and 500 steps are the ablation's RR rows
 python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr --config.num_steps=500 $COMMON
-# 2. the shipped model: that run continued (a copy of its workdir, resumed) to 3000 steps
+# 2. the 3000-step RR model: that run continued (a copy of its workdir, resumed) to 3000 steps
 #    (it was resumed twice, at 500 and at 2000 steps)
 [ -d $RUNS/rr_long ] || cp -r $RUNS/rr $RUNS/rr_long
 python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_long --config.num_steps=3000 $COMMON
-python experiments/ship_model.py $RUNS/rr_long --best
+# (shipped before the fine-tuning of step 4; the ablation table's "3000 steps" row)
 # 3. ablations with the same budgets as RR (checkpoints at 150 and 500 steps)
 for loss in softargmax hardest_contrastive; do
   python train.py --config=configs/synthetic.py:cpu128,loss=$loss --workdir=$RUNS/$loss --config.num_steps=500 $COMMON
 done
+# 4. the shipped model: rr_long's weights (step 3000) fine-tuned for 3000 more steps with 36
+#    more training sequences (seeds 2000-2035; validation unchanged), 256 correspondences per
+#    pair and a lower cyclic LR; the best validation checkpoint (step 3000) is shipped
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft3 --config.num_steps=3000 \
+  --config.init_from=$RUNS/rr_long@3000 --config.data.synthetic.extra_train=36 \
+  --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
+  --config.eval_every=250 --config.checkpoint_every=250 $COMMON
+python experiments/ship_model.py $RUNS/rr_ft3 --best
