@@ -1,0 +1,49 @@
+"""How much does COLMAP's mapping alone vary? Re-run only the mapping stage of a finished
+`run_sfm` output on the same verified database, N times, and print each run's statistics.
+
+  python experiments/mapping_repeats.py SEQ_DIR SFM_OUT [--runs 3]
+
+SFM_OUT: a `run_sfm` output folder (its stats.json gives the mapper settings). Each run maps
+into a temporary folder (SFM_OUT is not modified); the differences between runs are COLMAP's
+multi-threaded run-to-run variation, not that of the matches.
+"""
+import argparse
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("seq", type=Path)
+  p.add_argument("sfm_out", type=Path)
+  p.add_argument("--runs", type=int, default=3)
+  args = p.parse_args(argv)
+  from ddl_jax.sfm.common import list_images, load_ground_truth
+  from ddl_jax.sfm.evaluate import reconstruction_stats
+  from ddl_jax.sfm.mapping import load_model, run_mapping
+  stats_file = args.sfm_out / "stats.json"
+  if not stats_file.is_file():
+    raise SystemExit(f"{stats_file}: no stats.json; run run_sfm / eval.py --config.task=sfm first")
+  params = json.loads(stats_file.read_text())["params"]
+  n = len(list_images(args.seq))
+  gt = load_ground_truth(args.seq)
+  print("| run | registered | points | rotation error (deg) |\n|---:|---:|---:|---:|")
+  for k in range(args.runs):
+    with tempfile.TemporaryDirectory() as tmp:
+      tmp = Path(tmp)
+      for name in ("database.db", "database.db-wal", "database.db-shm", "database.db.verified",
+                   "database.db.verified.meta.json"):
+        if (args.sfm_out / name).exists():
+          shutil.copy(args.sfm_out / name, tmp / name)
+      sparse = run_mapping(tmp / "database.db", args.seq / "images", tmp, seed=params["seed"],
+                           num_threads=params["num_threads"], fix_intrinsics=params["intrinsics_fixed"],
+                           options=params.get("mapper_options") or {})
+      st = reconstruction_stats(load_model(sparse), n, gt)
+      print(f"| {k + 1} | {st['registered']}/{n} | {st['points']} | "
+            f"{st.get('rotation_error_deg_rotation_aligned', float('nan')):.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+  main()
