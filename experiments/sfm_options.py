@@ -6,7 +6,8 @@
 Renders each held-out synthetic sequence as the demo does (20 frames, 128x160), runs
 `ddl_jax.sfm.run_sfm` for every method and variant with the shipped model, and prints one
 row per run: registered views, sparse points, rotation error (deg, after the best global
-rotation) and the median / worst consecutive-pair relative rotation error. Variants share
+rotation) and the median / worst consecutive-pair relative rotation error, then the mean,
+median and worst rotation error of each method and variant over the seeds. Variants share
 the matches where they can (only the changed stages rerun). This is how the pipeline's
 `threshold_scale="auto"` default was chosen (README, "Evaluation").
 """
@@ -55,6 +56,7 @@ def main(argv=None):
   fns = describe_fns(["ddl"], args.model) if "dense" in methods else {}
   rows = ["| seed | method | variant | registered | points | rotation error | rel. median | rel. worst |",
           "|---:|---|---|---:|---:|---:|---:|---:|"]
+  errors = {}   # (method, variant) -> rotation errors over the seeds
   for seed in seeds:
     seq = demo._sequence(args.out, seed, 20, 128, 160)
     for m in methods:
@@ -80,8 +82,13 @@ def main(argv=None):
         row = (f"| {seed} | {m} | {v} | {st['registered']}/{st['total']} | {st['points']} | "
                f"{st.get('rotation_error_deg_rotation_aligned', float('nan')):.2f} | {rel} |")
         rows.append(row)
+        errors.setdefault((m, v), []).append(st.get("rotation_error_deg_rotation_aligned", float("nan")))
         print(row, flush=True)
   print("\n".join(rows))
+  print("\n| method | variant | sequences | rotation error, mean | median | worst |\n|---|---|---:|---:|---:|---:|")
+  for (m, v), e in errors.items():
+    e = np.asarray(e, np.float64)   # NaN where a reconstruction could not be aligned
+    print(f"| {m} | {v} | {len(e)} | {np.mean(e):.2f} | {np.median(e):.2f} | {np.max(e):.2f} |")
 
 
 if __name__ == "__main__":

@@ -28,3 +28,10 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft3 --co
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
 python experiments/ship_model.py $RUNS/rr_ft3 --best
+# 5. tried, not shipped (README, "The shipped model"): rr_ft3's weights (step 3000) fine-tuned
+#    for 2000 more steps with the RR + softargmax loss (the paper's "RR+Softarg.", softargmax
+#    weight 0.1), same data and LR. To ship it instead: experiments/ship_model.py $RUNS/rr_ft4 --step 2000
+python train.py --config=configs/synthetic.py:cpu128,loss=rr_softargmax --workdir=$RUNS/rr_ft4 --config.num_steps=2000 \
+  --config.init_from=$RUNS/rr_ft3@3000 --config.data.synthetic.extra_train=36 \
+  --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
+  --config.eval_every=250 --config.checkpoint_every=250 $COMMON
