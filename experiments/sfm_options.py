@@ -29,6 +29,8 @@ VARIANTS = {  # name -> run_sfm keyword arguments
     "auto_window4": dict(threshold_scale="auto", window=4),
     "auto_window4_kp800": dict(threshold_scale="auto", window=4, max_keypoints=800),
     "auto_window4_grid2": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=2),
+    "auto_window4_grid2_subpixel": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=2,
+                                        subpixel=True),
     "auto_grid2": dict(threshold_scale="auto", keypoints="grid", grid_step=2),   # window 8
     "auto_window4_grid3": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=3),
     "auto_window4_grid1": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=1),
