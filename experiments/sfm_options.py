@@ -81,10 +81,11 @@ def main(argv=None):
           rel = f"{np.median(errs):.2f} | {max(errs):.2f}"
         except (OSError, ValueError):
           rel = "- | -"
+        rot = st.get("rotation_error_deg_rotation_aligned", float("nan"))
         row = (f"| {seed} | {m} | {v} | {st['registered']}/{st['total']} | {st['points']} | "
-               f"{st.get('rotation_error_deg_rotation_aligned', float('nan')):.2f} | {rel} |")
+               f"{rot:.2f} | {rel} |")
         rows.append(row)
-        errors.setdefault((m, v), []).append(st.get("rotation_error_deg_rotation_aligned", float("nan")))
+        errors.setdefault((m, v), []).append(rot)
         print(row, flush=True)
   print("\n".join(rows))
   print("\n| method | variant | sequences | rotation error, mean | median | worst |\n|---|---|---:|---:|---:|---:|")
