@@ -292,7 +292,8 @@ COLMAP_SEQUENTIAL_OVERLAP = 10
 def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int = 30,
              cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
              keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog",
-             max_keypoints: int = 0, subpixel: bool = False, threshold_scale="auto") -> dict:
+             max_keypoints: int = 0, subpixel: bool = False, threshold_scale="auto",
+             ddl_window: int = 0) -> dict:
   """Registered views, sparse points, track lengths (and pose error with ground truth).
 
   `rotation_error_deg` is the mean camera rotation error after aligning the estimated
@@ -304,6 +305,8 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   defaults find almost no features on texture-scarce frames); `"default"` for COLMAP's.
   `max_keypoints` (> 0) keeps the strongest DoG keypoints per frame (all methods).
   `subpixel` refines the learned descriptor's dense targets to sub-pixel precision;
+  `ddl_window` (> 0) is the learned descriptor's own pair window (0: `window`), since
+  the best window differs between methods (its wide-baseline matches are the weaker);
   `threshold_scale` sets COLMAP's pixel thresholds for ddl, sift and dense_sift ("auto":
   scaled to the image size, "colmap": COLMAP's defaults; `ddl_jax.sfm.pixel_thresholds`);
   `colmap_sift` is COLMAP's own pipeline as a COLMAP user runs it:
@@ -321,6 +324,9 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
       kw = dict(window=window, seed=seed, num_threads=num_threads,
                 max_keypoints=int(max_keypoints) or None, threshold_scale=threshold_scale)
       if m == "ddl":
+        if ddl_window < 0:
+          raise EvalError(f"sfm.ddl_window must be >= 0 (0: sfm.window), got {ddl_window}")
+        kw["window"] = int(ddl_window) or window
         st = run_sfm(sd, out, method="dense", describe_fn=fns["ddl"], keypoints=keypoints,
                      grid_step=grid_step, cycle_threshold=cycle_threshold, subpixel=subpixel,
                      descriptor_tag=getattr(fns["ddl"], "descriptor_tag", None)

@@ -35,6 +35,13 @@ VARIANTS = {  # name -> run_sfm keyword arguments
     "auto_window4_grid3": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=3),
     "auto_window4_grid1": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=1),
     "auto_window4_kp400": dict(threshold_scale="auto", window=4, max_keypoints=400),
+    "auto_window2_grid2": dict(threshold_scale="auto", window=2, keypoints="grid", grid_step=2),
+    "auto_window3_grid2": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2),
+    "auto_window3": dict(threshold_scale="auto", window=3),
+    "auto_window4_grid2_cycle1": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=2,
+                                      cycle_threshold=1.0),
+    "auto_window2_grid2_cycle1": dict(threshold_scale="auto", window=2, keypoints="grid", grid_step=2,
+                                      cycle_threshold=1.0),
     # half the scaled thresholds (RANSAC 0.5 px at 128x160)
     "half_window4_grid2": dict(threshold_scale=0.125, window=4, keypoints="grid", grid_step=2),
 }
@@ -65,7 +72,10 @@ def main(argv=None):
       for v in variants:
         kw = {"window": 8, "seed": 0, "num_threads": 2, **VARIANTS[v]}
         tag = "".join(f"_{k}{val}" for k, val in sorted(kw.items())
-                      if k in ("subpixel", "window", "bidirectional", "max_keypoints", "keypoints", "grid_step") and val not in (False, 8, "dog"))
+                      if k in ("subpixel", "window", "bidirectional", "max_keypoints", "keypoints", "grid_step")
+                      and val not in (False, 8, "dog"))
+        if kw.get("cycle_threshold", 3.0) != 3.0:
+          tag += f"_cycle{kw['cycle_threshold']:g}"
         if not isinstance(kw.get("threshold_scale"), str):   # a number: its own folder
           tag += f"_thr{kw['threshold_scale']}"
         out = args.out / f"sfm{seed}" / (m + tag)
@@ -75,13 +85,15 @@ def main(argv=None):
         else:
           kw.pop("subpixel", None)
           kw.pop("bidirectional", None)
+          kw.pop("cycle_threshold", None)
           st = run_sfm(seq, out, method=m, colmap_preset="paper_dog", **kw)
         try:
           names, errs = consecutive_errors(seq, out / "sparse")
           rel = f"{np.median(errs):.2f} | {max(errs):.2f}"
         except (OSError, ValueError):
           rel = "- | -"
-        rot = st.get("rotation_error_deg_rotation_aligned", float("nan"))
+        rot = st.get("rotation_error_deg_rotation_aligned")
+        rot = float("nan") if rot is None else rot   # None: no model to align
         row = (f"| {seed} | {m} | {v} | {st['registered']}/{st['total']} | {st['points']} | "
                f"{rot:.2f} | {rel} |")
         rows.append(row)

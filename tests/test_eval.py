@@ -102,6 +102,20 @@ def test_descriptor_tag_follows_the_weights_behind_a_name(tmp_path):
   assert tags[0] == f"{tmp_path / 'm'}#{E.weights_digest(v1)}"
 
 
+def test_sfm_task_ddl_window_is_ddl_only(seq, tmp_path):
+  """ddl_window gives the learned descriptor its own pair window; the others keep `window`."""
+  E.sfm_task([seq], methods=["ddl", "sift"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
+             window=2, ddl_window=3)
+  params = {m: json.loads((tmp_path / "sfm" / Path(seq).name / m / "stats.json").read_text())["params"]
+            for m in ("ddl", "sift")}
+  assert params["ddl"]["window"] == 3 and params["sift"]["window"] == 2
+  pairs = (tmp_path / "sfm" / Path(seq).name / "ddl" / "pairs.txt").read_text().splitlines()
+  assert len(pairs) == sum(min(3, 5 - i) for i in range(5))   # 6 frames, every pair <= 3 apart
+  with pytest.raises(E.EvalError, match="ddl_window"):
+    E.sfm_task([seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
+               ddl_window=-1)
+
+
 def test_sfm_task_runs_colmap_sift_as_colmap_does(seq, tmp_path):
   """COLMAP's own baseline keeps COLMAP's pixel thresholds and at least its sequential overlap."""
   E.sfm_task([seq], methods=["colmap_sift", "sift"], workdir=tmp_path, window=3)
