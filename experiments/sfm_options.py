@@ -38,6 +38,10 @@ VARIANTS = {  # name -> run_sfm keyword arguments
     "auto_window2_grid2": dict(threshold_scale="auto", window=2, keypoints="grid", grid_step=2),
     "auto_window3_grid2": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2),
     "auto_window3": dict(threshold_scale="auto", window=3),
+    # COLMAP drops points triangulated under 3 deg (default 1.5)
+    "auto_window3_grid2_tri3": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
+                                    mapper_options={"triangulation.min_angle": 3.0,
+                                                    "mapper.filter_min_tri_angle": 3.0}),
     "auto_window4_grid2_cycle1": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=2,
                                       cycle_threshold=1.0),
     "auto_window2_grid2_cycle1": dict(threshold_scale="auto", window=2, keypoints="grid", grid_step=2,
@@ -74,6 +78,8 @@ def main(argv=None):
         tag = "".join(f"_{k}{val}" for k, val in sorted(kw.items())
                       if k in ("subpixel", "window", "bidirectional", "max_keypoints", "keypoints", "grid_step")
                       and val not in (False, 8, "dog"))
+        for k, val in sorted((kw.get("mapper_options") or {}).items()):
+          tag += f"_{k.split('.')[-1]}{val:g}"
         if kw.get("cycle_threshold", 3.0) != 3.0:
           tag += f"_cycle{kw['cycle_threshold']:g}"
         if not isinstance(kw.get("threshold_scale"), str):   # a number: its own folder
