@@ -316,6 +316,8 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   methods = _check_methods("sfm", methods)
   if workdir is None:
     raise EvalError("the sfm task needs a workdir")
+  if ddl_window < 0:
+    raise EvalError(f"sfm.ddl_window must be >= 0 (0: sfm.window), got {ddl_window}")
   fns = describe_fns([m for m in methods if m == "ddl"], model_spec)
   per_seq = collections.defaultdict(list)
   for sd in seq_dirs:
@@ -324,8 +326,6 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
       kw = dict(window=window, seed=seed, num_threads=num_threads,
                 max_keypoints=int(max_keypoints) or None, threshold_scale=threshold_scale)
       if m == "ddl":
-        if ddl_window < 0:
-          raise EvalError(f"sfm.ddl_window must be >= 0 (0: sfm.window), got {ddl_window}")
         kw["window"] = int(ddl_window) or window
         st = run_sfm(sd, out, method="dense", describe_fn=fns["ddl"], keypoints=keypoints,
                      grid_step=grid_step, cycle_threshold=cycle_threshold, subpixel=subpixel,
