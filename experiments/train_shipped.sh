@@ -35,3 +35,10 @@ python train.py --config=configs/synthetic.py:cpu128,loss=rr_softargmax --workdi
   --config.init_from=$RUNS/rr_ft3@3000 --config.data.synthetic.extra_train=36 \
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
+# 6. tried (README, "The shipped model"): stage 2's weights fine-tuned for 2000 more steps on pairs
+#    1..6 frames apart only (the SfM pair windows' range; was 1..20), same data and LR; its best
+#    validation checkpoint was checked on the development sequences before any evaluation run
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft5 --config.num_steps=2000 \
+  --config.init_from=$RUNS/rr_ft3@3000 --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,6)" \
+  --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
+  --config.eval_every=250 --config.checkpoint_every=250 $COMMON
