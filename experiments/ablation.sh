@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # PCK of RR vs the ablation losses at the same budgets (150 and 500 steps each) on held-out
 # synthetic sequences (seeds 5001, 5002; never used in training), plus the 3000-step RR model and
-# the shipped one (its fine-tuned continuation).
+# its fine-tuned continuations (stage 2; stage 3, the shipped one).
 # Usage: experiments/ablation.sh RUNS_DIR OUT   (RUNS_DIR as written by experiments/train_shipped.sh;
-# RUN@STEP below reads RUNS_DIR/RUN's checkpoint at STEP; rr_long is stage 1, rr_ft3 the shipped run)
+# RUN@STEP below reads RUNS_DIR/RUN's checkpoint at STEP; rr_long is stage 1, rr_ft3 stage 2, rr_ft5 stage 3, shipped)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-runs}; OUT=${2:-ablation_out}
@@ -14,7 +14,7 @@ for seed in 5001 5002; do
       --frames 20 --height 128 --width 160 --texture-scarcity 0.7 --num-points 2000 --overwrite
   SEQS="$SEQS${SEQS:+,}$OUT/seq$seed"
 done
-RUNS_LIST=${RUNS_LIST:-"rr@150 softargmax@150 hardest_contrastive@150 rr@500 softargmax@500 hardest_contrastive@500 rr_long@3000 rr_ft3@3000"}
+RUNS_LIST=${RUNS_LIST:-"rr@150 softargmax@150 hardest_contrastive@150 rr@500 softargmax@500 hardest_contrastive@500 rr_long@3000 rr_ft3@3000 rr_ft5@2000"}
 for run in $RUNS_LIST; do
   [ -f "$OUT/${run/@/_}/results.json" ] && continue   # already evaluated
   [ -d "$RUNS/${run%@*}/checkpoints/${run#*@}" ] || { echo "skip $run: no checkpoint yet"; continue; }
@@ -30,7 +30,8 @@ labels = {}
 for r in sys.argv[2:]:
     name, step = r.split("@")
     labels[f"{name}_{step}"] = {"rr_long": f"rr, {step} steps (stage 1)",
-                                "rr_ft3": f"rr, 3000 + {step} fine-tuning steps, more data (shipped; not the same budget)",
+                                "rr_ft3": f"rr, 3000 + {step} fine-tuning steps, more data (stage 2; not the same budget)",
+                                "rr_ft5": f"rr, 3000 + 3000 + {step} steps on pairs <= 6 frames apart (stage 3, shipped; not the same budget)",
                                 }.get(name, f"{name}, {step} steps")
 for run, label in labels.items():
     if not (out / run / "results.json").is_file():
