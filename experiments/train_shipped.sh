@@ -20,7 +20,7 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_long --c
 for loss in softargmax hardest_contrastive; do
   python train.py --config=configs/synthetic.py:cpu128,loss=$loss --workdir=$RUNS/$loss --config.num_steps=500 $COMMON
 done
-# 4. the shipped model: rr_long's weights (step 3000) fine-tuned for 3000 more steps with 36
+# 4. stage 2 (shipped until step 6 replaced it): rr_long's weights (step 3000) fine-tuned for 3000 more steps with 36
 #    more training sequences (seeds 2000-2035; validation unchanged), 256 correspondences per
 #    pair and a lower cyclic LR; the best validation checkpoint (step 3000) is shipped
 python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft3 --config.num_steps=3000 \
@@ -35,10 +35,12 @@ python train.py --config=configs/synthetic.py:cpu128,loss=rr_softargmax --workdi
   --config.init_from=$RUNS/rr_ft3@3000 --config.data.synthetic.extra_train=36 \
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
-# 6. tried (README, "The shipped model"): stage 2's weights fine-tuned for 2000 more steps on pairs
-#    1..6 frames apart only (the SfM pair windows' range; was 1..20), same data and LR; its best
-#    validation checkpoint was checked on the development sequences before any evaluation run
+# 6. stage 3, the shipped model (README, "The shipped model"): stage 2's weights fine-tuned for
+#    2000 more steps on pairs 1..6 frames apart only (the SfM pair windows' range; was 1..20), same
+#    data and LR; its best validation checkpoint (step 2000) passed the development-sequence rule
+#    fixed beforehand and is shipped
 python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft5 --config.num_steps=2000 \
   --config.init_from=$RUNS/rr_ft3@3000 --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,6)" \
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
+python experiments/ship_model.py $RUNS/rr_ft5 --best
