@@ -25,5 +25,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.sfm = ml_collections.ConfigDict(dict(window=30, cycle_threshold=3.0, num_threads=2,
                                          keypoints="dog", grid_step=4, colmap_preset="paper_dog",
                                          max_keypoints=0, subpixel=False, threshold_scale="auto",
-                                         ddl_window=0))  # > 0: ddl's own pair window
+                                         ddl_window=0,     # > 0: ddl's own pair window
+                                         mapper="incremental"))  # or "global" (GLOMAP)
   return c

@@ -293,7 +293,7 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
              cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
              keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog",
              max_keypoints: int = 0, subpixel: bool = False, threshold_scale="auto",
-             ddl_window: int = 0) -> dict:
+             ddl_window: int = 0, mapper: str = "incremental") -> dict:
   """Registered views, sparse points, track lengths (and pose error with ground truth).
 
   `rotation_error_deg` is the mean camera rotation error after aligning the estimated
@@ -311,6 +311,8 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   scaled to the image size, "colmap": COLMAP's defaults; `ddl_jax.sfm.pixel_thresholds`);
   `colmap_sift` is COLMAP's own pipeline as a COLMAP user runs it:
   COLMAP's pixel thresholds and a sequential overlap of at least COLMAP's default (10).
+  `mapper`: "incremental" (COLMAP's incremental mapper) or "global" (COLMAP's global SfM,
+  GLOMAP), for every method.
   """
   from ddl_jax.sfm.pipeline import run_sfm
   methods = _check_methods("sfm", methods)
@@ -318,13 +320,15 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
     raise EvalError("the sfm task needs a workdir")
   if ddl_window < 0:
     raise EvalError(f"sfm.ddl_window must be >= 0 (0: sfm.window), got {ddl_window}")
+  if mapper not in ("incremental", "global"):
+    raise EvalError(f"sfm.mapper must be 'incremental' or 'global', got {mapper!r}")
   fns = describe_fns([m for m in methods if m == "ddl"], model_spec)
   per_seq = collections.defaultdict(list)
   for sd in seq_dirs:
     for m in methods:
       out = Path(workdir) / "sfm" / Path(sd).name / m
       kw = dict(window=window, seed=seed, num_threads=num_threads,
-                max_keypoints=int(max_keypoints) or None, threshold_scale=threshold_scale)
+                max_keypoints=int(max_keypoints) or None, threshold_scale=threshold_scale, mapper=mapper)
       if m == "ddl":
         kw["window"] = int(ddl_window) or window
         st = run_sfm(sd, out, method="dense", describe_fn=fns["ddl"], keypoints=keypoints,

@@ -551,3 +551,62 @@ def test_bidirectional_pairs_merge_into_one_database_pair(toy_seq, tmp_path):
     db = sfm.build_database(toy_seq, kp, raw, tmp_path / "db" / "database.db")
     summary = sfm.database_summary(db)
     assert summary["matched_pairs"] == 13  # both directions of a pair: one COLMAP pair
+
+
+def test_global_pixel_thresholds_are_glomaps_defaults_scaled():
+    glob = pycolmap.GlobalPipelineOptions()
+
+    def get(obj, key):
+        for part in key.split("."):
+            obj = getattr(obj, part)
+        return obj
+
+    ver, mapping = sfm.pixel_thresholds((1080, 1920), mapper="global")
+    assert ver == sfm.pixel_thresholds((1080, 1920))[0]   # verification does not depend on the mapper
+    assert mapping and all(value == pytest.approx(get(glob, key)) for key, value in mapping.items())
+    _, small = sfm.pixel_thresholds((128, 160), mapper="global")
+    assert small["mapper.retriangulation.merge_max_reproj_error"] == pytest.approx(
+        get(glob, "mapper.retriangulation.merge_max_reproj_error") / 4)
+    opts = sfm.global_mapper_options(seed=3, num_threads=2, fix_intrinsics=True, overrides=small)
+    assert opts.mapper.retriangulation.complete_max_reproj_error == pytest.approx(
+        get(glob, "mapper.retriangulation.complete_max_reproj_error") / 4)
+    assert not opts.mapper.bundle_adjustment.refine_focal_length and opts.mapper.random_seed == 3
+    assert not opts.mapper.global_positioning.use_gpu
+    with pytest.raises(ValueError, match="no option"):
+        sfm.global_mapper_options(overrides={"mapper.init_max_error": 1.0})   # an incremental-only key
+    with pytest.raises(ValueError, match="mapper"):
+        sfm.pixel_thresholds((128, 160), mapper="hierarchical")
+
+
+def test_global_mapper_reuses_matches_and_recovers_poses(oracle_run, toy_seq, tmp_path, monkeypatch):
+    src, st = oracle_run
+    out = tmp_path / "out"
+    shutil.copytree(src, out)
+
+    def boom(*a, **k):
+        raise AssertionError("stage was re-run")
+
+    for name in ("incremental_mapping", "geometric_verification"):
+        monkeypatch.setattr(pycolmap, name, boom)
+    monkeypatch.setattr(kp_mod, "detect_dog", boom)
+    kw = dict(method="dense", descriptor_tag="oracle", keypoints="dog", max_keypoints=800, window=30,
+              seed=0, num_threads=THREADS)
+    with pytest.raises(ValueError, match="mapper"):
+        sfm.run_sfm(toy_seq, out, describe_fn=boom, match_fn=boom, mapper="glomap", **kw)
+    # only the mapping stage reruns (matching, database and verification are stamped on disk)
+    g = sfm.run_sfm(toy_seq, out, describe_fn=boom, match_fn=boom, mapper="global", **kw)
+    assert g["registered"] == g["total"] == 8
+    assert g["points"] > 0.5 * st["points"]
+    assert g["rotation_error_deg_rotation_aligned"] < 0.5
+    assert g["translation_error_relative"] < 0.02
+    saved = json.loads((out / "stats.json").read_text())
+    assert saved["params"]["mapper"] == "global"
+    assert saved["params"]["mapper_options"]["mapper.retriangulation.merge_max_reproj_error"] == pytest.approx(
+        15.0 * 128 / 640)
+    done = (out / "mapping.done").stat().st_mtime_ns
+    g2 = sfm.run_sfm(toy_seq, out, describe_fn=boom, match_fn=boom, mapper="global", **kw)   # skipped
+    assert (out / "mapping.done").stat().st_mtime_ns == done and g2["points"] == g["points"]
+    monkeypatch.undo()
+    inc = sfm.run_sfm(toy_seq, out, describe_fn=boom, match_fn=boom, **kw)   # back to incremental: remaps
+    assert (out / "mapping.done").stat().st_mtime_ns != done
+    assert inc["points"] == st["points"] and inc["registered"] == 8

@@ -12,7 +12,8 @@ from .dense import (DescriptorCache, match_dense, numpy_dense_match, numpy_dense
 from .evaluate import (camera_poses, export_ply, pose_errors, reconstruction_stats,
                        save_reprojection_overlay, umeyama)
 from .keypoints import DOG_PARAMS, detect_dog, extract_keypoints, grid_keypoints, opencv_sift
-from .mapping import largest_model, load_model, mapper_options, pixel_thresholds, run_mapping, verify_database
+from .mapping import (MAPPERS, global_mapper_options, largest_model, load_model, mapper_options, pixel_thresholds,
+                      run_mapping, verify_database)
 from .pairs import AdaptiveSearch, make_pairs, read_pairs, temporal_pairs
 from .pipeline import METHODS, model_describe_fn, run_sfm
 from .sift import (colmap_sift_database, dense_sift_describe_fn, dense_sift_descriptors, match_sift,
@@ -24,7 +25,8 @@ __all__ = [
     "DescriptorCache", "match_dense", "numpy_dense_match", "numpy_dense_match_batched", "read_raw_matches",
     "camera_poses", "export_ply", "pose_errors", "reconstruction_stats", "save_reprojection_overlay", "umeyama",
     "DOG_PARAMS", "detect_dog", "extract_keypoints", "grid_keypoints", "opencv_sift",
-    "largest_model", "load_model", "mapper_options", "run_mapping", "verify_database",
+    "MAPPERS", "global_mapper_options", "largest_model", "load_model", "mapper_options", "pixel_thresholds",
+    "run_mapping", "verify_database",
     "AdaptiveSearch", "make_pairs", "read_pairs", "temporal_pairs",
     "METHODS", "model_describe_fn", "run_sfm",
     "colmap_sift_database", "dense_sift_describe_fn", "dense_sift_descriptors", "match_sift", "mutual_nn",

@@ -1,4 +1,4 @@
-"""Stage 5: geometric verification and COLMAP incremental mapping (pycolmap 4.x).
+"""Stage 5: geometric verification and COLMAP mapping (pycolmap 4.x), incremental or global.
 
 * Verification: `pycolmap.geometric_verification` over every matched pair of the database
   (thread count via GeometricVerifierOptions; RANSAC seeded), with TwoViewGeometryOptions.
@@ -6,7 +6,9 @@
   `pycolmap.set_random_seed`) and thread count; known intrinsics are held constant
   (no focal / principal point / extra-parameter refinement in BA or absolute pose). All
   models go to OUT/models/<k>; the largest (most registered images, then most points) is
-  copied to OUT/sparse.
+  copied to OUT/sparse. `mapper="global"` runs COLMAP's global SfM instead
+  (`pycolmap.global_mapping`, GLOMAP: rotation averaging, global positioning, then bundle
+  adjustment and retriangulation), seeded and with the same constant intrinsics.
 * Pixel thresholds: COLMAP's defaults (RANSAC 4 px, absolute pose 12 px, reprojection
   filters 4 px) are meant for photographs of a thousand pixels and more. `pixel_thresholds`
   scales them with the image size: by max(H, W) / 640 below 640 px (so 1 px RANSAC and
@@ -32,7 +34,13 @@ COLMAP_PIXEL_THRESHOLDS = {
                 "mapper.filter_max_reproj_error": 4.0,
                 "triangulation.merge_max_reproj_error": 4.0,
                 "triangulation.complete_max_reproj_error": 4.0},
+    # GlobalPipelineOptions: retriangulation filters and the bundle adjustment's Huber scale (px)
+    "global_mapping": {"mapper.retriangulation.merge_max_reproj_error": 15.0,
+                       "mapper.retriangulation.complete_max_reproj_error": 15.0,
+                       "mapper.bundle_adjustment.ceres.loss_function_scale": 1.0},
 }
+#: mapping engines of `run_mapping`
+MAPPERS = ("incremental", "global")
 #: image size (longest side, px) from which COLMAP's pixel thresholds are used unchanged
 REFERENCE_SIZE = 640
 
@@ -53,12 +61,19 @@ def _set_fields(obj, overrides: dict | None, what: str):
     return obj
 
 
-def pixel_thresholds(shape: tuple[int, int], scale="auto") -> tuple[dict, dict]:
+def _check_mapper(mapper: str) -> None:
+    if mapper not in MAPPERS:
+        raise ValueError(f"mapper must be one of {MAPPERS}, got {mapper!r}")
+
+
+def pixel_thresholds(shape: tuple[int, int], scale="auto", mapper: str = "incremental") -> tuple[dict, dict]:
     """(verification, mapping) overrides of COLMAP's pixel thresholds for (H, W) images.
 
     scale: "auto" = min(1, max(H, W) / REFERENCE_SIZE); a number multiplies the defaults;
-    None or "colmap" keeps COLMAP's defaults (empty overrides).
+    None or "colmap" keeps COLMAP's defaults (empty overrides). mapper: "incremental"
+    (IncrementalPipelineOptions keys) or "global" (GlobalPipelineOptions keys).
     """
+    _check_mapper(mapper)
     if scale is None or scale == "colmap":
         return {}, {}
     if scale == "auto":
@@ -66,8 +81,8 @@ def pixel_thresholds(shape: tuple[int, int], scale="auto") -> tuple[dict, dict]:
     scale = float(scale)
     if not scale > 0:
         raise ValueError(f"pixel threshold scale must be > 0, 'auto' or 'colmap', got {scale}")
-    return tuple({k: v * scale for k, v in COLMAP_PIXEL_THRESHOLDS[g].items()}
-                 for g in ("verification", "mapping"))
+    groups = ("verification", "mapping" if mapper == "incremental" else "global_mapping")
+    return tuple({k: v * scale for k, v in COLMAP_PIXEL_THRESHOLDS[g].items()} for g in groups)
 
 
 def two_view_options(seed: int = 0, num_threads: int = 2, overrides: dict | None = None):
@@ -140,6 +155,32 @@ def mapper_options(seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = F
     return _set_fields(opts, overrides, "IncrementalPipelineOptions")
 
 
+def global_mapper_options(seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False,
+                          overrides: dict | None = None):
+    """pycolmap.GlobalPipelineOptions: seeded, threads, CPU solvers, optional constant intrinsics.
+
+    overrides: dotted names, e.g. {'mapper.ba_num_iterations': 5}.
+    """
+    import pycolmap
+
+    opts = pycolmap.GlobalPipelineOptions()
+    opts.random_seed = seed
+    opts.num_threads = num_threads
+    m = opts.mapper
+    m.random_seed = seed
+    m.num_threads = num_threads
+    m.rotation_averaging.random_seed = seed
+    m.global_positioning.random_seed = seed
+    m.retriangulation.random_seed = seed
+    m.global_positioning.use_gpu = False      # same result on every machine
+    m.bundle_adjustment.ceres.use_gpu = False
+    if fix_intrinsics:
+        m.bundle_adjustment.refine_focal_length = False
+        m.bundle_adjustment.refine_principal_point = False
+        m.bundle_adjustment.refine_extra_params = False
+    return _set_fields(opts, overrides, "GlobalPipelineOptions")
+
+
 def largest_model(models: dict):
     """(index, Reconstruction) with most registered images, then most points; (None, None) if empty."""
     if not models:
@@ -150,19 +191,24 @@ def largest_model(models: dict):
 
 def run_mapping(db_path, image_dir, out_dir, seed: int = 0, num_threads: int = 2,
                 fix_intrinsics: bool = False, options: dict | None = None, verbose: bool = False,
-                overwrite: bool = False) -> Path:
-    """Stage 5b: incremental mapping; returns OUT/sparse (largest model; may be absent if none).
+                overwrite: bool = False, mapper: str = "incremental") -> Path:
+    """Stage 5b: incremental or global mapping; returns OUT/sparse (largest model; may be absent if none).
 
-    The database must be verified (verify_database, or COLMAP's matchers). Progress bar
-    counts registered images. Skips when OUT/sparse's stamp matches.
+    The database must be verified (verify_database, or COLMAP's matchers). options:
+    dotted-name overrides of IncrementalPipelineOptions (mapper="incremental") or
+    GlobalPipelineOptions (mapper="global"). Progress bar counts registered images
+    (incremental) or the one global run. Skips when OUT/sparse's stamp matches.
     """
     import pycolmap
 
+    _check_mapper(mapper)
     db_path, out_dir = Path(db_path), Path(out_dir)
     best_dir = out_dir / "sparse"
     verified = db_path.with_name(db_path.name + ".verified")
     params = dict(seed=seed, num_threads=num_threads, fix_intrinsics=fix_intrinsics, options=options or {},
                   database=upstream_params(verified if verified.exists() else db_path))
+    if mapper != "incremental":  # only when set, so stamps of earlier versions stay valid
+        params["mapper"] = mapper
     summary = database_summary(db_path)  # read-only validation
     num_images = summary["images"]
     if summary["verified_pairs"] == 0:
@@ -174,13 +220,20 @@ def run_mapping(db_path, image_dir, out_dir, seed: int = 0, num_threads: int = 2
         remove_output(p)
     (out_dir / "models").mkdir(parents=True, exist_ok=True)
     pycolmap.set_random_seed(seed)
-    opts = mapper_options(seed, num_threads, fix_intrinsics, options)
-    bar = progress(total=num_images, desc="incremental mapping", unit="img")
-    with colmap_log_level(verbose):
-        models = pycolmap.incremental_mapping(
-            db_path, Path(image_dir), out_dir / "models", opts,
-            initial_image_pair_callback=lambda: bar.update(2),
-            next_image_callback=lambda: bar.update(1))
+    if mapper == "global":
+        opts = global_mapper_options(seed, num_threads, fix_intrinsics, options)
+        bar = progress(total=1, desc="global mapping")
+        with colmap_log_level(verbose):
+            models = pycolmap.global_mapping(db_path, Path(image_dir), out_dir / "models", opts)
+        bar.update(1)
+    else:
+        opts = mapper_options(seed, num_threads, fix_intrinsics, options)
+        bar = progress(total=num_images, desc="incremental mapping", unit="img")
+        with colmap_log_level(verbose):
+            models = pycolmap.incremental_mapping(
+                db_path, Path(image_dir), out_dir / "models", opts,
+                initial_image_pair_callback=lambda: bar.update(2),
+                next_image_callback=lambda: bar.update(1))
     bar.close()
     k, rec = largest_model(models)
     info = dict(num_models=len(models), best_model=k,

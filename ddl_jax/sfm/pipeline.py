@@ -28,7 +28,7 @@ from .database import build_database, database_summary
 from .dense import match_dense
 from .evaluate import export_ply, reconstruction_stats, save_reprojection_overlay
 from .keypoints import extract_keypoints
-from .mapping import load_model, pixel_thresholds, run_mapping, verify_database
+from .mapping import MAPPERS, load_model, pixel_thresholds, run_mapping, verify_database
 from .pairs import make_pairs
 from .sift import colmap_sift_database, dense_sift_describe_fn, match_sift
 
@@ -70,7 +70,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
             bidirectional: bool = False, sift_ratio: float | None = None,
             colmap_matcher: str = "sequential", colmap_preset: str = "default",
             colmap_extraction: dict | None = None, verification_options: dict | None = None,
-            mapper_options: dict | None = None, threshold_scale="auto", export: bool = True,
+            mapper_options: dict | None = None, threshold_scale="auto", mapper: str = "incremental",
+            export: bool = True,
             overlay_image: str | None = None,
             allow_gaps: bool = False, verbose: bool = False, overwrite: bool = False) -> dict:
     """Run every stage of `method` on SEQ, write OUT/stats.json and return the stats dict.
@@ -80,8 +81,10 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     translation_error (+ medians, relative), plus method, database counts, timings (s) and
     output paths. intrinsics: 'auto' (ground_truth.npz K, else sparse/0), 'ground_truth',
     'sparse', 'none' (estimated), or a pycolmap.Camera; known intrinsics are held constant
-    unless refine_intrinsics. mapper_options / verification_options: dotted-name overrides
-    of IncrementalPipelineOptions / TwoViewGeometryOptions (e.g.
+    unless refine_intrinsics. mapper: "incremental" (COLMAP's incremental mapper) or "global"
+    (COLMAP's global SfM, GLOMAP). mapper_options / verification_options: dotted-name overrides
+    of IncrementalPipelineOptions (GlobalPipelineOptions with mapper="global") /
+    TwoViewGeometryOptions (e.g.
     {'mapper.init_min_tri_angle': 8.0}, {'ransac.max_num_trials': 2000}); they win over
     the pixel thresholds that `threshold_scale` sets for every method ("auto": COLMAP's
     defaults scaled to the image size, see `mapping.pixel_thresholds`; "colmap": unscaled).
@@ -94,6 +97,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if mapper not in MAPPERS:
+        raise ValueError(f"mapper must be one of {MAPPERS}, got {mapper!r}")
     seq, out = Path(seq_dir), Path(out_dir)
     if not seq.is_dir():
         raise SfMInputError(f"sequence folder {seq} does not exist")
@@ -102,7 +107,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     shape = image_size(seq, names)
     camera = _resolve_camera(intrinsics, seq, shape)
     fix = camera is not None and not refine_intrinsics
-    scaled_v, scaled_m = pixel_thresholds(shape, threshold_scale)
+    scaled_v, scaled_m = pixel_thresholds(shape, threshold_scale, mapper)
     verification_options = {**scaled_v, **(verification_options or {})} or None
     mapper_options = {**scaled_m, **(mapper_options or {})} or None
     timings: dict[str, float] = {}
@@ -150,7 +155,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
         timed("verification", verify_database, db, seed=seed, num_threads=num_threads,
               options=verification_options, verbose=verbose, overwrite=overwrite)
     sparse = timed("mapping", run_mapping, db, seq / "images", out, seed=seed, num_threads=num_threads,
-                   fix_intrinsics=fix, options=mapper_options, verbose=verbose, overwrite=overwrite)
+                   fix_intrinsics=fix, options=mapper_options, verbose=verbose, overwrite=overwrite,
+                   mapper=mapper)
     rec = load_model(sparse)
     stats = reconstruction_stats(rec, len(names), load_ground_truth(seq))
     stats.update(method=method, sequence=str(seq), database=database_summary(db), timings=timings)
@@ -167,7 +173,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
                            camera=None if camera is None else dict(model=camera.model_name,
                                                                    params=list(camera.params)),
                            descriptor_tag=descriptor_tag, subpixel=subpixel, bidirectional=bidirectional,
-                           threshold_scale=threshold_scale,
+                           threshold_scale=threshold_scale, mapper=mapper,
                            mapper_options=mapper_options,
                            verification_options=verification_options)
     (out / "stats.json").write_text(json.dumps(stats, indent=1, default=str))
