@@ -44,3 +44,11 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft5 --co
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
 python experiments/ship_model.py $RUNS/rr_ft5 --best
+# 7. tried after stage 3, not shipped (README, "The shipped model"): stage 3's weights fine-tuned for
+#    1500 more steps with the RR scale doubled (40), same data and LR; its best validation
+#    checkpoint (step 1500) matched better but failed the development-sequence rotation rule
+#    fixed beforehand. To ship it instead: experiments/ship_model.py $RUNS/rr_ft6 --step 1500
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft6 --config.num_steps=1500 \
+  --config.init_from=$RUNS/rr_ft5@2000 --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,6)" \
+  --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
+  --config.loss.hparams.scale=40.0 --config.eval_every=250 --config.checkpoint_every=250 $COMMON
