@@ -6,7 +6,8 @@ For each finished `run_sfm` output folder (its stats.json holds the incremental 
 its settings) and its sequence, re-runs only the mapping stage with `mapper="global"` in a
 temporary folder (the run folder is not modified), with the same seed, threads and constant
 intrinsics, and COLMAP's pixel thresholds scaled as the run's (`threshold_scale`;
-`ddl_jax.sfm.pixel_thresholds(..., mapper="global")`). Prints registered views, points and
+`ddl_jax.sfm.pixel_thresholds(..., mapper="global")`; `--threshold-scale colmap` keeps
+GLOMAP's own). Prints registered views, points and
 rotation error (deg, after the best global rotation) of both mappers, then the mean and
 median rotation error of each. Use development sequences, never the evaluation seeds.
 """
@@ -23,6 +24,8 @@ def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--seqs", required=True, help="comma-separated sequence folders")
   p.add_argument("--runs", required=True, help="comma-separated run_sfm output folders, one per sequence")
+  p.add_argument("--threshold-scale", default=None,
+                 help="pixel-threshold scale for the global mapper: auto, colmap or a number (default: the run's)")
   args = p.parse_args(argv)
   from ddl_jax.sfm.common import image_size, list_images, load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
@@ -41,7 +44,10 @@ def main(argv=None):
     inc = json.loads(stats_file.read_text())
     params = inc["params"]
     names = list_images(seq)
-    _, options = pixel_thresholds(image_size(seq, names), params.get("threshold_scale", "auto"), "global")
+    scale = args.threshold_scale or params.get("threshold_scale", "auto")
+    if scale not in ("auto", "colmap"):
+      scale = float(scale)
+    _, options = pixel_thresholds(image_size(seq, names), scale, "global")
     with tempfile.TemporaryDirectory() as tmp:
       tmp = Path(tmp)
       for name in ("database.db", "database.db-wal", "database.db-shm", "database.db.verified",
