@@ -172,7 +172,7 @@ def global_mapper_options(seed: int = 0, num_threads: int = 2, fix_intrinsics: b
     m.rotation_averaging.random_seed = seed
     m.global_positioning.random_seed = seed
     m.retriangulation.random_seed = seed
-    m.global_positioning.use_gpu = False      # same result on every machine
+    m.global_positioning.use_gpu = False      # CPU solvers: no CUDA needed, as for the incremental mapper
     m.bundle_adjustment.ceres.use_gpu = False
     if fix_intrinsics:
         m.bundle_adjustment.refine_focal_length = False
