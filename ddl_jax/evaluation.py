@@ -320,8 +320,9 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
     raise EvalError("the sfm task needs a workdir")
   if ddl_window < 0:
     raise EvalError(f"sfm.ddl_window must be >= 0 (0: sfm.window), got {ddl_window}")
-  if mapper not in ("incremental", "global"):
-    raise EvalError(f"sfm.mapper must be 'incremental' or 'global', got {mapper!r}")
+  from ddl_jax.sfm.mapping import MAPPERS
+  if mapper not in MAPPERS:
+    raise EvalError(f"sfm.mapper must be one of {MAPPERS}, got {mapper!r}")
   fns = describe_fns([m for m in methods if m == "ddl"], model_spec)
   per_seq = collections.defaultdict(list)
   for sd in seq_dirs:

@@ -13,11 +13,14 @@ median rotation error of each. Use development sequences, never the evaluation s
 """
 import argparse
 import json
-import shutil
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from mapping_repeats import copy_verified_database  # noqa: E402
 
 
 def main(argv=None):
@@ -50,11 +53,7 @@ def main(argv=None):
     _, options = pixel_thresholds(image_size(seq, names), scale, "global")
     with tempfile.TemporaryDirectory() as tmp:
       tmp = Path(tmp)
-      for name in ("database.db", "database.db-wal", "database.db-shm", "database.db.verified",
-                   "database.db.verified.meta.json"):
-        if (run / name).exists():
-          shutil.copy(run / name, tmp / name)
-      sparse = run_mapping(tmp / "database.db", seq / "images", tmp, seed=params["seed"],
+      sparse = run_mapping(copy_verified_database(run, tmp), seq / "images", tmp, seed=params["seed"],
                            num_threads=params["num_threads"], fix_intrinsics=params["intrinsics_fixed"],
                            options=options, mapper="global")
       glob = reconstruction_stats(load_model(sparse), len(names), load_ground_truth(seq))
@@ -69,6 +68,7 @@ def main(argv=None):
   for key, e in (("incremental", inc_e), ("global", glob_e)):
     print(f"{key}: rotation error mean {np.mean(e):.2f}, median {np.median(e):.2f} deg over {len(e)} runs")
   print(f"global lower on {int(np.sum(glob_e < inc_e))} of {len(inc_e)}")
+
 
 if __name__ == "__main__":
   main()

@@ -14,6 +14,18 @@ import tempfile
 from pathlib import Path
 
 
+DATABASE_FILES = ("database.db", "database.db-wal", "database.db-shm", "database.db.verified",
+                  "database.db.verified.meta.json")
+
+
+def copy_verified_database(src: Path, dst: Path) -> Path:
+  """Copy a run folder's verified COLMAP database (and its stamps) into dst; returns dst/database.db."""
+  for name in DATABASE_FILES:
+    if (src / name).exists():
+      shutil.copy(src / name, dst / name)
+  return dst / "database.db"
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("seq", type=Path)
@@ -33,11 +45,7 @@ def main(argv=None):
   for k in range(args.runs):
     with tempfile.TemporaryDirectory() as tmp:
       tmp = Path(tmp)
-      for name in ("database.db", "database.db-wal", "database.db-shm", "database.db.verified",
-                   "database.db.verified.meta.json"):
-        if (args.sfm_out / name).exists():
-          shutil.copy(args.sfm_out / name, tmp / name)
-      sparse = run_mapping(tmp / "database.db", args.seq / "images", tmp, seed=params["seed"],
+      sparse = run_mapping(copy_verified_database(args.sfm_out, tmp), args.seq / "images", tmp, seed=params["seed"],
                            num_threads=params["num_threads"], fix_intrinsics=params["intrinsics_fixed"],
                            options=params.get("mapper_options") or {})
       st = reconstruction_stats(load_model(sparse), n, gt)
