@@ -31,11 +31,15 @@ def main(argv):
       kw["seed"] = cfg.seed
     if cfg.task == "sfm":
       kw["seed"] = cfg.seed
-    res = E.TASKS[cfg.task](seqs, methods=methods, model_spec=cfg.model, workdir=workdir, **kw)
+    model_spec = cfg.model
+    if cfg.shift_average and (methods is None or "ddl" in methods):
+      model_spec = E.describe_fns(["ddl"], cfg.model, shift_average=True)["ddl"]
+    res = E.TASKS[cfg.task](seqs, methods=methods, model_spec=model_spec, workdir=workdir, **kw)
   except (E.EvalError, ValueError, FileNotFoundError, RuntimeError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
-  E.write_results(workdir, cfg.task, res, extra={"model": cfg.model, "sequences": seqs})
+  E.write_results(workdir, cfg.task, res, extra={"model": cfg.model, "shift_average": bool(cfg.shift_average),
+                                                 "sequences": seqs})
   print(E.markdown_table(cfg.task, res))
 
 

@@ -6,6 +6,8 @@ r"""Evaluation: the paper's PCK, dense-flow and SfM tables for any model and the
 
 --config.model: "pretrained" (the shipped model), an original PyTorch .pt checkpoint, a
 converted model directory (python -m ddl_jax.convert) or a training workdir.
+--config.shift_average=True: ddl descriptors averaged over 1-px input shifts
+(`ddl_jax.describe(..., shift_average=True)`; removes the network's pixel-parity bias).
 --config.methods: comma-separated subset of ddl, sift, dense_sift, colmap_sift (default:
 every method that applies to the task).
 """
@@ -17,6 +19,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.task = arg or "pck"                 # pck | flow | sfm
   c.sequences = ""                      # comma-separated sequence folders
   c.model = "pretrained"
+  c.shift_average = False               # ddl: average descriptors over 1-px input shifts (4x compute)
   c.methods = ""                        # "" = all that apply
   c.seed = 0
   c.pck = ml_collections.ConfigDict(dict(interval=20, max_pairs=100, max_points=500, downsample=1))

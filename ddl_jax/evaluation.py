@@ -104,24 +104,29 @@ class DescriptorCache:
     return desc
 
 
-def describe_fns(methods, model_spec, batch_size: int = 4) -> dict:
+def describe_fns(methods, model_spec, batch_size: int = 4, shift_average: bool = False) -> dict:
   """Dense `describe_fn` per dense method name (`ddl`, `dense_sift`).
 
   `model_spec` is anything `load_any_model` takes, or a callable
   `describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)` used as the `ddl` descriptor.
-  A loaded model's function carries `descriptor_tag` = `"SPEC#<weights_digest>"`.
+  A loaded model's function carries `descriptor_tag` = `"SPEC#<weights_digest>"`
+  (+ `"+shift_average"` with `shift_average=True`: `ddl_jax.describe`'s 1-px shift
+  average, for a loaded model only).
   """
   fns = {}
   if "ddl" in methods and callable(model_spec):  # a user's own describe_fn
+    if shift_average:
+      raise EvalError("shift_average applies to a loaded model, not to a describe_fn callable")
     fns["ddl"] = model_spec
   elif "ddl" in methods:
     import ddl_jax
     model, variables = load_any_model(model_spec or "pretrained")
 
     def ddl_describe(imgs):
-      return ddl_jax.describe(model, variables, imgs, batch_size=batch_size)
+      return ddl_jax.describe(model, variables, imgs, batch_size=batch_size, shift_average=shift_average)
 
-    ddl_describe.descriptor_tag = f"{model_spec or 'pretrained'}#{weights_digest(variables)}"
+    ddl_describe.descriptor_tag = (f"{model_spec or 'pretrained'}#{weights_digest(variables)}"
+                                   + ("+shift_average" if shift_average else ""))
     fns["ddl"] = ddl_describe
   if "dense_sift" in methods:
     from ddl_jax.sfm.sift import dense_sift_describe_fn

@@ -266,14 +266,26 @@ def _jitted_apply(model: FCDenseNet):
   return jax.jit(lambda v, x: model.apply(v, x, train=False))
 
 
+#: 1-px input shifts (dx, dy) averaged by `describe(..., shift_average=True)`.
+SHIFTS = ((0, 0), (1, 0), (0, 1), (1, 1))
+
+
 def describe(model: FCDenseNet, variables, images_uint8, batch_size: int = 4,
-             pad_mode: str = "reflect") -> jax.Array:
+             pad_mode: str = "reflect", shift_average: bool = False) -> jax.Array:
   """Dense descriptors for images of any size.
 
   Pads each image at the bottom/right to a multiple of the network stride
   (`pad_mode` as in `numpy.pad`), runs the jitted eval-mode network in batches of
   `batch_size` (the last batch is padded so every call has the same shape) and crops
   back.
+
+  `shift_average=True` runs the network on the image shifted by each of `SHIFTS`
+  (content moved up/left by dx, dy px; the bottom/right edge repeated), moves each map
+  back (its first dy rows / dx columns repeat the nearest computed ones), averages the
+  four and re-normalises: 4x the compute. The network's stride-2 pooling makes its
+  descriptors depend on the pixel parity, which biases dense matches from a 2-px grid
+  of source points by a fraction of a pixel; the average has no parity dependence
+  (README, "Shift-averaged descriptors").
 
   Args:
     model: an `FCDenseNet`.
@@ -297,6 +309,27 @@ def describe(model: FCDenseNet, variables, images_uint8, batch_size: int = 4,
     raise ValueError("describe got an empty batch (0 images)")
   if batch_size < 1:
     raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+  if shift_average:
+    desc = _shift_averaged(model, variables, images, batch_size, pad_mode)
+    return desc[0] if single else desc
+  desc = _describe_batches(model, variables, images, batch_size, pad_mode)
+  return desc[0] if single else desc
+
+
+def _shift_averaged(model, variables, images, batch_size, pad_mode) -> jax.Array:
+  """(B, H, W, 3) uint8 -> (B, H, W, C): `describe` averaged over `SHIFTS` (see there)."""
+  _, h, w, _ = images.shape
+  padded = np.pad(images, ((0, 0), (0, 1), (0, 1), (0, 0)), mode="edge")
+  total = 0.0
+  for dx, dy in SHIFTS:
+    d = _describe_batches(model, variables, padded[:, dy:dy + h, dx:dx + w], batch_size, pad_mode)
+    # d[y, x] describes pixel (x + dx, y + dy) of the input
+    total = total + jnp.pad(d, ((0, 0), (dy, 0), (dx, 0), (0, 0)), mode="edge")[:, :h, :w]
+  return total / jnp.maximum(jnp.linalg.norm(total, axis=-1, keepdims=True), 1e-12)
+
+
+def _describe_batches(model, variables, images, batch_size, pad_mode) -> jax.Array:
+  """(B, H, W, 3) uint8 (checked) -> (B, H, W, C): pad to the stride, batched jitted apply, crop."""
   b, h, w, _ = images.shape
   s = model.stride
   ph, pw = (-h) % s, (-w) % s
@@ -313,8 +346,7 @@ def describe(model: FCDenseNet, variables, images_uint8, batch_size: int = 4,
       chunk = np.concatenate([chunk, np.repeat(chunk[-1:], bs - n, axis=0)])
     out = apply(variables, preprocess(chunk))
     outs.append(out[:n, :h, :w])
-  desc = outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=0)
-  return desc[0] if single else desc
+  return outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=0)
 
 
 def model_from_config(config: dict[str, Any]) -> FCDenseNet:

@@ -38,6 +38,7 @@ VARIANTS = {  # name -> run_sfm keyword arguments
     "auto_window2_grid2": dict(threshold_scale="auto", window=2, keypoints="grid", grid_step=2),
     "auto_window3_grid2": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2),
     "auto_window3": dict(threshold_scale="auto", window=3),
+    "auto_window6_grid2": dict(threshold_scale="auto", window=6, keypoints="grid", grid_step=2),
     # COLMAP drops points triangulated under 3 deg (default 1.5)
     "auto_window3_grid2_tri3": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
                                     mapper_options={"triangulation.min_angle": 3.0,

@@ -102,6 +102,24 @@ def test_descriptor_tag_follows_the_weights_behind_a_name(tmp_path):
   assert tags[0] == f"{tmp_path / 'm'}#{E.weights_digest(v1)}"
 
 
+def test_shift_average_describe_fn_is_tagged_and_averaged(tmp_path):
+  """shift_average=True: ddl_jax.describe's shift average, its own descriptor tag (so SfM stages
+  rerun), and a clear error for a describe_fn callable, which it cannot wrap."""
+  import ddl_jax
+  from conftest import TINY
+  model = ddl_jax.FCDenseNet(**TINY)
+  variables = ddl_jax.init_variables(model, seed=1)
+  ddl_jax.save_model(tmp_path / "m", model, variables)
+  plain = E.describe_fns(["ddl"], str(tmp_path / "m"))["ddl"]
+  avg = E.describe_fns(["ddl"], str(tmp_path / "m"), shift_average=True)["ddl"]
+  assert avg.descriptor_tag == plain.descriptor_tag + "+shift_average"
+  img = np.random.default_rng(0).integers(0, 256, size=(1, 12, 16, 3), dtype=np.uint8)
+  np.testing.assert_allclose(np.asarray(avg(img)),
+                             np.asarray(ddl_jax.describe(model, variables, img, shift_average=True)), atol=1e-6)
+  with pytest.raises(E.EvalError, match="shift_average"):
+    E.describe_fns(["ddl"], plain, shift_average=True)
+
+
 def test_sfm_task_ddl_window_is_ddl_only(seq, tmp_path):
   """ddl_window gives the learned descriptor its own pair window; the others keep `window`."""
   E.sfm_task([seq], methods=["ddl", "sift"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,

@@ -100,6 +100,30 @@ def test_describe_any_size_equals_crop_of_padded_run(tiny_model):
   np.testing.assert_allclose(np.asarray(single), np.asarray(desc[1]), atol=1e-6)
 
 
+def test_describe_shift_average_is_the_mean_of_the_realigned_shifted_runs(tiny_model):
+  """Independent float64 reference: describe each 1-px shifted copy, index back, average, normalise."""
+  model, variables = tiny_model
+  rng = np.random.default_rng(3)
+  img = rng.integers(0, 256, size=(2, 13, 18, 3), dtype=np.uint8)
+  got = np.asarray(ddl_jax.describe(model, variables, img, batch_size=2, shift_average=True))
+  assert got.shape == (2, 13, 18, 16)
+  h, w = img.shape[1:3]
+  big = np.pad(img, ((0, 0), (0, 1), (0, 1), (0, 0)), mode="edge")
+  ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+  total = np.zeros(got.shape, np.float64)
+  for dx, dy in ddl_jax.model.SHIFTS:
+    d = np.asarray(ddl_jax.describe(model, variables, big[:, dy:dy + h, dx:dx + w]), np.float64)
+    # d[:, y, x] describes input pixel (x + dx, y + dy); pixels left of / above the shift repeat the edge
+    total += d[:, np.maximum(ys - dy, 0), np.maximum(xs - dx, 0)]
+  ref = total / np.linalg.norm(total, axis=-1, keepdims=True)
+  np.testing.assert_allclose(got, ref, atol=2e-6)
+  np.testing.assert_allclose(np.linalg.norm(got, axis=-1), 1.0, atol=1e-5)
+  plain = np.asarray(ddl_jax.describe(model, variables, img, batch_size=2))
+  assert np.abs(got - plain).max() > 1e-2   # the option does change the descriptors
+  single = ddl_jax.describe(model, variables, img[1], shift_average=True)
+  np.testing.assert_allclose(np.asarray(single), got[1], atol=1e-6)
+
+
 def test_describe_rejects_bad_input(tiny_model):
   model, variables = tiny_model
   with pytest.raises(ValueError, match="uint8"):
