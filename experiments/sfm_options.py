@@ -9,7 +9,8 @@ row per run: registered views, sparse points, rotation error (deg, after the bes
 rotation) and the median / worst consecutive-pair relative rotation error, then the mean,
 median and worst rotation error of each method and variant over the seeds. Variants share
 the matches where they can (only the changed stages rerun). This is how the pipeline's
-`threshold_scale="auto"` default was chosen (README, "Evaluation").
+`threshold_scale="auto"` default was chosen (README, "Evaluation"). `--shift-average` gives the
+learned descriptor `ddl_jax.describe(..., shift_average=True)` (its run folders end in `_shiftavg`).
 """
 import argparse
 import sys
@@ -58,6 +59,8 @@ def main(argv=None):
   p.add_argument("--methods", default="dense,sift")
   p.add_argument("--variants", default="colmap,auto")
   p.add_argument("--model", default="pretrained")
+  p.add_argument("--shift-average", action="store_true",
+                 help="ddl descriptors averaged over 1-px input shifts (ddl_jax.describe(..., shift_average=True))")
   p.add_argument("--out", type=Path, default=Path("dev_sfm"))
   args = p.parse_args(argv)
   from ddl_jax import demo
@@ -67,7 +70,7 @@ def main(argv=None):
   if any(5000 <= s <= 5002 for s in seeds):
     raise SystemExit("seeds 5000-5002 are the evaluation sequences: choose others")
   methods, variants = args.methods.split(","), args.variants.split(",")
-  fns = describe_fns(["ddl"], args.model) if "dense" in methods else {}
+  fns = describe_fns(["ddl"], args.model, shift_average=args.shift_average) if "dense" in methods else {}
   rows = ["| seed | method | variant | registered | points | rotation error | rel. median | rel. worst |",
           "|---:|---|---|---:|---:|---:|---:|---:|"]
   errors = {}   # (method, variant) -> rotation errors over the seeds
@@ -85,6 +88,8 @@ def main(argv=None):
           tag += f"_cycle{kw['cycle_threshold']:g}"
         if not isinstance(kw.get("threshold_scale"), str):   # a number: its own folder
           tag += f"_thr{kw['threshold_scale']}"
+        if m == "dense" and args.shift_average:
+          tag += "_shiftavg"
         out = args.out / f"sfm{seed}" / (m + tag)
         if m == "dense":
           st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"],
