@@ -12,7 +12,6 @@ rotation error (deg, after the best global rotation) of both mappers, then the m
 median rotation error of each. Use development sequences, never the evaluation seeds.
 """
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -20,31 +19,24 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mapping_repeats import copy_verified_database  # noqa: E402
+from mapping_repeats import add_run_arguments, copy_verified_database, run_stats, sequence_runs  # noqa: E402
 
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  p.add_argument("--seqs", required=True, help="comma-separated sequence folders")
-  p.add_argument("--runs", required=True, help="comma-separated run_sfm output folders, one per sequence")
+  add_run_arguments(p)
   p.add_argument("--threshold-scale", default=None,
                  help="pixel-threshold scale for the global mapper: auto, colmap or a number (default: the run's)")
   args = p.parse_args(argv)
   from ddl_jax.sfm.common import image_size, list_images, load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
   from ddl_jax.sfm.mapping import load_model, pixel_thresholds, run_mapping
-  seqs = [Path(s) for s in args.seqs.split(",")]
-  runs = [Path(r) for r in args.runs.split(",")]
-  if len(seqs) != len(runs):
-    raise SystemExit(f"{len(seqs)} sequences but {len(runs)} run folders")
+  pairs = sequence_runs(args)
   print("| sequence | run | incremental: registered, points, rotation error | global: registered, points, "
         "rotation error |\n|---|---|---|---|")
   errs = {"incremental": [], "global": []}
-  for seq, run in zip(seqs, runs):
-    stats_file = run / "stats.json"
-    if not stats_file.is_file():
-      raise SystemExit(f"{stats_file}: no stats.json; run run_sfm (or experiments/sfm_options.py) first")
-    inc = json.loads(stats_file.read_text())
+  for seq, run in pairs:
+    inc = run_stats(run)
     params = inc["params"]
     names = list_images(seq)
     scale = args.threshold_scale or params.get("threshold_scale", "auto")

@@ -26,6 +26,29 @@ def copy_verified_database(src: Path, dst: Path) -> Path:
   return dst / "database.db"
 
 
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+  """--seqs / --runs: comma-separated sequence folders and their run_sfm output folders."""
+  parser.add_argument("--seqs", required=True, help="comma-separated sequence folders")
+  parser.add_argument("--runs", required=True, help="comma-separated run_sfm output folders, one per sequence")
+
+
+def sequence_runs(args) -> list[tuple[Path, Path]]:
+  """(sequence, run folder) pairs from --seqs / --runs; exits if their counts differ."""
+  seqs = [Path(s) for s in args.seqs.split(",")]
+  runs = [Path(r) for r in args.runs.split(",")]
+  if len(seqs) != len(runs):
+    raise SystemExit(f"{len(seqs)} sequences but {len(runs)} run folders")
+  return list(zip(seqs, runs))
+
+
+def run_stats(run: Path) -> dict:
+  """A finished run_sfm folder's stats.json (its result and, under "params", its settings); exits if absent."""
+  stats_file = run / "stats.json"
+  if not stats_file.is_file():
+    raise SystemExit(f"{stats_file}: no stats.json; run run_sfm (or experiments/sfm_options.py) first")
+  return json.loads(stats_file.read_text())
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("seq", type=Path)
@@ -35,10 +58,7 @@ def main(argv=None):
   from ddl_jax.sfm.common import list_images, load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
   from ddl_jax.sfm.mapping import load_model, run_mapping
-  stats_file = args.sfm_out / "stats.json"
-  if not stats_file.is_file():
-    raise SystemExit(f"{stats_file}: no stats.json; run run_sfm / eval.py --config.task=sfm first")
-  params = json.loads(stats_file.read_text())["params"]
+  params = run_stats(args.sfm_out)["params"]
   n = len(list_images(args.seq))
   gt = load_ground_truth(args.seq)
   print("| run | registered | points | rotation error (deg) |\n|---:|---:|---:|---:|")

@@ -13,7 +13,6 @@ per-sequence comparison of rotation errors is decided largely by which matches h
 there. Use development sequences, never the evaluation seeds.
 """
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -21,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mapping_repeats import copy_verified_database  # noqa: E402
+from mapping_repeats import add_run_arguments, copy_verified_database, run_stats, sequence_runs  # noqa: E402
 
 
 def drop_matches(db_path: Path, fraction: float, seed: int) -> None:
@@ -42,8 +41,7 @@ def drop_matches(db_path: Path, fraction: float, seed: int) -> None:
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  p.add_argument("--seqs", required=True, help="comma-separated sequence folders")
-  p.add_argument("--runs", required=True, help="comma-separated run_sfm output folders, one per sequence")
+  add_run_arguments(p)
   p.add_argument("--fraction", type=float, default=0.05)
   p.add_argument("--draws", type=int, default=3)
   args = p.parse_args(argv)
@@ -52,18 +50,12 @@ def main(argv=None):
   from ddl_jax.sfm.common import image_size, list_images, load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
   from ddl_jax.sfm.mapping import load_model, pixel_thresholds, run_mapping
-  seqs = [Path(s) for s in args.seqs.split(",")]
-  runs = [Path(r) for r in args.runs.split(",")]
-  if len(seqs) != len(runs):
-    raise SystemExit(f"{len(seqs)} sequences but {len(runs)} run folders")
+  pairs = sequence_runs(args)
   print(f"| sequence | run | own | {' | '.join(f'draw {k}' for k in range(args.draws))} | range |\n"
         f"|---|---|---:|{'---:|' * args.draws}---:|")
   ranges = []
-  for seq, run in zip(seqs, runs):
-    stats_file = run / "stats.json"
-    if not stats_file.is_file():
-      raise SystemExit(f"{stats_file}: no stats.json; run run_sfm (or experiments/sfm_options.py) first")
-    own = json.loads(stats_file.read_text())
+  for seq, run in pairs:
+    own = run_stats(run)
     params = own["params"]
     names = list_images(seq)
     _, options = pixel_thresholds(image_size(seq, names), params.get("threshold_scale", "auto"))

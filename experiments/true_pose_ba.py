@@ -18,7 +18,6 @@ cost. Intrinsics are held constant, as in the runs. Use development sequences, n
 evaluation seeds.
 """
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mapping_repeats import copy_verified_database  # noqa: E402
+from mapping_repeats import add_run_arguments, copy_verified_database, run_stats, sequence_runs  # noqa: E402
 
 
 def rotation_error(rec, gt) -> float:
@@ -60,27 +59,22 @@ def triangulate_and_adjust(run: Path, seq: Path, poses: dict, options, rounds: i
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  p.add_argument("--seqs", required=True, help="comma-separated sequence folders")
-  p.add_argument("--runs", required=True, help="comma-separated run_sfm output folders, one per sequence")
+  add_run_arguments(p)
   args = p.parse_args(argv)
   import pycolmap
   from ddl_jax.sfm import evaluate as ev
   from ddl_jax.sfm.common import image_size, list_images, load_ground_truth
   from ddl_jax.sfm.mapping import mapper_options, pixel_thresholds
-  seqs = [Path(s) for s in args.seqs.split(",")]
-  runs = [Path(r) for r in args.runs.split(",")]
-  if len(seqs) != len(runs):
-    raise SystemExit(f"{len(seqs)} sequences but {len(runs)} run folders")
+  pairs = sequence_runs(args)
   print("| sequence | run | mapper | mapper, re-triangulated | true poses |\n|---|---|---|---|---|")
   errs = {"mapper": [], "true": []}
-  for seq, run in zip(seqs, runs):
-    stats_file = run / "stats.json"
-    if not stats_file.is_file() or not (run / "sparse").is_dir():
-      raise SystemExit(f"{run}: no stats.json or sparse model; run run_sfm (or experiments/sfm_options.py) first")
+  for seq, run in pairs:
+    params = run_stats(run)["params"]
+    if not (run / "sparse").is_dir():
+      raise SystemExit(f"{run}: no sparse model (its mapping produced none)")
     gt = load_ground_truth(seq)
     if gt is None:
       raise SystemExit(f"{seq}: no ground_truth.npz (a synthetic sequence is needed)")
-    params = json.loads(stats_file.read_text())["params"]
     scale = params.get("threshold_scale", "auto")
     _, thresholds = pixel_thresholds(image_size(seq, list_images(seq)), scale)
     options = mapper_options(params["seed"], params["num_threads"], True, thresholds)
