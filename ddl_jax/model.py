@@ -285,7 +285,7 @@ def describe(model: FCDenseNet, variables, images_uint8, batch_size: int = 4,
   four and re-normalises: 4x the compute. The network's stride-2 pooling makes its
   descriptors depend on the pixel parity, which biases dense matches from a 2-px grid
   of source points by a fraction of a pixel; the average has no parity dependence
-  (README, "Shift-averaged descriptors").
+  (README, Acceptance: "A pixel-parity bias, and shift-averaged descriptors").
 
   Args:
     model: an `FCDenseNet`.
@@ -309,10 +309,8 @@ def describe(model: FCDenseNet, variables, images_uint8, batch_size: int = 4,
     raise ValueError("describe got an empty batch (0 images)")
   if batch_size < 1:
     raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-  if shift_average:
-    desc = _shift_averaged(model, variables, images, batch_size, pad_mode)
-    return desc[0] if single else desc
-  desc = _describe_batches(model, variables, images, batch_size, pad_mode)
+  run = _shift_averaged if shift_average else _describe_batches
+  desc = run(model, variables, images, batch_size, pad_mode)
   return desc[0] if single else desc
 
 
