@@ -52,3 +52,11 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft6 --co
   --config.init_from=$RUNS/rr_ft5@2000 --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,6)" \
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.loss.hparams.scale=40.0 --config.eval_every=250 --config.checkpoint_every=250 $COMMON
+# 8. tried after stage 3, not shipped (README, "The shipped model"): stage 3's weights fine-tuned for
+#    1500 more steps on pairs 1..3 frames apart only (the demo's ddl window), same data, loss and LR; its
+#    final checkpoint (step 1500) failed the development-sequence rotation rule fixed beforehand.
+#    To ship it instead: experiments/ship_model.py $RUNS/rr_ft7 --step 1500
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft7 --config.num_steps=1500 \
+  --config.init_from=$RUNS/rr_ft5@2000 --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,3)" \
+  --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
+  --config.eval_every=250 --config.checkpoint_every=250 $COMMON
