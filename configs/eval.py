@@ -5,7 +5,8 @@ r"""Evaluation: the paper's PCK, dense-flow and SfM tables for any model and the
   python eval.py --config=configs/eval.py --config.task=sfm  --config.sequences=SEQ        --workdir=out/sfm
 
 --config.model: "pretrained" (the shipped model), an original PyTorch .pt checkpoint, a
-converted model directory (python -m ddl_jax.convert) or a training workdir.
+converted model directory (python -m ddl_jax.convert) or a training workdir; "A+B": an ensemble
+(descriptors concatenated / sqrt 2: a response is the mean of the models' responses).
 --config.shift_average=True: ddl descriptors averaged over 1-px input shifts
 (`ddl_jax.describe(..., shift_average=True)`; removes the network's pixel-parity bias).
 --config.methods: comma-separated subset of ddl, sift, dense_sift, colmap_sift (default:

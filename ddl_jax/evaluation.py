@@ -111,13 +111,20 @@ def describe_fns(methods, model_spec, batch_size: int = 4, shift_average: bool =
   `describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)` used as the `ddl` descriptor.
   A loaded model's function carries `descriptor_tag` = `"SPEC#<weights_digest>"`
   (+ `"+shift_average"` with `shift_average=True`: `ddl_jax.describe`'s 1-px shift
-  average, for a loaded model only).
+  average, for a loaded model only). `"SPEC_A+SPEC_B+..."` is an ensemble: the models'
+  descriptors concatenated, each divided by sqrt(#models), so a match's response is the mean
+  of the models' cosine responses (`C` = the sum of the models' descriptor lengths).
   """
   fns = {}
   if "ddl" in methods and callable(model_spec):  # a user's own describe_fn
     if shift_average:
       raise EvalError("shift_average applies to a loaded model, not to a describe_fn callable")
     fns["ddl"] = model_spec
+  elif "ddl" in methods and isinstance(model_spec, str) and "+" in model_spec:
+    if not all(model_spec.split("+")):
+      raise EvalError(f"model {model_spec!r}: an ensemble is 'SPEC_A+SPEC_B', with no empty part")
+    fns["ddl"] = _ensemble_describe_fn([describe_fns(["ddl"], s, batch_size, shift_average)["ddl"]
+                                        for s in model_spec.split("+")])
   elif "ddl" in methods:
     import ddl_jax
     model, variables = load_any_model(model_spec or "pretrained")
@@ -132,6 +139,19 @@ def describe_fns(methods, model_spec, batch_size: int = 4, shift_average: bool =
     from ddl_jax.sfm.sift import dense_sift_describe_fn
     fns["dense_sift"] = dense_sift_describe_fn()
   return fns
+
+
+def _ensemble_describe_fn(parts: list):
+  """describe_fn concatenating unit descriptors of `parts` / sqrt(len(parts)): (B,H,W,sum C)."""
+  if len(parts) < 2:
+    raise EvalError(f"an ensemble needs at least two models, got {len(parts)}")
+  scale = 1.0 / np.sqrt(len(parts))
+
+  def ensemble_describe(imgs):
+    return np.concatenate([np.asarray(f(imgs), np.float32) for f in parts], axis=-1) * scale
+
+  ensemble_describe.descriptor_tag = "+".join(f.descriptor_tag for f in parts)
+  return ensemble_describe
 
 
 def _check_methods(task: str, methods) -> tuple[str, ...]:

@@ -58,7 +58,9 @@ def main(argv=None):
   p.add_argument("--seeds", default="6000,6001,6002,6003")
   p.add_argument("--methods", default="dense,sift")
   p.add_argument("--variants", default="colmap,auto")
-  p.add_argument("--model", default="pretrained")
+  p.add_argument("--model", default="pretrained",
+                 help="model spec (ddl_jax.evaluation.load_any_model); 'A+B' for an ensemble of models "
+                      "(ddl_jax.evaluation.describe_fns)")
   p.add_argument("--shift-average", action="store_true",
                  help="ddl descriptors averaged over 1-px input shifts (ddl_jax.describe(..., shift_average=True))")
   p.add_argument("--out", type=Path, default=Path("dev_sfm"))
@@ -90,6 +92,8 @@ def main(argv=None):
           tag += f"_thr{kw['threshold_scale']}"
         if m == "dense" and args.shift_average:
           tag += "_shiftavg"
+        if m == "dense" and "+" in args.model:
+          tag += f"_ensemble{len(args.model.split('+'))}"
         out = args.out / f"sfm{seed}" / (m + tag)
         if m == "dense":
           st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"],

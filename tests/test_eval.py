@@ -143,3 +143,27 @@ def test_sfm_task_runs_colmap_sift_as_colmap_does(seq, tmp_path):
   assert p_colmap["threshold_scale"] == "colmap" and p_colmap["verification_options"] is None
   assert p_sift["window"] == 3 and p_sift["threshold_scale"] == "auto"
   assert p_sift["verification_options"]["ransac.max_error"] == pytest.approx(4.0 * 80 / 640)
+
+
+def test_ensemble_describe_fn_concatenates_scaled_unit_descriptors(tmp_path):
+  """'A+B': the two models' descriptors side by side / sqrt(2), so a response (dot product) is the
+  mean of the two models' responses; tagged with both models; empty parts are an error."""
+  import ddl_jax
+  from conftest import TINY
+  model = ddl_jax.FCDenseNet(**TINY)
+  va, vb = ddl_jax.init_variables(model, seed=1), ddl_jax.init_variables(model, seed=2)
+  ddl_jax.save_model(tmp_path / "a", model, va)
+  ddl_jax.save_model(tmp_path / "b", model, vb)
+  a, b = (E.describe_fns(["ddl"], str(tmp_path / n))["ddl"] for n in "ab")
+  ens = E.describe_fns(["ddl"], f"{tmp_path / 'a'}+{tmp_path / 'b'}")["ddl"]
+  assert ens.descriptor_tag == f"{a.descriptor_tag}+{b.descriptor_tag}"
+  img = np.random.default_rng(0).integers(0, 256, size=(2, 12, 16, 3), dtype=np.uint8)
+  da = np.asarray(ddl_jax.describe(model, va, img), np.float64)
+  db = np.asarray(ddl_jax.describe(model, vb, img), np.float64)
+  de = np.asarray(ens(img), np.float64)
+  assert de.shape == da.shape[:-1] + (da.shape[-1] + db.shape[-1],)
+  np.testing.assert_allclose(np.linalg.norm(de, axis=-1), 1.0, atol=1e-5)
+  resp = lambda d: np.einsum("hwc,c->hw", d[1], d[0, 5, 7])   # frame 1's responses to one pixel of frame 0
+  np.testing.assert_allclose(resp(de), 0.5 * (resp(da) + resp(db)), atol=1e-5)
+  with pytest.raises(E.EvalError, match="empty part"):
+    E.describe_fns(["ddl"], f"{tmp_path / 'a'}+")
