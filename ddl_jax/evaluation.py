@@ -143,8 +143,6 @@ def describe_fns(methods, model_spec, batch_size: int = 4, shift_average: bool =
 
 def _ensemble_describe_fn(parts: list):
   """describe_fn concatenating unit descriptors of `parts` / sqrt(len(parts)): (B,H,W,sum C)."""
-  if len(parts) < 2:
-    raise EvalError(f"an ensemble needs at least two models, got {len(parts)}")
   scale = 1.0 / np.sqrt(len(parts))
 
   def ensemble_describe(imgs):
