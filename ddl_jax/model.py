@@ -285,7 +285,7 @@ def describe(model: FCDenseNet, variables, images_uint8, batch_size: int = 4,
   four and re-normalises: 4x the compute. The network's stride-2 pooling makes its
   descriptors depend on the pixel parity, which biases dense matches from a 2-px grid
   of source points by a fraction of a pixel; the average has no parity dependence
-  (README, Acceptance: "A pixel-parity bias, and shift-averaged descriptors").
+  (docs/acceptance.md: "A pixel-parity bias, and shift-averaged descriptors").
 
   Args:
     model: an `FCDenseNet`.

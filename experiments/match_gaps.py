@@ -11,7 +11,7 @@ the SfM pipeline's source points (2-px grid inside the mask eroded by 3 px), cyc
 (deg) of the essential matrix each method's matches give for each pair (OpenCV RANSAC, 1 px,
 known intrinsics), median and worst over the pairs: the two-view geometry that COLMAP's
 verification starts from. This is why the demo gives ddl a 3-frame window and SIFT a 4-frame
-one (README, "Acceptance").
+one (docs/acceptance.md, "ddl's pair window").
 """
 import argparse
 import sys

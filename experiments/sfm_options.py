@@ -40,6 +40,8 @@ VARIANTS = {  # name -> run_sfm keyword arguments
     "auto_window3_grid2": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2),
     "auto_window3": dict(threshold_scale="auto", window=3),
     "auto_window6_grid2": dict(threshold_scale="auto", window=6, keypoints="grid", grid_step=2),
+    # for --size 256x320: a 4-px grid gives as many source points as the 2-px grid at 128x160
+    "auto_window3_grid4": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=4),
     # COLMAP drops points triangulated under 3 deg (default 1.5)
     "auto_window3_grid2_tri3": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
                                     mapper_options={"triangulation.min_angle": 3.0,
@@ -64,11 +66,14 @@ def main(argv=None):
   p.add_argument("--shift-average", action="store_true",
                  help="ddl descriptors averaged over 1-px input shifts (ddl_jax.describe(..., shift_average=True))")
   p.add_argument("--out", type=Path, default=Path("dev_sfm"))
+  p.add_argument("--size", default="128x160",
+                 help="HxW of the rendered sequences (the demo's 128x160); use a separate --out per size")
   args = p.parse_args(argv)
   from ddl_jax import demo
   from ddl_jax.evaluation import describe_fns
   from ddl_jax.sfm.pipeline import run_sfm
   seeds = [int(s) for s in args.seeds.split(",")]
+  height, width = (int(v) for v in args.size.lower().split("x"))
   if any(5000 <= s <= 5002 for s in seeds):
     raise SystemExit("seeds 5000-5002 are the evaluation sequences: choose others")
   methods, variants = args.methods.split(","), args.variants.split(",")
@@ -77,7 +82,7 @@ def main(argv=None):
           "|---:|---|---|---:|---:|---:|---:|---:|"]
   errors = {}   # (method, variant) -> rotation errors over the seeds
   for seed in seeds:
-    seq = demo._sequence(args.out, seed, 20, 128, 160)
+    seq = demo._sequence(args.out, seed, 20, height, width)
     for m in methods:
       for v in variants:
         kw = {"window": 8, "seed": 0, "num_threads": 2, **VARIANTS[v]}

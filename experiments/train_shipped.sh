@@ -28,7 +28,7 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft3 --co
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
 python experiments/ship_model.py $RUNS/rr_ft3 --best
-# 5. tried, not shipped (README, "The shipped model"): rr_ft3's weights (step 3000) fine-tuned
+# 5. tried, not shipped (docs/acceptance.md, "Models trained and not shipped"): rr_ft3's weights (step 3000) fine-tuned
 #    for 2000 more steps with the RR + softargmax loss (the paper's "RR+Softarg.", softargmax
 #    weight 0.1), same data and LR. To ship it instead: experiments/ship_model.py $RUNS/rr_ft4 --step 2000
 python train.py --config=configs/synthetic.py:cpu128,loss=rr_softargmax --workdir=$RUNS/rr_ft4 --config.num_steps=2000 \
@@ -44,7 +44,7 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft5 --co
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
 python experiments/ship_model.py $RUNS/rr_ft5 --best
-# 7. tried after stage 3, not shipped (README, "The shipped model"): stage 3's weights fine-tuned for
+# 7. tried after stage 3, not shipped (docs/acceptance.md, "Models trained and not shipped"): stage 3's weights fine-tuned for
 #    1500 more steps with the RR scale doubled (40), same data and LR; its best validation
 #    checkpoint (step 1500) matched better but failed the development-sequence rotation rule
 #    fixed beforehand. To ship it instead: experiments/ship_model.py $RUNS/rr_ft6 --step 1500
@@ -52,7 +52,7 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft6 --co
   --config.init_from=$RUNS/rr_ft5@2000 --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,6)" \
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.loss.hparams.scale=40.0 --config.eval_every=250 --config.checkpoint_every=250 $COMMON
-# 8. tried after stage 3, not shipped (README, "The shipped model"): stage 3's weights fine-tuned for
+# 8. tried after stage 3, not shipped (docs/acceptance.md, "Models trained and not shipped"): stage 3's weights fine-tuned for
 #    1500 more steps on pairs 1..3 frames apart only (the demo's ddl window), same data, loss and LR; its
 #    final checkpoint (step 1500) failed the development-sequence rotation rule fixed beforehand.
 #    To ship it instead: experiments/ship_model.py $RUNS/rr_ft7 --step 1500

@@ -6,6 +6,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from match_lag import fit_bias  # noqa: E402
+import plot_dev_rotation as pdr  # noqa: E402
 
 
 def test_fit_bias_recovers_a_lag_a_radial_pull_and_an_offset():
@@ -23,3 +24,30 @@ def test_fit_bias_recovers_a_lag_a_radial_pull_and_an_offset():
   # independent errors: no lag, no pull
   g = fit_bias(rng.normal(size=(4000, 2)) * 0.5, flow, pts, (h, w))
   assert abs(g["lag"]) < 4 * g["lag_se"] and abs(g["radial"]) < 4 * g["radial_se"]
+
+
+def test_plot_dev_rotation_reads_runs_and_places_dots_on_log_axes(tmp_path):
+  import json
+  assert pdr.parse_seeds("6000-6002,6010") == [6000, 6001, 6002, 6010]
+  # two roots for one run: the first pattern with a stats.json wins; a None error is skipped
+  for root, seed, err in [("a", 1, 2.0), ("b", 1, 9.0), ("b", 2, 0.5), ("a", 3, None)]:
+    d = tmp_path / root / f"sfm{seed}" / "run"
+    d.mkdir(parents=True)
+    (d / "stats.json").write_text(json.dumps({"rotation_error_deg_rotation_aligned": err}))
+  pats = [str(tmp_path / r / "sfm{seed}" / "run") for r in ("a", "b")]
+  assert pdr.read_errors(pats, [1, 2, 3, 4]) == {1: 2.0, 2: 0.5}
+  # log axis: ends at lo / hi, a decade per equal distance, clipped outside
+  np.testing.assert_array_equal(pdr.log_position([0.1, 1.0, 10.0, 100.0, 0.01], 0.1, 10.0, 0, 200),
+                                [0, 100, 200, 200, 0])
+  # off-tick values, so that no grid line passes through the checked pixels
+  img = pdr.draw({"ref": {1: 3.0, 2: 0.7}, "base": {1: 1.5, 2: 1.5}}, [1, 2])
+  h, w = img.shape[:2]
+  top, bottom, lx0 = 40, h - 80, 60
+  lx1 = lx0 + (bottom - top)
+  x = pdr.log_position(1.5, pdr.LO, pdr.HI, lx0, lx1)
+  y = pdr.log_position(3.0, pdr.LO, pdr.HI, bottom, top)
+  assert (img[y, x] == 0).all()              # the reference's dot for seed 1, black
+  assert (img[y, x + 12] == 255).all()       # and nothing next to it
+  y2 = pdr.log_position(0.7, pdr.LO, pdr.HI, bottom, top)
+  assert (img[y2, x] == 0).all()             # seed 2's dot, below the diagonal
+  assert (img[y2, x - 12] == 255).all()

@@ -391,6 +391,32 @@ def test_colmap_sift_baseline_registers(toy_seq, tmp_path):
     assert st["registered"] >= 6 and st["points"] > 50
 
 
+def test_mutual_nn_matches_a_brute_force_reference_with_ties():
+    from ddl_jax.sfm.sift import _argmax_columns, mutual_nn
+    rng = np.random.default_rng(3)
+    d0 = rng.standard_normal((300, 16)).astype(np.float32)
+    d1 = rng.standard_normal((280, 16)).astype(np.float32)
+    d0[40] = d0[3]          # tied rows: a column's maximum twice, the first row wins
+    d1[17] = d1[5]          # tied columns
+    d1[100] = d0[7]         # an exact pair
+    d1[50] = d0[3]          # column 50's maximum: rows 3 and 40
+    d0[60] = d1[5]          # row 60's maximum: columns 5 and 17
+    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
+    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+    sim = d0 @ d1.T
+    ref01 = np.array([int(np.flatnonzero(r == r.max())[0]) for r in sim])
+    ref10 = np.array([int(np.flatnonzero(c == c.max())[0]) for c in sim.T])
+    assert ref10[50] == 3 and ref01[60] == 5
+    np.testing.assert_array_equal(_argmax_columns(sim), ref10)
+    mutual = [(i, ref01[i]) for i in range(len(d0)) if ref10[ref01[i]] == i]
+    i0, i1, sc = mutual_nn(d0, d1)
+    assert list(zip(i0.tolist(), i1.tolist())) == mutual and (7, 100) in mutual
+    np.testing.assert_allclose(sc, sim[i0, i1])
+    bad = sim.copy()
+    bad[:, 9] = np.nan      # a NaN column falls back to numpy's rule
+    np.testing.assert_array_equal(_argmax_columns(bad), np.argmax(bad, axis=0))
+
+
 def test_dense_sift_descriptors():
     rng = np.random.default_rng(0)
     tex = cv2.GaussianBlur(rng.standard_normal((256, 330)).astype(np.float32), (0, 0), 2.0)

@@ -51,6 +51,23 @@ def sift_descriptors(image: np.ndarray, feats: dict, dog_params: dict | None = N
     return desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
 
 
+def _argmax_columns(sim: np.ndarray) -> np.ndarray:
+    """np.argmax(sim, axis=0) (first maximum of each column), without numpy's transposed copy.
+
+    numpy's arg-max along the outer axis copies the (K0, K1) matrix transposed, which takes
+    seconds for ten thousand keypoints; a column maximum is a fast reduction, and the first
+    row attaining it is found among the (few) entries equal to it (row-major order).
+    """
+    colmax = sim.max(axis=0)
+    rows, cols = np.nonzero(sim == colmax)
+    _, first = np.unique(cols, return_index=True)
+    if len(first) != sim.shape[1]:   # a column without a hit (NaN): numpy's own rule
+        return np.argmax(sim, axis=0)
+    out = np.empty(sim.shape[1], np.int64)
+    out[cols[first]] = rows[first]
+    return out
+
+
 def mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = None):
     """Mutual nearest neighbours of unit descriptors (K0, D), (K1, D).
 
@@ -62,7 +79,7 @@ def mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = None):
         return z, z, np.zeros(0, np.float32)
     sim = desc0 @ desc1.T
     nn01 = np.argmax(sim, axis=1)
-    nn10 = np.argmax(sim, axis=0)
+    nn10 = _argmax_columns(sim)
     idx0 = np.nonzero(nn10[nn01] == np.arange(len(desc0)))[0]
     idx1 = nn01[idx0]
     score = sim[idx0, idx1]
