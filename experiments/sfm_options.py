@@ -11,6 +11,8 @@ median and worst rotation error of each method and variant over the seeds. Varia
 the matches where they can (only the changed stages rerun). This is how the pipeline's
 `threshold_scale="auto"` default was chosen (README, "Evaluation"). `--shift-average` gives the
 learned descriptor `ddl_jax.describe(..., shift_average=True)` (its run folders end in `_shiftavg`).
+`--size 256x320` renders the sequences at another size (same scenes and camera paths; give it its
+own `--out`, the sequence folders are named by seed only).
 """
 import argparse
 import sys
