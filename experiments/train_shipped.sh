@@ -60,3 +60,13 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft7 --co
   --config.init_from=$RUNS/rr_ft5@2000 --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,3)" \
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
+# 9. a diagnostic, not a candidate (docs/decision_log.md, session 12): stage 3's weights fine-tuned for 500 steps at
+#    256x320 on the same training and validation seeds rendered at that size (1000-1013; the 36 extra sequences are
+#    not rendered), pairs 1..6 apart, same loss and LR; compared on dev seeds 6000-6007 at 256x320 with the shipped
+#    model and SIFT there (docs/acceptance.md, "Rendering at 256x320").
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_hr0 --config.num_steps=500 \
+  --config.init_from=$RUNS/rr_ft5@2000 --config.data.adjacent_range="(1,6)" \
+  --config.data.image_height=256 --config.data.image_width=320 \
+  --config.data.synthetic.height=256 --config.data.synthetic.width=320 \
+  --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
+  --config.eval_every=250 --config.checkpoint_every=50 ${COMMON/$DATA/$RUNS/synthetic_256x320}
