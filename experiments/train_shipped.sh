@@ -60,3 +60,14 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft7 --co
   --config.init_from=$RUNS/rr_ft5@2000 --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,3)" \
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
+# 9. a diagnostic, not a candidate (docs/acceptance.md, "Fine-tuned at 256x320"; rule: docs/decision_log.md, session 12):
+#    the shipped weights (= stage 3, rr_ft5@2000) fine-tuned for 300 steps at 256x320, one pair per step, on the
+#    training and validation seeds 1000-1013 rendered at that size (the 36 extra sequences not rendered), pairs
+#    1..6 apart, same loss and LR. 2-core Intel Xeon VM: rendering about 17 min (a second process rendered the
+#    later seeds beside train.py's own rendering), then 46 min from config.json to the step-300 checkpoint.
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_hr0 --config.num_steps=300 \
+  --config.init_from=pretrained --config.data.adjacent_range="(1,6)" --config.data.batch_size=1 \
+  --config.data.image_height=256 --config.data.image_width=320 \
+  --config.data.synthetic.height=256 --config.data.synthetic.width=320 \
+  --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
+  --config.eval_every=300 --config.checkpoint_every=50 ${COMMON/$DATA/$RUNS/synthetic_256x320}
