@@ -18,7 +18,7 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m ddl_jax.demo --out demo_out
 
-## The test suite (CPU; about 5 minutes on 2 cores after installation)
+## The test suite (CPU; 4-8 minutes on 2 cores after installation, depending on the VM)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
