@@ -85,7 +85,8 @@ def apply_variant(c: ml_collections.ConfigDict, arg: str | None) -> ml_collectio
       c.eval_every = 4
       c.checkpoint_every = 4
       c.image_every = 8
-      c.model.update(dict(down_blocks=(2, 2, 2), up_blocks=(2, 2, 2), bottleneck_layers=2,
+      # stride 4, 16-d descriptors: the smallest network that still has the skip connections
+      c.model.update(dict(down_blocks=(1, 1), up_blocks=(1, 1), bottleneck_layers=1,
                           growth_rate=4, first_conv_channels=8, feature_length=16))
       c.optim.half_cycle_steps = 4
       c.optim.lr_min, c.optim.lr_max = 1e-3, 1e-2

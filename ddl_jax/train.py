@@ -92,9 +92,10 @@ def create_train_state(config, model: FCDenseNet | None = None) -> TrainState:
   variables = init_variables(model, seed=int(config.seed))
   tx = make_optimizer(config.optim)
   params = jax.tree_util.tree_map(jnp.asarray, variables["params"])
+  # one jitted call instead of an eager (separately compiled) op per optimizer-state leaf
   return TrainState(step=jnp.zeros((), jnp.int32), params=params,
                     batch_stats=jax.tree_util.tree_map(jnp.asarray, variables["batch_stats"]),
-                    opt_state=tx.init(params), nan_skips=jnp.zeros((), jnp.int32))
+                    opt_state=jax.jit(tx.init)(params), nan_skips=jnp.zeros((), jnp.int32))
 
 
 def init_from_model(state: TrainState, spec: str) -> TrainState:
@@ -315,6 +316,26 @@ def validate_config(config, workdir=None) -> None:
 
 # ----------------------------------------------------------------------------- logging
 
+def _summary_writer_class():
+  """tensorboardX's SummaryWriter, imported without PyTorch.
+
+  tensorboardX imports torch whenever it is installed (only for type hints of its
+  torch-tensor inputs; we log numpy values), which costs seconds at start-up. Unless
+  torch is already loaded, its import is blocked while tensorboardX loads, then unblocked.
+  """
+  import sys
+  if "tensorboardX" in sys.modules or "torch" in sys.modules:
+    from tensorboardX import SummaryWriter
+    return SummaryWriter
+  sys.modules["torch"] = None  # `import torch` raises ImportError meanwhile
+  try:
+    from tensorboardX import SummaryWriter
+  finally:
+    if sys.modules.get("torch", 0) is None:
+      del sys.modules["torch"]
+  return SummaryWriter
+
+
 class Writer:
   """TensorBoard (tensorboardX, no TensorFlow) + JSON lines; a no-op except on process 0."""
 
@@ -328,8 +349,7 @@ class Writer:
       keep = [l for l in self.jsonl.read_text().splitlines()
               if l.strip() and json.loads(l).get("step", 0) <= resume_step]
       self.jsonl.write_text("".join(k + "\n" for k in keep))
-    from tensorboardX import SummaryWriter
-    self.tb = SummaryWriter(str(workdir / "tensorboard"), purge_step=resume_step + 1)
+    self.tb = _summary_writer_class()(str(workdir / "tensorboard"), purge_step=resume_step + 1)
 
   def scalars(self, step: int, values: dict, prefix: str = ""):
     if not self.active:

@@ -180,7 +180,7 @@ def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_p
 
 @pytest.mark.parametrize("key,value,match", [
     ("loss.name", "nope", "config.loss.name: unknown loss 'nope'"),
-    ("data.image_height", 70, "config.data.image_height: 70 is not divisible by the network stride 8"),
+    ("data.image_height", 70, "config.data.image_height: 70 is not divisible by the network stride 4"),
     ("data.source", "sequences", "config.data.train_dirs: no training sequence folder"),
     ("data.tfds_data_dir", "/nonexistent/x", None),
 ])
@@ -245,3 +245,22 @@ def test_synthetic_extra_training_sequences(tmp_path, monkeypatch):
   c.data.synthetic.extra_seed0 = seed0 + 1   # overlaps the configured sequences
   with pytest.raises(T.ConfigError, match="extra_seed0"):
     inputs.synthetic_dirs(c, tmp_path)
+
+
+def test_summary_writer_loads_without_torch_and_torch_still_imports(tmp_path):
+  """tensorboardX is loaded with torch's import blocked (it only wants torch for type hints);
+  afterwards torch imports normally, and the writer writes an event file."""
+  code = textwrap.dedent(f"""
+      import sys
+      from ddl_jax.train import _summary_writer_class
+      W = _summary_writer_class()
+      assert "torch" not in sys.modules, "tensorboardX pulled in torch"
+      w = W({str(tmp_path)!r})
+      w.add_scalar("train/loss", 1.5, 1)
+      w.close()
+      import torch
+      assert torch.zeros(2).sum().item() == 0.0
+  """)
+  r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert list(tmp_path.glob("events.out.tfevents.*"))
