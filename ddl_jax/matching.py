@@ -33,6 +33,7 @@ DEFAULT_MAX_CHUNK_BYTES = 96 * 2 ** 20  # per (chunk, pixel_block) response tile
 DEFAULT_PIXEL_BLOCK = 2048              # pixels per response tile
 DEFAULT_MAX_CHUNK = 1024                # queries per chunk
 _GRANULE = 16
+_POW2_LIMIT = 128                      # query buckets: powers of two up to here
 _GROUP = 32                             # pixels per group of the two-level arg-max
 _TILE_ELEMENTS = DEFAULT_MAX_CHUNK * DEFAULT_PIXEL_BLOCK  # default tile: 8 MB of float32
 _MAX_AUTO_BLOCK = 4096
@@ -51,12 +52,19 @@ def auto_chunk_size(num_pixels: int, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BY
 def query_bucket(n: int, chunk_size: int) -> tuple[int, int]:
   """Padded query count and chunk size used for `n` queries.
 
-  Below one chunk, queries are padded to a multiple of 16 (one chunk of that size);
-  above, to a whole number of chunks. Calls with N in the same bucket share a compiled
-  program.
+  Below one chunk, queries are padded (one chunk of that size) to the next power of two
+  from 16 up to 128, then to a multiple of 128, so that evaluating many pairs with
+  different N compiles few programs (11 below a 1024-query chunk) and pads less
+  than 2x; where that would exceed `chunk_size`, to a multiple of 16. Above one chunk,
+  to a whole number of chunks. Calls with N in the same bucket share a compiled program.
   """
   if n <= chunk_size:
-    c = max(_GRANULE, -(-n // _GRANULE) * _GRANULE)
+    if n <= _POW2_LIMIT:
+      c = max(_GRANULE, 1 << max(0, int(n) - 1).bit_length())
+    else:
+      c = -(-n // _POW2_LIMIT) * _POW2_LIMIT
+    if c > chunk_size:
+      c = max(_GRANULE, -(-n // _GRANULE) * _GRANULE)
     return c, c
   return -(-n // chunk_size) * chunk_size, chunk_size
 
@@ -232,6 +240,7 @@ def _run(jitted, desc_a, desc_b, idx, n, cycle_threshold, chunk_size, max_chunk_
                compute_dtype=jnp.dtype(dtype), pixel_block=block)
   if bool(out.pop("has_nan")):
     raise ValueError("dense_match: desc_a or desc_b contains NaN (check the model/variables)")
+  out = jax.device_get(out)  # numpy: cutting the padding off on the host compiles nothing
   if padded == n:
     return out
   return {k: v[..., :n, :] if v.ndim == idx.ndim + 1 else v[..., :n] for k, v in out.items()}

@@ -20,13 +20,20 @@ def pck_counts(pred_points, gt_points, valid=None, thresholds: Sequence[float] =
   A prediction is correct when its Euclidean distance to the ground truth is strictly
   below the threshold (as the original `MatchingAccuracyMetric`). `valid` masks padding.
   """
-  pred = jnp.asarray(pred_points, jnp.float32)
-  gt = jnp.asarray(gt_points, jnp.float32)
-  d = jnp.sqrt(jnp.sum(jnp.square(pred - gt), -1))
-  v = jnp.ones(d.shape, jnp.float32) if valid is None else jnp.asarray(valid, jnp.float32)
-  th = jnp.asarray(thresholds, jnp.float32)
-  correct = jnp.sum((d[..., None] < th) * v[..., None], axis=tuple(range(d.ndim)))
-  return correct, jnp.sum(v)
+  xp = _array_module(pred_points, gt_points, valid)
+  pred = xp.asarray(pred_points, xp.float32)
+  gt = xp.asarray(gt_points, xp.float32)
+  d = xp.sqrt(xp.sum(xp.square(pred - gt), -1))
+  v = xp.ones(d.shape, xp.float32) if valid is None else xp.asarray(valid, xp.float32)
+  th = xp.asarray(thresholds, xp.float32)
+  correct = xp.sum((d[..., None] < th) * v[..., None], axis=tuple(range(d.ndim)))
+  return correct, xp.sum(v)
+
+
+def _array_module(*arrays):
+  """`jnp` when any input is a JAX array (or tracer), else `np`: host inputs of varying
+  sizes (one per image pair in the evaluation tasks) then cost no XLA compilation."""
+  return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
 
 
 def pck(pred_points, gt_points, valid=None, thresholds: Sequence[float] = DEFAULT_PCK_THRESHOLDS):

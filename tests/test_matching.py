@@ -50,6 +50,22 @@ def test_independent_of_query_padding(ref, n):
   np.testing.assert_array_equal(np.asarray(o["valid"]), out["valid"][:n])
 
 
+def test_query_buckets_are_few_cover_n_and_pad_less_than_twice():
+  for chunk in (16, 48, 100, 1024):
+    sizes = {}
+    for n in range(1, 3 * chunk + 1):
+      padded, c = query_bucket(n, chunk)
+      assert padded >= n and padded % c == 0, (n, chunk, padded, c)
+      if n <= chunk:
+        assert padded == c and c % 16 == 0 and c <= max(chunk, -(-n // 16) * 16), (n, chunk, c)
+        assert c < max(2 * n, 32), (n, chunk, c)
+        sizes[c] = 1
+      else:
+        assert c == chunk and padded < n + chunk
+  # powers of two 16..128, then multiples of 128 up to 1024
+  assert sorted(sizes) == [16, 32, 64, 128, 256, 384, 512, 640, 768, 896, 1024]
+
+
 def test_batched_equals_per_pair(ref):
   _, f1, f2, pts, out = ref
   rng = np.random.default_rng(0)
