@@ -72,7 +72,7 @@ def base_config() -> ml_collections.ConfigDict:
   d.val_batch_size = 8
   d.synthetic = ml_collections.ConfigDict(dict(
       out_dir="", num_train=16, num_val=2, frames=60, height=256, width=320, seed0=1000,
-      extra_train=0, extra_seed0=2000,
+      extra_train=0, extra_seed0=2000, workers=1,
       texture_scarcity_min=0.4, texture_scarcity_max=0.95, num_points=3000))
   return c
 

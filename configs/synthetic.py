@@ -13,6 +13,10 @@ Variants as in configs/default.py (quick, natural, loss=NAME), plus:
            12 training sequences of 40 frames, batch 2, 64 correspondences per pair
            (more supervision per step than the paper's 10, since steps are expensive here).
            Launch command and timing: see README ("The shipped model").
+  gpu128   one accelerator run of a few minutes (experiments/device_train.sh, which stops it
+           by a time budget): the shipped model's 128x160 frames and pairs at most 6 frames
+           apart, 48 training sequences of 40 frames rendered by 16 processes, batch 8, 64
+           correspondences per pair, checkpoints every 500 steps.
 """
 import os
 import sys
@@ -50,4 +54,24 @@ def get_config(arg: str | None = None):
     d.val_batch_size = 4
     d.synthetic.update(dict(num_train=12, num_val=2, frames=40, height=128, width=160,
                             num_points=2000, seed0=1000))
+  if "gpu128" in tokens:
+    tokens.remove("gpu128")
+    c.num_steps = 1_000_000  # stopped by the run's time budget; the latest checkpoint is used
+    c.log_every = 100
+    c.eval_every = 1_000
+    c.checkpoint_every = 500
+    c.keep_checkpoints = 3
+    c.image_every = 1_000_000
+    c.optim.half_cycle_steps = 1_000
+    d = c.data
+    d.image_height, d.image_width = 128, 160
+    d.adjacent_range = (1, 6)
+    d.val_adjacent_range = (1, 6)
+    d.batch_size = 8
+    d.sampling_size = 64
+    d.val_sampling_size = 50
+    d.val_max_pairs = 40
+    d.val_batch_size = 8
+    d.synthetic.update(dict(num_train=48, num_val=2, frames=40, height=128, width=160,
+                            num_points=2000, seed0=1000, workers=16))
   return default.apply_variant(c, ",".join(tokens))

@@ -43,7 +43,8 @@ class EvalError(ValueError):
 # ----------------------------------------------------------------------------- models
 
 def load_any_model(spec: str):
-  """`(model, variables)` from `"pretrained"`, an original `.pt`, a model dir or a training workdir.
+  """`(model, variables)` from `"pretrained"`, an original `.pt`, a `NAME.msgpack` (with its
+  `NAME.json`, as `ddl_jax.pretrained.save_pretrained` writes), a model dir or a training workdir.
 
   A training workdir gives its best checkpoint (by validation PCK@5), or the latest when
   there is none; `WORKDIR@STEP` picks a step.
@@ -59,6 +60,12 @@ def load_any_model(spec: str):
   if not p.exists():
     raise EvalError(f"model {spec!r}: no such file or directory (use 'pretrained', a .pt "
                     "checkpoint of the original code, a converted model dir or a training workdir)")
+  if p.is_file() and p.suffix == ".msgpack":  # NAME.msgpack + NAME.json (save_pretrained)
+    from ddl_jax.pretrained import load_pretrained
+    try:
+      return load_pretrained(p.stem, p.parent)
+    except FileNotFoundError as e:
+      raise EvalError(f"model {spec!r}: {e}") from None
   if p.is_file():
     return load_torch_checkpoint(p)
   if (p / "model_config.json").is_file():

@@ -10,7 +10,8 @@ Sources (`config.data.source`):
   `config.data.synthetic.out_dir` (default `WORKDIR/synthetic_data`), then read as
   `sequences`; seeds `seed0 .. seed0 + n - 1` for training and the next ones for
   validation, plus `extra_train` more training sequences seeded `extra_seed0 ..` (to grow
-  the training set while the validation sequences stay the same).
+  the training set while the validation sequences stay the same); `workers` > 1 renders
+  that many sequences at a time in separate processes (same files as one at a time).
 
 Homographic photo pairs are mixed in with probability `config.data.homography_prob`
 from the photos in `config.data.homography_photos`.
@@ -54,14 +55,27 @@ def synthetic_dirs(config, workdir: Path) -> tuple[list[Path], list[Path]]:
   if len(set(seeds)) != len(seeds):
     raise ConfigError(f"config.data.synthetic: extra_seed0={sc.extra_seed0} makes the extra "
                       f"training sequences overlap seeds {int(sc.seed0)}..{int(sc.seed0) + n_train + n_val - 1}")
-  out_train, out_val = [], []
+  out_train, out_val, todo = [], [], []
   for seed, ts, is_train in jobs:
     d = root / f"synth_{seed:05d}"
     if not (d / "meta.json").exists():
-      synthetic.generate_sequence(d, seed=seed, frames=int(sc.frames), height=int(sc.height),
-                                  width=int(sc.width), texture_scarcity=ts,
-                                  num_points=int(sc.num_points), overwrite=True)
+      todo.append((d, dict(seed=seed, frames=int(sc.frames), height=int(sc.height),
+                           width=int(sc.width), texture_scarcity=ts,
+                           num_points=int(sc.num_points), overwrite=True)))
     (out_train if is_train else out_val).append(d)
+  workers = int(sc.get("workers", 1) or 1)
+  if workers > 1 and len(todo) > 1:
+    # separate (spawned) processes: rendering is numpy on the CPU, one sequence per process;
+    # each sequence is written to a temporary folder and renamed, so a crash leaves none half-made
+    import concurrent.futures
+    import multiprocessing
+    with concurrent.futures.ProcessPoolExecutor(
+        min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
+      for f in [pool.submit(synthetic.generate_sequence, d, **kw) for d, kw in todo]:
+        f.result()
+  else:
+    for d, kw in todo:
+      synthetic.generate_sequence(d, **kw)
   return out_train, out_val
 
 

@@ -1,6 +1,6 @@
 """Copy a trained checkpoint into the package as the shipped model (ddl_jax/pretrained/NAME.*).
 
-  python experiments/ship_model.py RUNS/rr --name default [--step N | --best]
+  python experiments/ship_model.py RUNS/rr --name default [--step N | --best] [--out_dir DIR]
 """
 import argparse
 import json
@@ -19,6 +19,8 @@ def main():
   p.add_argument("--step", type=int, default=None)
   p.add_argument("--best", action="store_true")
   p.add_argument("--note", default="")
+  p.add_argument("--machine", default="", help="what trained it (default: this CPU, 2 cores)")
+  p.add_argument("--out_dir", default=None, help="write NAME.msgpack/.json here, not into the package")
   a = p.parse_args()
   model, variables = load_checkpoint_variables(a.workdir, step=a.step, best=a.best)
   lines = [json.loads(l) for l in (a.workdir / "metrics.jsonl").read_text().splitlines() if l.strip()]
@@ -28,7 +30,9 @@ def main():
   meta = {"training_config": json.loads((a.workdir / "config.json").read_text()),
           "validation": val, "machine": f"{cpu}, {platform.machine()}, 2 cores (CPU only)",
           "note": a.note}
-  print(save_pretrained(model, variables, a.name, meta))
+  if a.machine:
+    meta["machine"] = a.machine
+  print(save_pretrained(model, variables, a.name, meta, directory=a.out_dir))
 
 
 if __name__ == "__main__":

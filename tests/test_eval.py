@@ -82,6 +82,25 @@ def test_unknown_model_spec(tmp_path):
     E.load_any_model(str(tmp_path / "nope.pt"))
 
 
+def test_model_spec_msgpack_written_by_save_pretrained(tmp_path):
+  import jax
+  import ddl_jax
+  from conftest import TINY
+  from ddl_jax.pretrained import save_pretrained
+  model = ddl_jax.FCDenseNet(**TINY)
+  v = ddl_jax.init_variables(model, seed=4)
+  f = save_pretrained(model, v, "run7", {"note": "test"}, directory=tmp_path)
+  m2, v2 = E.load_any_model(str(f))
+  assert m2.config() == model.config()
+  a, b = jax.tree_util.tree_leaves(v), jax.tree_util.tree_leaves(v2)
+  assert len(a) == len(b) > 0
+  for x, y in zip(a, b):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  (tmp_path / "run7.json").unlink()
+  with pytest.raises(E.EvalError, match="run7.json not found"):
+    E.load_any_model(str(f))
+
+
 def test_descriptor_tag_follows_the_weights_behind_a_name(tmp_path):
   """Re-running SfM after the weights behind a model name changed must not reuse old matches:
   the stage stamps name the model by spec + a digest of its variables."""

@@ -51,3 +51,40 @@ def test_plot_dev_rotation_reads_runs_and_places_dots_on_log_axes(tmp_path):
   y2 = pdr.log_position(0.7, pdr.LO, pdr.HI, bottom, top)
   assert (img[y2, x] == 0).all()             # seed 2's dot, below the diagonal
   assert (img[y2, x - 12] == 255).all()
+
+
+def test_device_train_script_quick_run_exports_a_loadable_model(tmp_path):
+  """experiments/device_train.sh (the prepared accelerator run) end to end with the :quick network:
+  renders with worker processes, trains, exports the latest checkpoint as NAME.msgpack + NAME.json
+  that the model specs accept; a second run, stopped by its time budget (exit 124) while it
+  resumes, still exports the latest checkpoint."""
+  import json
+  import os
+  import subprocess
+  root = Path(__file__).resolve().parents[1]
+  out = tmp_path / "out"
+  base = dict(os.environ, QUICK="1", OUT=str(out), RUN=str(tmp_path / "run"), PY=sys.executable,
+              WHEELS="")
+  script = ["bash", str(root / "experiments" / "device_train.sh")]
+  r = subprocess.run(script, env=dict(base, QUICK_BUDGET="300", EXTRA="--config.eval_every=100000"),
+                     capture_output=True, text=True, timeout=400)
+  assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+  assert "train rc=0" in (out / "device.txt").read_text()
+  assert "2 training, 1 validation sequences" in (out / "render.log").read_text()
+  from ddl_jax.evaluation import load_any_model
+  from ddl_jax.train import load_checkpoint_variables
+  model, v = load_any_model(str(out / "device_quick.msgpack"))
+  _, ref = load_checkpoint_variables(tmp_path / "run" / "w", step=8)
+  np.testing.assert_array_equal(np.asarray(v["params"]["finalconv"]["kernel"]),
+                                np.asarray(ref["params"]["finalconv"]["kernel"]))
+  meta = json.loads((out / "device_quick.json").read_text())
+  assert "device_train.sh" in meta["machine"] and meta["training_config"]["data"]["batch_size"] == 2
+  (out / "device_quick.msgpack").unlink()
+  # resuming towards 100000 steps: always stopped by the 5 s budget, the step-8 checkpoint exported
+  r = subprocess.run(script, env=dict(base, QUICK_BUDGET="5", EXTRA="--config.num_steps=100000"),
+                     capture_output=True, text=True, timeout=400)
+  assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+  assert "train rc=124" in (out / "device.txt").read_text()
+  _, v2 = load_any_model(str(out / "device_quick.msgpack"))
+  np.testing.assert_array_equal(np.asarray(v2["params"]["finalconv"]["kernel"]),
+                                np.asarray(ref["params"]["finalconv"]["kernel"]))

@@ -264,3 +264,22 @@ def test_summary_writer_loads_without_torch_and_torch_still_imports(tmp_path):
   r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
   assert r.returncode == 0, r.stderr[-3000:]
   assert list(tmp_path.glob("events.out.tfevents.*"))
+
+
+def test_synthetic_sequences_rendered_in_parallel_equal_serial(tmp_path):
+  """data.synthetic.workers=2 renders in separate processes and writes the same files."""
+  from ddl_jax import inputs
+  over = {"data.synthetic.num_train": 2, "data.synthetic.num_val": 1, "data.synthetic.frames": 3,
+          "data.synthetic.height": 32, "data.synthetic.width": 40, "data.synthetic.num_points": 60}
+  trees = []
+  for workers in (1, 2):
+    root = tmp_path / f"w{workers}"
+    c = quick_config(root, **over, **{"data.synthetic.workers": workers})
+    train, val = inputs.synthetic_dirs(c, tmp_path)
+    assert [d.name for d in train + val] == ["synth_01000", "synth_01001", "synth_01002"]
+    files = sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+    assert len(files) > 3 * 3 and not [p for p in root.iterdir() if ".tmp" in p.name]
+    trees.append({f: (root / f).read_bytes() for f in files})
+  assert trees[0].keys() == trees[1].keys()
+  different = [str(f) for f in trees[0] if trees[0][f] != trees[1][f]]
+  assert not different, different

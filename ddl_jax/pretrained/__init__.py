@@ -21,25 +21,31 @@ def available() -> list[str]:
   return sorted(p.stem for p in _DIR.glob("*.msgpack") if (_DIR / f"{p.stem}.json").is_file())
 
 
-def info(name: str = "default") -> dict:
-  """The metadata (model config, training command, steps, time, machine) of a shipped model."""
-  f = _DIR / f"{name}.json"
+def info(name: str = "default", directory=None) -> dict:
+  """The metadata (model config, training command, steps, time, machine) of a shipped model.
+
+  `directory`: read `NAME.json` from there instead of the package (a model written by
+  `save_pretrained(..., directory=...)`, e.g. by `experiments/device_train.sh`).
+  """
+  f = (Path(directory) if directory else _DIR) / f"{name}.json"
   if not f.is_file():
-    raise FileNotFoundError(f"no shipped model {name!r} (available: {available()})")
+    where = f"in {directory}" if directory else f"(available: {available()})"
+    raise FileNotFoundError(f"no shipped model {name!r} {where}: {f} not found")
   return json.loads(f.read_text())
 
 
-def load_pretrained(name: str = "default"):
-  """`(model, variables)` of a shipped model."""
+def load_pretrained(name: str = "default", directory=None):
+  """`(model, variables)` of a shipped model (or of `NAME.msgpack` + `NAME.json` in `directory`)."""
   from flax import serialization
   from ddl_jax.model import model_from_config, variable_shapes
-  meta = info(name)
+  meta = info(name, directory)
   if meta.get("format_version") != FORMAT_VERSION:
     raise ValueError(f"shipped model {name!r}: unsupported format_version {meta.get('format_version')}")
   model = model_from_config(meta["model"])
   target = __import__("jax").tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype),
                                                 variable_shapes(model))
-  variables = serialization.from_bytes(target, (_DIR / f"{name}.msgpack").read_bytes())
+  f = (Path(directory) if directory else _DIR) / f"{name}.msgpack"
+  variables = serialization.from_bytes(target, f.read_bytes())
   return model, variables
 
 
