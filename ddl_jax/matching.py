@@ -264,7 +264,7 @@ def dense_match(desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_si
       per tile: 2048 pixels for 1024-query chunks, 4096 for small N).
 
   Returns:
-    dict with `points_b (N, 2)` int32 (x, y) arg-max in B, `valid (N,)` bool,
+    dict of numpy arrays: `points_b (N, 2)` int32 (x, y) arg-max in B, `valid (N,)` bool,
     `cycle_error (N,)` float32 px, `score (N,)` float32 similarity at the match, and
     `points_a_back (N, 2)` int32. N = 0 gives empty arrays. The result does not depend
     on `chunk_size` or `pixel_block` (ties go to the lowest pixel index).
