@@ -46,6 +46,7 @@ def test_independent_of_query_padding(ref, n):
   assert query_bucket(n, 64)[0] >= n
   o = ddl_jax.dense_match(f1, f2, pts[:n], chunk_size=64)
   assert o["valid"].shape == (n,)
+  assert all(isinstance(v, np.ndarray) for v in o.values())  # host arrays, padding cut on the host
   np.testing.assert_array_equal(np.asarray(o["points_b"]), out["points_b"][:n])
   np.testing.assert_array_equal(np.asarray(o["valid"]), out["valid"][:n])
 
