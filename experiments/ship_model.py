@@ -28,10 +28,8 @@ def main():
   cpu = subprocess.run(["bash", "-c", "lscpu | grep 'Model name' | sed 's/.*: *//'"],
                        capture_output=True, text=True).stdout.strip()
   meta = {"training_config": json.loads((a.workdir / "config.json").read_text()),
-          "validation": val, "machine": f"{cpu}, {platform.machine()}, 2 cores (CPU only)",
+          "validation": val, "machine": a.machine or f"{cpu}, {platform.machine()}, 2 cores (CPU only)",
           "note": a.note}
-  if a.machine:
-    meta["machine"] = a.machine
   print(save_pretrained(model, variables, a.name, meta, directory=a.out_dir))
 
 
