@@ -97,6 +97,7 @@ def apply_variant(c: ml_collections.ConfigDict, arg: str | None) -> ml_collectio
       d.image_width = 80
       d.batch_size = 2
       d.val_batch_size = 2
+      d.sampling_size = 10  # also under another variant (e.g. gpu128,quick): the same compiled step
       d.val_sampling_size = 20
       d.val_max_pairs = 4
       d.augment = False

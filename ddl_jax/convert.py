@@ -233,6 +233,10 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("output", help="output directory (must not exist or be empty)")
   args = parser.parse_args(argv)
   try:
+    out_dir = Path(args.output)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+      # before the (slow) checkpoint load: nothing is read or written
+      raise FileExistsError(f"{out_dir} exists and is not an empty directory")
     model, variables = load_torch_checkpoint(args.input)
     out = save_model(args.output, model, variables, extra={"source": str(Path(args.input))})
   except (CheckpointError, FileExistsError, ImportError) as e:

@@ -25,6 +25,7 @@ RUN=${RUN:-/tmp/ddl_device_run}
 PY=${PY:-python3}
 if [[ -n "${QUICK:-}" ]]; then  # the same steps with the tiny :quick network, on any machine
   VARIANT="$VARIANT,quick"; BUDGET=${QUICK_BUDGET:-40}; INIT=""; NAME=device_quick
+  EXTRA="--config.data.synthetic.workers=2 ${EXTRA:-}"  # still in worker processes, fewer of them
 fi
 mkdir -p "$OUT" "$RUN"
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}  # ddl_jax from this checkout (not installed there)

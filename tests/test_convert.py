@@ -26,7 +26,7 @@ def test_cli_convert_then_describe_reproduces_reference(parity_dir, tmp_path):
   r2 = subprocess.run([sys.executable, "-m", "ddl_jax.convert",
                        str(parity_dir / "fcdensenet_checkpoint.pt"), str(out)],
                       capture_output=True, text=True, timeout=300)
-  assert r2.returncode == 2 and "not empty" in r2.stderr
+  assert r2.returncode == 2 and "not an empty directory" in r2.stderr
 
 
 def _to_torch_state(model, variables, prefix="module."):
@@ -117,9 +117,10 @@ def test_shipped_model_loads_and_describes():
   model, variables = ddl_jax.load_pretrained()
   assert model.config()["feature_length"] == 256 and ddl_jax.count_params(variables) == 531_438
   assert pretrained.info()["validation"]  # provenance is recorded
-  img = np.random.default_rng(0).integers(0, 256, (1, 40, 50, 3), dtype=np.uint8)
-  desc = np.asarray(ddl_jax.describe(model, variables, img))
-  assert desc.shape == (1, 40, 50, 256) and np.all(np.isfinite(desc))
+  # padded to (2, 32, 64): the program the CLI test above compiled for the same architecture
+  img = np.random.default_rng(0).integers(0, 256, (2, 30, 60, 3), dtype=np.uint8)
+  desc = np.asarray(ddl_jax.describe(model, variables, img, batch_size=2))
+  assert desc.shape == (2, 30, 60, 256) and np.all(np.isfinite(desc))
   np.testing.assert_allclose(np.linalg.norm(desc, axis=-1), 1.0, atol=1e-5)
   with pytest.raises(FileNotFoundError, match="no shipped model 'nope'"):
     ddl_jax.load_pretrained("nope")

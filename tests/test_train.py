@@ -82,22 +82,33 @@ def test_overfits_a_fixed_small_set_of_pairs(synth_root):
 
 
 def test_nan_batch_is_skipped_and_counted(synth_root):
+  """A step whose loss is not finite changes nothing but the step and NaN counters.
+
+  The NaN comes from one poisoned parameter (the batch's dtypes stay those of the training
+  pipeline, so the test reuses the quick run's compiled step)."""
   c = quick_config(synth_root)
   batch = _fixed_batches(synth_root, 1)[0]
   mesh = T.make_mesh()
   step = T.make_train_step(c, mesh)
-  state = T.replicate(T.create_train_state(c), mesh)
-  before = jax.device_get(state.params)
-  poisoned = dict(batch, valid=np.where(batch["valid"], np.nan, 0.0).astype(np.float32))
-  state, m = step(state, T.shard_batch(poisoned, mesh))
+  clean = T.create_train_state(c)
+  good_params = jax.device_get(clean.params)
+  poisoned = jax.tree_util.tree_map(np.array, good_params)
+  poisoned["finalconv"]["bias"][0] = np.nan
+  state = T.replicate(clean.replace(params=poisoned), mesh)
+  before = jax.device_get((state.params, state.batch_stats, state.opt_state))
+  state, m = step(state, T.shard_batch(batch, mesh))
   assert int(m["skipped"]) == 1 and int(state.nan_skips) == 1 and not np.isfinite(float(m["loss"]))
-  for a, b in zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(state.params)):
-    np.testing.assert_array_equal(a, np.asarray(b))
-  good = dict(batch, valid=batch["valid"].astype(np.float32))
-  state, m = step(state, T.shard_batch(good, mesh))
+  assert int(state.step) == 1
+  after = jax.device_get((state.params, state.batch_stats, state.opt_state))
+  for a, b in zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(after)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # NaN == NaN here
+  # the same state with finite parameters again: the next step updates, the counter stays
+  state = state.replace(params=T.replicate(good_params, mesh))
+  state, m = step(state, T.shard_batch(batch, mesh))
   assert int(m["skipped"]) == 0 and int(state.nan_skips) == 1 and int(state.step) == 2
+  assert np.isfinite(float(m["loss"]))
   assert any(not np.array_equal(a, np.asarray(b)) for a, b in
-             zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(state.params)))
+             zip(jax.tree_util.tree_leaves(good_params), jax.tree_util.tree_leaves(state.params)))
 
 
 MULTI = textwrap.dedent("""
