@@ -33,29 +33,22 @@ class CheckpointError(ValueError):
 
 
 def _read_state_dict(path: Path) -> dict[str, np.ndarray]:
-  try:
-    import torch  # optional dependency, only for this importer
-  except ImportError as e:  # pragma: no cover - depends on the environment
-    raise ImportError("importing original PyTorch checkpoints needs torch: "
-                      "pip install 'ddl-jax[torch]'") from e
+  """The checkpoint's (prefix-stripped) state dict as numpy arrays; torch is not needed."""
+  from ddl_jax import torch_pickle
   if not path.is_file():
     raise CheckpointError(f"{path}: no such checkpoint file")
   try:
-    obj = torch.load(str(path), map_location="cpu", weights_only=True)
-  except Exception as e:  # corrupt file, foreign pickle, or an unsafe pickle refused
-    raise CheckpointError(f"{path}: not a readable PyTorch checkpoint "
-                          f"({type(e).__name__}: {str(e).splitlines()[0][:200]})") from e
+    obj = torch_pickle.load(path)
+  except torch_pickle.TorchFileError as e:  # corrupt file, foreign pickle, or a global refused
+    reason = str(e).removeprefix(f"{path}: ")
+    raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({reason})") from e
   if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
     obj = obj["model"]
   if not isinstance(obj, dict) or not obj or not all(
-      isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items()):
+      isinstance(k, str) and isinstance(v, np.ndarray) for k, v in obj.items()):
     raise CheckpointError(f"{path}: expected a state dict (or a dict with a 'model' state dict) "
                           f"of tensors, got {type(obj).__name__}")
-  out = {}
-  for k, v in obj.items():
-    k = k[len("module."):] if k.startswith("module.") else k
-    out[k] = v.detach().cpu().numpy()
-  return out
+  return {(k[len("module."):] if k.startswith("module.") else k): v for k, v in obj.items()}
 
 
 def _count(keys, pattern: str) -> list[int]:
@@ -158,7 +151,11 @@ def variables_from_state_dict(state: dict[str, np.ndarray], source: str = "check
 
 
 def load_torch_checkpoint(path) -> tuple[FCDenseNet, dict]:
-  """Read an original PyTorch checkpoint (`torch.load(weights_only=True)`, never unpickling code).
+  """Read an original PyTorch checkpoint, without torch and never running code from it.
+
+  Either of PyTorch's file formats (zip, or the legacy one of PyTorch < 1.6) is read by
+  `ddl_jax.torch_pickle`, which unpickles only tensors, containers and numbers, as
+  `torch.load(weights_only=True)` does.
 
   Accepts a dict with a `'model'` state dict or a bare state dict, keys with or without
   the `module.` prefix; infers every architecture hyper-parameter from tensor shapes.
@@ -239,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
       raise FileExistsError(f"{out_dir} exists and is not an empty directory")
     model, variables = load_torch_checkpoint(args.input)
     out = save_model(args.output, model, variables, extra={"source": str(Path(args.input))})
-  except (CheckpointError, FileExistsError, ImportError) as e:
+  except (CheckpointError, FileExistsError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   from ddl_jax.model import count_params

@@ -11,12 +11,17 @@ from ddl_jax.convert import CheckpointError, _torch_name_map
 from conftest import TINY, nchw_to_nhwc
 
 
+# `python -m ddl_jax.convert IN OUT` in an interpreter where torch cannot be imported
+NO_TORCH_CLI = ("import runpy, sys; sys.modules['torch'] = None; sys.argv[0] = 'convert'; "
+                "runpy.run_module('ddl_jax.convert', run_name='__main__')")
+
+
 def test_cli_convert_then_describe_reproduces_reference(parity_dir, tmp_path):
   out = tmp_path / "model"
-  r = subprocess.run([sys.executable, "-m", "ddl_jax.convert",
+  r = subprocess.run([sys.executable, "-c", NO_TORCH_CLI,
                       str(parity_dir / "fcdensenet_checkpoint.pt"), str(out)],
                      capture_output=True, text=True, timeout=300)
-  assert r.returncode == 0, r.stderr
+  assert r.returncode == 0, r.stderr  # torch is not needed
   assert "531,438 parameters" in r.stdout
   model, variables = ddl_jax.load_model(out)
   io = np.load(parity_dir / "fcdensenet_io.npz")

@@ -1,0 +1,268 @@
+"""Read PyTorch `torch.save` files into numpy arrays, without torch.
+
+Both of PyTorch's on-disk formats are understood:
+
+* the zip format (PyTorch >= 1.6's default): `PREFIX/data.pkl` holds the pickled object,
+  whose tensors name their storages `PREFIX/data/KEY` (raw bytes in the byte order of
+  `PREFIX/byteorder`, little-endian when absent);
+* the legacy format (older PyTorch, or `_use_new_zipfile_serialization=False`): a magic
+  number, a protocol version and system info, the pickled object, the list of storage
+  keys, then each storage as an int64 element count followed by its raw bytes.
+
+The unpickler resolves only an allow-list of globals (containers, PyTorch's tensor and
+storage rebuild functions, numpy scalars and arrays), like `torch.load(weights_only=True)`:
+a file that names any other global is refused, so reading never runs code from it.
+Tensors become C-contiguous numpy arrays of the storage's dtype (bfloat16 via ml_dtypes).
+"""
+from __future__ import annotations
+
+import collections
+import io
+import pickle
+import struct
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
+_LEGACY_PROTOCOL = 1001
+
+
+class TorchFileError(ValueError):
+  """The file is not a PyTorch file this reader can (or may safely) read."""
+
+
+def _bfloat16():
+  import ml_dtypes  # a jax dependency
+  return np.dtype(ml_dtypes.bfloat16)
+
+
+_STORAGE_DTYPES = {
+    "DoubleStorage": np.float64, "FloatStorage": np.float32, "HalfStorage": np.float16,
+    "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16,
+    "CharStorage": np.int8, "ByteStorage": np.uint8, "BoolStorage": np.bool_,
+    "BFloat16Storage": _bfloat16, "UntypedStorage": np.uint8,
+}
+
+
+class _Storage:
+  """A storage's elements (1-D numpy array), or the promise of them (legacy format)."""
+
+  def __init__(self, dtype: np.dtype, numel: int, data: np.ndarray | None = None):
+    self.dtype, self.numel, self.data = dtype, int(numel), data
+
+
+def _rebuild_tensor(storage: _Storage, offset, size, stride, *unused) -> np.ndarray:
+  size, stride, offset = tuple(int(s) for s in size), tuple(int(s) for s in stride), int(offset)
+  if storage.data is None:
+    raise TorchFileError("a tensor's storage was never read")
+  if len(size) != len(stride) or any(s < 0 for s in size) or any(s < 0 for s in stride):
+    raise TorchFileError(f"malformed tensor: size {size}, stride {stride}")
+  if 0 in size:
+    return np.zeros(size, storage.dtype)
+  last = offset + sum((n - 1) * s for n, s in zip(size, stride))
+  if offset < 0 or last >= storage.data.size:
+    raise TorchFileError(f"tensor (offset {offset}, size {size}, stride {stride}) reaches "
+                         f"past its storage of {storage.data.size} elements")
+  item = storage.data.itemsize
+  view = np.lib.stride_tricks.as_strided(storage.data[offset:], shape=size,
+                                         strides=tuple(s * item for s in stride))
+  return np.array(view, order="C")
+
+
+def _rebuild_parameter(data, requires_grad=False, backward_hooks=None, state=None):
+  return data
+
+
+def _rebuild_from_type_v2(func, new_type, args, state):
+  return func(*args)
+
+
+class _TensorType:
+  """`torch.Tensor` / `torch.nn.Parameter` as the `new_type` of `_rebuild_from_type_v2`."""
+
+
+_ALLOWED = {
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    ("torch._utils", "_rebuild_tensor"): _rebuild_tensor,
+    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor,
+    ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
+    ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
+    ("torch._tensor", "_rebuild_from_type_v2"): _rebuild_from_type_v2,
+    ("torch", "Tensor"): _TensorType,
+    ("torch.nn.parameter", "Parameter"): _TensorType,
+    ("torch", "Size"): tuple,
+    ("builtins", "set"): set, ("builtins", "frozenset"): frozenset,
+    ("builtins", "tuple"): tuple, ("builtins", "list"): list, ("builtins", "dict"): dict,
+    ("builtins", "complex"): complex, ("builtins", "slice"): slice,
+    ("numpy", "dtype"): np.dtype, ("numpy", "ndarray"): np.ndarray,
+}
+try:  # numpy >= 2
+  from numpy._core import multiarray as _multiarray
+except ImportError:  # pragma: no cover - numpy 1.x
+  from numpy.core import multiarray as _multiarray
+for _m in ("numpy.core.multiarray", "numpy._core.multiarray"):
+  _ALLOWED[(_m, "scalar")] = _multiarray.scalar
+  _ALLOWED[(_m, "_reconstruct")] = _multiarray._reconstruct
+for _name in _STORAGE_DTYPES:
+  _ALLOWED[("torch", _name)] = _name  # resolved by persistent_load
+  _ALLOWED[("torch.storage", _name)] = _name
+
+
+class _Unpickler(pickle.Unpickler):
+  def __init__(self, f, source: str, load_storage):
+    super().__init__(f, encoding="utf-8")
+    self._source, self._load_storage = source, load_storage
+
+  def find_class(self, module, name):
+    found = _ALLOWED.get((module, name))
+    if found is None:
+      raise TorchFileError(f"{self._source}: refuses to load the global {module}.{name} "
+                           f"(only tensors, containers and numbers are read)")
+    return found
+
+  def persistent_load(self, pid):
+    if not isinstance(pid, tuple) or not pid:
+      raise TorchFileError(f"{self._source}: unexpected persistent id {pid!r}")
+    kind = pid[0].decode("ascii") if isinstance(pid[0], bytes) else pid[0]
+    if kind != "storage":
+      raise TorchFileError(f"{self._source}: unsupported persistent id type {kind!r}")
+    return self._load_storage(*pid[1:])
+
+
+def _storage_type(t) -> np.dtype:
+  """The dtype of a storage class name (`find_class` maps `torch.FloatStorage` to its name)."""
+  if isinstance(t, str) and t in _STORAGE_DTYPES:
+    d = _STORAGE_DTYPES[t]
+    return np.dtype(d() if d is _bfloat16 else d)
+  raise TorchFileError(f"unsupported storage type {t!r}")
+
+
+def _read_zip(path: Path, z: zipfile.ZipFile) -> Any:
+  names = z.namelist()
+  pkls = [n for n in names if n.endswith("data.pkl") and n.count("/") == 1]
+  if len(pkls) != 1:
+    raise TorchFileError(f"{path}: a zip file but not a PyTorch checkpoint (no single "
+                         f"PREFIX/data.pkl among {len(names)} entries)")
+  prefix = pkls[0][:-len("data.pkl")]
+  order = "little"
+  if prefix + "byteorder" in names:
+    order = z.read(prefix + "byteorder").decode("ascii").strip()
+  cache: dict[str, _Storage] = {}
+
+  def load_storage(storage_type, key, location, numel, *unused):
+    dtype = _storage_type(storage_type)
+    key = str(key)
+    if key not in cache:
+      try:
+        raw = z.read(f"{prefix}data/{key}")
+      except KeyError:
+        raise TorchFileError(f"{path}: storage {key} is missing from the archive") from None
+      if len(raw) % dtype.itemsize:
+        raise TorchFileError(f"{path}: storage {key} has {len(raw)} bytes, not a multiple "
+                             f"of its {dtype} element size")
+      data = np.frombuffer(raw, dtype.newbyteorder("<" if order == "little" else ">"))
+      cache[key] = _Storage(dtype, data.size, data.astype(dtype))
+    return cache[key]
+
+  return _Unpickler(io.BytesIO(z.read(pkls[0])), str(path), load_storage).load()
+
+
+def _read_legacy(path: Path, f) -> Any:
+  def header(what):
+    try:
+      return pickle.load(f)
+    except Exception as e:
+      raise TorchFileError(f"{path}: not a PyTorch file (no {what}: "
+                           f"{type(e).__name__})") from None
+  if header("magic number") != _LEGACY_MAGIC:
+    raise TorchFileError(f"{path}: not a PyTorch file (wrong magic number)")
+  if header("protocol version") != _LEGACY_PROTOCOL:
+    raise TorchFileError(f"{path}: unsupported legacy PyTorch protocol version")
+  sys_info = header("system info")
+  little = not isinstance(sys_info, dict) or sys_info.get("little_endian", True)
+  storages: dict[str, _Storage] = {}
+  views: list[tuple[_Storage, str, int, int]] = []
+
+  def load_storage(storage_type, root_key, location, numel, view_metadata=None):
+    dtype = _storage_type(storage_type)
+    root = storages.setdefault(str(root_key), _Storage(dtype, numel))
+    if view_metadata is None:
+      return root
+    view_key, offset, size = view_metadata
+    view = _Storage(dtype, size)
+    views.append((view, str(root_key), int(offset), int(size)))
+    return view
+
+  # Tensors are rebuilt while unpickling, before their storages are read: unpickle with
+  # placeholder storages, then read the data and unpickle again with the data in place.
+  start = f.tell()
+  try:
+    _Unpickler(f, str(path), _placeholder_loader(load_storage)).load()
+    keys = pickle.load(f)
+  except TorchFileError:
+    raise
+  except Exception as e:
+    raise TorchFileError(f"{path}: corrupt legacy PyTorch file ({type(e).__name__}: "
+                         f"{str(e)[:200]})") from None
+  for key in keys:
+    st = storages.get(str(key))
+    if st is None:
+      raise TorchFileError(f"{path}: storage {key} is listed but never used")
+    (n,) = struct.unpack("<q" if little else ">q", _read_exact(f, 8, path))
+    raw = _read_exact(f, n * st.dtype.itemsize, path)
+    st.data = np.frombuffer(raw, st.dtype.newbyteorder("<" if little else ">")).astype(st.dtype)
+  for view, root_key, offset, size in views:
+    view.data = storages[root_key].data[offset:offset + size]
+  f.seek(start)
+  return _Unpickler(f, str(path), _lookup_loader(storages, views)).load()
+
+
+def _placeholder_loader(load_storage):
+  def load(*args):
+    st = load_storage(*args)
+    if st.data is None:  # shape checks need the element count only
+      st.data = np.zeros(st.numel, st.dtype)
+    return st
+  return load
+
+
+def _lookup_loader(storages, views):
+  it = iter(v for v, *_ in views)
+
+  def load(storage_type, root_key, location, numel, view_metadata=None):
+    return storages[str(root_key)] if view_metadata is None else next(it)
+  return load
+
+
+def _read_exact(f, n: int, path: Path) -> bytes:
+  b = f.read(n)
+  if len(b) != n:
+    raise TorchFileError(f"{path}: truncated PyTorch file")
+  return b
+
+
+def load(path) -> Any:
+  """`torch.load(path, weights_only=True)` without torch: tensors as numpy arrays.
+
+  Raises:
+    FileNotFoundError: no such file.
+    TorchFileError: not a PyTorch file, truncated or corrupt, or it names a global outside
+      the allow-list (see the module docstring).
+  """
+  path = Path(path)
+  if not path.is_file():
+    raise FileNotFoundError(f"{path}: no such file")
+  if zipfile.is_zipfile(path):
+    try:
+      with zipfile.ZipFile(path) as z:
+        return _read_zip(path, z)
+    except TorchFileError:
+      raise
+    except Exception as e:  # bad zip members, truncated pickles
+      raise TorchFileError(f"{path}: corrupt PyTorch zip file ({type(e).__name__}: "
+                           f"{str(e)[:200]})") from None
+  with open(path, "rb") as f:
+    return _read_legacy(path, f)
