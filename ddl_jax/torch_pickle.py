@@ -255,14 +255,16 @@ def load(path) -> Any:
   path = Path(path)
   if not path.is_file():
     raise FileNotFoundError(f"{path}: no such file")
-  if zipfile.is_zipfile(path):
-    try:
+  try:
+    if zipfile.is_zipfile(path):
       with zipfile.ZipFile(path) as z:
         return _read_zip(path, z)
-    except TorchFileError:
+    with open(path, "rb") as f:
+      return _read_legacy(path, f)
+  except TorchFileError as e:
+    if str(e).startswith(f"{path}:"):
       raise
-    except Exception as e:  # bad zip members, truncated pickles
-      raise TorchFileError(f"{path}: corrupt PyTorch zip file ({type(e).__name__}: "
-                           f"{str(e)[:200]})") from None
-  with open(path, "rb") as f:
-    return _read_legacy(path, f)
+    raise TorchFileError(f"{path}: {e}") from None  # e.g. a tensor's own checks
+  except Exception as e:  # bad zip members, truncated pickles, malformed rebuild arguments
+    raise TorchFileError(f"{path}: corrupt PyTorch file ({type(e).__name__}: "
+                         f"{str(e)[:200]})") from None

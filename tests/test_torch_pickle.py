@@ -69,6 +69,13 @@ def test_bad_files_are_clear_errors_and_run_no_code(tmp_path):
     (tmp_path / name).write_bytes(data)
     with pytest.raises(TP.TorchFileError, match=name):
       TP.load(tmp_path / name)
+  # a storage shorter than its tensor (rewritten archive): refused, naming the file
+  with zipfile.ZipFile(good) as z, zipfile.ZipFile(tmp_path / "short.pt", "w") as out:
+    for n in z.namelist():
+      data = z.read(n)
+      out.writestr(n, data[:400] if n.endswith("/data/0") else data)
+  with pytest.raises(TP.TorchFileError, match="short.pt: tensor .* reaches past its storage of 100"):
+    TP.load(tmp_path / "short.pt")
   legacy = tmp_path / "legacy.pt"
   torch.save({"w": torch.ones(100, 100)}, legacy, _use_new_zipfile_serialization=False)
   (tmp_path / "legacy_cut.pt").write_bytes(legacy.read_bytes()[:-100])
