@@ -315,7 +315,7 @@ def test_crash_leaves_no_partial_sequence(tmp_path, monkeypatch):
         return real(*args, **kwargs)
 
     real = syn.render_frame
-    monkeypatch.setattr(syn, "render_frame", broken)
+    monkeypatch.setattr(syn.sequence, "render_frame", broken)  # as generate_sequence calls it
     with pytest.raises(RuntimeError, match="boom"):
         syn.generate_sequence(tmp_path / "crash", 0, frames=3, height=32, width=40, num_points=5)
     assert list(tmp_path.iterdir()) == []
