@@ -9,7 +9,10 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check --upgrade pip
-	$(PY) -m pip install -q --disable-pip-version-check -e '.[test]'
+	$(PY) -m pip install -q --disable-pip-version-check --no-compile -e '.[test]'
+	@# pip byte-compiles on one core: do it on all of them instead, except torch and its
+	@# sympy/networkx (the tests' reference only; compiled on import). About 1 min less here.
+	$(PY) -m compileall -qq -j 0 -x '/site-packages/(torch|sympy|networkx|mpmath)/' $(VENV)/lib || true
 	touch $(STAMP)
 
 venv: $(STAMP)
