@@ -81,7 +81,7 @@ def test_overfits_a_fixed_small_set_of_pairs(synth_root):
   assert last < 0.7 * first, losses
 
 
-def test_nan_batch_is_skipped_and_counted(synth_root):
+def test_nan_step_is_skipped_and_counted(synth_root):
   """A step whose loss is not finite changes nothing but the step and NaN counters.
 
   The NaN comes from one poisoned parameter (the batch's dtypes stay those of the training
