@@ -45,14 +45,3 @@ def tiny_model():
   model = ddl_jax.FCDenseNet(**TINY)
   return model, ddl_jax.init_variables(model, seed=1)
 
-
-# Longest test files first (longest-processing-time-first): `make test` runs
-# `pytest -n 2 --dist loadfile`, which hands whole files to the workers in collection order,
-# so a long file collected last would run alone at the end while the other worker idles.
-_SLOW_FILES_FIRST = ("test_train.py", "test_benchmarks_smoke.py", "test_model.py", "test_eval.py",
-                     "test_experiments.py", "test_perf.py", "test_sfm.py", "test_convert.py")
-
-
-def pytest_collection_modifyitems(session, config, items):
-  rank = {name: i for i, name in enumerate(_SLOW_FILES_FIRST)}
-  items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
