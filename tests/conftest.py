@@ -44,4 +44,3 @@ def tiny_model():
   import ddl_jax
   model = ddl_jax.FCDenseNet(**TINY)
   return model, ddl_jax.init_variables(model, seed=1)
-
