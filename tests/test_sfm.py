@@ -384,6 +384,17 @@ def test_sift_baseline_registers(toy_seq, tmp_path):
     assert st["rotation_error_deg_rotation_aligned"] < 1.0
 
 
+def test_a_new_video_without_reconstruction_or_ground_truth(toy_seq, tmp_path):
+    """A folder of frames only (a new video: no sparse/, no ground_truth.npz): the intrinsics
+    are estimated, every frame registers, and no pose error is reported."""
+    video = tmp_path / "video"
+    shutil.copytree(os.path.join(toy_seq, "images"), video / "images")
+    st = sfm.run_sfm(video, tmp_path / "out", method="sift", window=30, num_threads=THREADS,
+                     export=False)
+    assert st["registered"] == 8 and st["points"] > 300
+    assert st.get("rotation_error_deg") is None and st.get("translation_error") is None
+
+
 def test_colmap_sift_baseline_registers(toy_seq, tmp_path):
     st = sfm.run_sfm(toy_seq, tmp_path / "colmap", method="colmap_sift", window=30, num_threads=THREADS,
                      export=False)
