@@ -169,6 +169,12 @@ def load_torch_checkpoint(path) -> tuple[FCDenseNet, dict]:
 
 # ----------------------------------------------------------------------------- Orbax I/O
 
+def _require_empty_dir(out_dir: Path) -> None:
+  """FileExistsError unless `out_dir` is missing or an empty directory."""
+  if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+    raise FileExistsError(f"{out_dir} exists and is not an empty directory")
+
+
 def save_model(out_dir, model: FCDenseNet, variables, extra: dict | None = None) -> Path:
   """Write `variables` as an Orbax checkpoint plus `model_config.json` into `out_dir`.
 
@@ -177,8 +183,7 @@ def save_model(out_dir, model: FCDenseNet, variables, extra: dict | None = None)
   """
   import orbax.checkpoint as ocp
   out_dir = Path(out_dir).absolute()
-  if out_dir.exists() and any(out_dir.iterdir()):
-    raise FileExistsError(f"{out_dir} exists and is not empty")
+  _require_empty_dir(out_dir)
   out_dir.parent.mkdir(parents=True, exist_ok=True)
   tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp", dir=out_dir.parent))
   try:
@@ -230,10 +235,7 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("output", help="output directory (must not exist or be empty)")
   args = parser.parse_args(argv)
   try:
-    out_dir = Path(args.output)
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-      # before the (slow) checkpoint load: nothing is read or written
-      raise FileExistsError(f"{out_dir} exists and is not an empty directory")
+    _require_empty_dir(Path(args.output))  # before the (slow) checkpoint load
     model, variables = load_torch_checkpoint(args.input)
     out = save_model(args.output, model, variables, extra={"source": str(Path(args.input))})
   except (CheckpointError, FileExistsError) as e:

@@ -21,13 +21,18 @@ def available() -> list[str]:
   return sorted(p.stem for p in _DIR.glob("*.msgpack") if (_DIR / f"{p.stem}.json").is_file())
 
 
+def _where(directory) -> Path:
+  """The folder of `NAME.msgpack` + `NAME.json`: `directory`, or the package's own."""
+  return Path(directory) if directory else _DIR
+
+
 def info(name: str = "default", directory=None) -> dict:
   """The metadata (model config, training command, steps, time, machine) of a shipped model.
 
   `directory`: read `NAME.json` from there instead of the package (a model written by
   `save_pretrained(..., directory=...)`, e.g. by `experiments/device_train.sh`).
   """
-  f = (Path(directory) if directory else _DIR) / f"{name}.json"
+  f = _where(directory) / f"{name}.json"
   if not f.is_file():
     where = f"in {directory}" if directory else f"(available: {available()})"
     raise FileNotFoundError(f"no shipped model {name!r} {where}: {f} not found")
@@ -44,7 +49,7 @@ def load_pretrained(name: str = "default", directory=None):
   model = model_from_config(meta["model"])
   target = __import__("jax").tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype),
                                                 variable_shapes(model))
-  f = (Path(directory) if directory else _DIR) / f"{name}.msgpack"
+  f = _where(directory) / f"{name}.msgpack"
   variables = serialization.from_bytes(target, f.read_bytes())
   return model, variables
 
@@ -52,7 +57,7 @@ def load_pretrained(name: str = "default", directory=None):
 def save_pretrained(model, variables, name: str, meta: dict, directory=None) -> Path:
   """Write `NAME.msgpack` + `NAME.json` (used once, to ship a trained model)."""
   from flax import serialization
-  d = Path(directory) if directory else _DIR
+  d = _where(directory)
   tree = {"params": variables["params"], "batch_stats": variables["batch_stats"]}
   tree = __import__("jax").tree_util.tree_map(np.asarray, tree)
   (d / f"{name}.msgpack").write_bytes(serialization.to_bytes(tree))
