@@ -47,27 +47,21 @@ _STORAGE_DTYPES = {
 }
 
 
-class _Storage:
-  """A storage's elements (1-D numpy array), or the promise of them (legacy format)."""
-
-  def __init__(self, dtype: np.dtype, numel: int, data: np.ndarray | None = None):
-    self.dtype, self.numel, self.data = dtype, int(numel), data
-
-
-def _rebuild_tensor(storage: _Storage, offset, size, stride, *unused) -> np.ndarray:
+def _rebuild_tensor(storage: np.ndarray, offset, size, stride, *unused) -> np.ndarray:
+  """A tensor of `storage` (its elements, 1-D) as a C-contiguous copy."""
+  if not isinstance(storage, np.ndarray) or storage.ndim != 1:
+    raise TorchFileError(f"a tensor's storage is a {type(storage).__name__}")
   size, stride, offset = tuple(int(s) for s in size), tuple(int(s) for s in stride), int(offset)
-  if storage.data is None:
-    raise TorchFileError("a tensor's storage was never read")
   if len(size) != len(stride) or any(s < 0 for s in size) or any(s < 0 for s in stride):
     raise TorchFileError(f"malformed tensor: size {size}, stride {stride}")
   if 0 in size:
     return np.zeros(size, storage.dtype)
   last = offset + sum((n - 1) * s for n, s in zip(size, stride))
-  if offset < 0 or last >= storage.data.size:
+  if offset < 0 or last >= storage.size:
     raise TorchFileError(f"tensor (offset {offset}, size {size}, stride {stride}) reaches "
-                         f"past its storage of {storage.data.size} elements")
-  item = storage.data.itemsize
-  view = np.lib.stride_tricks.as_strided(storage.data[offset:], shape=size,
+                         f"past its storage of {storage.size} elements")
+  item = storage.itemsize
+  view = np.lib.stride_tricks.as_strided(storage[offset:], shape=size,
                                          strides=tuple(s * item for s in stride))
   return np.array(view, order="C")
 
@@ -150,7 +144,7 @@ def _read_zip(path: Path, z: zipfile.ZipFile) -> Any:
   order = "little"
   if prefix + "byteorder" in names:
     order = z.read(prefix + "byteorder").decode("ascii").strip()
-  cache: dict[str, _Storage] = {}
+  cache: dict[str, np.ndarray] = {}
 
   def load_storage(storage_type, key, location, numel, *unused):
     dtype = _storage_type(storage_type)
@@ -163,8 +157,8 @@ def _read_zip(path: Path, z: zipfile.ZipFile) -> Any:
       if len(raw) % dtype.itemsize:
         raise TorchFileError(f"{path}: storage {key} has {len(raw)} bytes, not a multiple "
                              f"of its {dtype} element size")
-      data = np.frombuffer(raw, dtype.newbyteorder("<" if order == "little" else ">"))
-      cache[key] = _Storage(dtype, data.size, data.astype(dtype))
+      stored = dtype.newbyteorder("<" if order == "little" else ">")
+      cache[key] = np.frombuffer(raw, stored).astype(dtype)
     return cache[key]
 
   return _Unpickler(io.BytesIO(z.read(pkls[0])), str(path), load_storage).load()
@@ -183,24 +177,22 @@ def _read_legacy(path: Path, f) -> Any:
     raise TorchFileError(f"{path}: unsupported legacy PyTorch protocol version")
   sys_info = header("system info")
   little = not isinstance(sys_info, dict) or sys_info.get("little_endian", True)
-  storages: dict[str, _Storage] = {}
-  views: list[tuple[_Storage, str, int, int]] = []
+  storages: dict[str, np.ndarray] = {}
 
   def load_storage(storage_type, root_key, location, numel, view_metadata=None):
     dtype = _storage_type(storage_type)
-    root = storages.setdefault(str(root_key), _Storage(dtype, numel))
+    root = storages.setdefault(str(root_key), np.zeros(int(numel), dtype))
     if view_metadata is None:
       return root
-    view_key, offset, size = view_metadata
-    view = _Storage(dtype, size)
-    views.append((view, str(root_key), int(offset), int(size)))
-    return view
+    _, offset, size = view_metadata
+    return root[int(offset):int(offset) + int(size)]
 
-  # Tensors are rebuilt while unpickling, before their storages are read: unpickle with
-  # placeholder storages, then read the data and unpickle again with the data in place.
+  # Tensors are rebuilt while unpickling, but the storages' bytes follow the pickle: unpickle
+  # once with zero-filled storages of the right sizes (to learn them and reach the bytes),
+  # read the bytes, then unpickle again with the same function, now finding the real data.
   start = f.tell()
   try:
-    _Unpickler(f, str(path), _placeholder_loader(load_storage)).load()
+    _Unpickler(f, str(path), load_storage).load()
     keys = pickle.load(f)
   except TorchFileError:
     raise
@@ -208,33 +200,19 @@ def _read_legacy(path: Path, f) -> Any:
     raise TorchFileError(f"{path}: corrupt legacy PyTorch file ({type(e).__name__}: "
                          f"{str(e)[:200]})") from None
   for key in keys:
-    st = storages.get(str(key))
-    if st is None:
+    placeholder = storages.get(str(key))
+    if placeholder is None:
       raise TorchFileError(f"{path}: storage {key} is listed but never used")
     (n,) = struct.unpack("<q" if little else ">q", _read_exact(f, 8, path))
-    raw = _read_exact(f, n * st.dtype.itemsize, path)
-    st.data = np.frombuffer(raw, st.dtype.newbyteorder("<" if little else ">")).astype(st.dtype)
-  for view, root_key, offset, size in views:
-    view.data = storages[root_key].data[offset:offset + size]
+    if n != placeholder.size:
+      raise TorchFileError(f"{path}: storage {key} has {n} elements, its tensors expect "
+                           f"{placeholder.size}")
+    raw = _read_exact(f, n * placeholder.itemsize, path)
+    dtype = placeholder.dtype
+    stored = dtype.newbyteorder("<" if little else ">")
+    storages[str(key)] = np.frombuffer(raw, stored).astype(dtype)
   f.seek(start)
-  return _Unpickler(f, str(path), _lookup_loader(storages, views)).load()
-
-
-def _placeholder_loader(load_storage):
-  def load(*args):
-    st = load_storage(*args)
-    if st.data is None:  # shape checks need the element count only
-      st.data = np.zeros(st.numel, st.dtype)
-    return st
-  return load
-
-
-def _lookup_loader(storages, views):
-  it = iter(v for v, *_ in views)
-
-  def load(storage_type, root_key, location, numel, view_metadata=None):
-    return storages[str(root_key)] if view_metadata is None else next(it)
-  return load
+  return _Unpickler(f, str(path), load_storage).load()
 
 
 def _read_exact(f, n: int, path: Path) -> bytes:
