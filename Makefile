@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --disable-pip-version-check --no-compile -e '.[test]'
 	@# pip byte-compiles on one core: do it on all of them instead, except torch and its
 	@# sympy/networkx (the tests' reference only; compiled on import). About 1 min less here.
+	@# (`|| true`: a few packages ship files that do not compile; pip skips those silently too.)
 	$(PY) -m compileall -qq -j 0 -x '/site-packages/(torch|sympy|networkx|mpmath)/' $(VENV)/lib || true
 	touch $(STAMP)
 
