@@ -52,6 +52,11 @@ VARIANTS = {  # name -> run_sfm keyword arguments
                                       cycle_threshold=1.0),
     "auto_window2_grid2_cycle1": dict(threshold_scale="auto", window=2, keypoints="grid", grid_step=2,
                                       cycle_threshold=1.0),
+    # no source or target within 12 / 20 px of the field-of-view rim (decision_log, session 15)
+    "auto_window3_grid2_rim12": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
+                                     mask_margin=12, target_mask_margin=12),
+    "auto_window3_grid2_rim20": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
+                                     mask_margin=20, target_mask_margin=20),
     # half the scaled thresholds (RANSAC 0.5 px at 128x160)
     "half_window4_grid2": dict(threshold_scale=0.125, window=4, keypoints="grid", grid_step=2),
 }
@@ -93,6 +98,8 @@ def main(argv=None):
                       and val not in (False, 8, "dog"))
         for k, val in sorted((kw.get("mapper_options") or {}).items()):
           tag += f"_{k.split('.')[-1]}{val:g}"
+        if kw.get("mask_margin", 3) != 3 or kw.get("target_mask_margin", 0):
+          tag += f"_rim{kw.get('mask_margin', 3)}-{kw.get('target_mask_margin', 0)}"
         if kw.get("cycle_threshold", 3.0) != 3.0:
           tag += f"_cycle{kw['cycle_threshold']:g}"
         if not isinstance(kw.get("threshold_scale"), str):   # a number: its own folder
@@ -109,6 +116,7 @@ def main(argv=None):
           kw.pop("subpixel", None)
           kw.pop("bidirectional", None)
           kw.pop("cycle_threshold", None)
+          kw.pop("target_mask_margin", None)
           st = run_sfm(seq, out, method=m, colmap_preset="paper_dog", **kw)
         try:
           names, errs = consecutive_errors(seq, out / "sparse")

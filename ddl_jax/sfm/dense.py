@@ -253,8 +253,8 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
                 describe_batch_size: int = 4, cache_size: int | None = None,
                 storage_dtype="float16", match_dtype=None, adaptive: bool = False,
                 adaptive_max_extra: int = 30, point_bucket: int = 512, match_kwargs: dict | None = None,
-                descriptor_tag: str | None = None, subpixel: bool = False, allow_gaps: bool = False,
-                overwrite: bool = False) -> Path:
+                descriptor_tag: str | None = None, subpixel: bool = False, target_mask_margin: int = 0,
+                allow_gaps: bool = False, overwrite: bool = False) -> Path:
     """Stage 3: dense matches of every pair -> raw matches HDF5 (layout in the module docs).
 
     describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C) float32; match_fn: dense_match API;
@@ -269,9 +269,12 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
     compute dtype inside the jitted program; the numpy reference casts to float32).
     subpixel=True refines each kept target to sub-pixel precision (a parabola through the
     source descriptor's responses around it, `ddl_jax.matching.refine_subpixel`) and
-    stores points1 as float32.
+    stores points1 as float32. `target_mask_margin` > 0 drops matches whose target lies within
+    that many px of the field-of-view rim (mask.png eroded; 0: anywhere inside the mask).
     """
     seq, out_path = Path(seq_dir), Path(out_path)
+    if target_mask_margin < 0:
+        raise ValueError(f"target_mask_margin must be >= 0, got {target_mask_margin}")
     names = list_images(seq, allow_gaps=allow_gaps)
     if describe_fn is None:
         raise ValueError("match_dense needs describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)")
@@ -285,12 +288,14 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
                   keypoints=upstream_params(keypoints_path), pairs=[list(p) for p in pairs])
     if subpixel:  # only when on, so outputs of earlier versions stay valid
         params["subpixel"] = True
+    if target_mask_margin:
+        params["target_mask_margin"] = int(target_mask_margin)
     if is_done(out_path, STAGE, params, overwrite):
         return out_path
     remove_output(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     shape = image_size(seq, names)
-    tgt_mask = load_mask(seq, shape)
+    tgt_mask = load_mask(seq, shape, margin=target_mask_margin)
     with h5py.File(keypoints_path, "r") as kf:
         queries = {}
         for i, name in enumerate(names):

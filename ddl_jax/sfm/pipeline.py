@@ -64,6 +64,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
             window: int = 30, adaptive: bool = False, adaptive_max_extra: int = 30,
             cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
             intrinsics="auto", refine_intrinsics: bool = False, mask_margin: int = 3,
+            target_mask_margin: int = 0,
             max_keypoints: int | None = None, pair_batch_size: int = 4, describe_batch_size: int = 4,
             storage_dtype="float16", point_bucket: int = 512, match_kwargs: dict | None = None,
             cache_size: int | None = None, descriptor_tag: str | None = None, subpixel: bool = False,
@@ -148,8 +149,8 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
                         describe_batch_size=describe_batch_size, storage_dtype=storage_dtype,
                         point_bucket=point_bucket, match_kwargs=match_kwargs, cache_size=cache_size,
                         adaptive=adaptive, adaptive_max_extra=adaptive_max_extra,
-                        descriptor_tag=descriptor_tag, subpixel=subpixel, allow_gaps=allow_gaps,
-                        overwrite=overwrite)
+                        descriptor_tag=descriptor_tag, subpixel=subpixel,
+                        target_mask_margin=target_mask_margin, allow_gaps=allow_gaps, overwrite=overwrite)
         timed("database", build_database, seq, kp, raw, db, out / "features.h5", out / "matches.h5",
               camera=camera, allow_gaps=allow_gaps, overwrite=overwrite)
         timed("verification", verify_database, db, seed=seed, num_threads=num_threads,
@@ -172,6 +173,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
                            num_threads=num_threads, intrinsics_fixed=fix,
                            camera=None if camera is None else dict(model=camera.model_name,
                                                                    params=list(camera.params)),
+                           mask_margin=mask_margin, target_mask_margin=target_mask_margin,
                            descriptor_tag=descriptor_tag, subpixel=subpixel, bidirectional=bidirectional,
                            threshold_scale=threshold_scale, mapper=mapper,
                            mapper_options=mapper_options,
