@@ -542,6 +542,46 @@ def test_subpixel_dense_targets_are_closer_to_the_truth(toy_seq, tmp_path):
     assert max(_tracks_from_db(db)) >= 4
 
 
+def test_target_mask_margin_drops_matches_near_the_rim(toy_seq, tmp_path):
+    """target_mask_margin=M keeps exactly the margin-0 matches whose target is >= M px inside the FOV."""
+    names = sfm.list_images(toy_seq)
+    kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="grid", grid_step=3)
+    pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
+    kw = dict(describe_fn=oracle_describe_fn(toy_seq), match_fn=sfm.numpy_dense_match, descriptor_tag="oracle")
+    raw_0 = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "m0.h5", **kw)
+    raw_m = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "m8.h5", target_mask_margin=8, **kw)
+    # distance of every pixel to the nearest pixel outside the mask, brute force (independent of cv2.erode)
+    mask = cv2.imread(str(toy_seq / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    h, w = mask.shape
+    out_p = np.pad(~mask, 1, constant_values=True)          # the frame's outside counts too
+    in_p = ~out_p
+    near_in = np.zeros_like(in_p)                            # outside pixels next to an inside one
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            near_in |= np.roll(np.roll(in_p, dy, 0), dx, 1)
+    edge = np.argwhere(out_p & near_in) - 1                  # (y, x); the nearest outside pixel is one of these
+    inside = np.argwhere(mask)
+    dist = np.zeros((h, w))
+    dist[inside[:, 0], inside[:, 1]] = np.sqrt(np.min(((inside[:, None] - edge[None]) ** 2).sum(-1), axis=1))
+    full = {(r["name0"], r["name1"]): r for r in sfm.read_raw_matches(raw_0)}
+    dropped = kept = 0
+    for r in sfm.read_raw_matches(raw_m):
+        a = full[(r["name0"], r["name1"])]
+        d_a = dist[a["points1"][:, 1], a["points1"][:, 0]]
+        d_m = dist[r["points1"][:, 1], r["points1"][:, 0]]
+        assert np.all(d_m >= 8 - 1.5)                      # nothing kept near the rim
+        sub = {tuple(p) for p in np.concatenate([a["points0"], a["points1"]], 1)}
+        got = {tuple(p) for p in np.concatenate([r["points0"], r["points1"]], 1)}
+        assert got <= sub                                   # a subset of the margin-0 matches
+        far = {tuple(p) for p, d in zip(np.concatenate([a["points0"], a["points1"]], 1), d_a) if d > 8 + 1.5}
+        assert far <= got                                   # every match well inside is kept
+        dropped += len(sub) - len(got)
+        kept += len(got)
+    assert dropped > 100 and kept > 1000
+    with pytest.raises(ValueError, match="target_mask_margin"):
+        sfm.match_dense(toy_seq, kp, pairs, tmp_path / "neg.h5", target_mask_margin=-1, **kw)
+
+
 def test_merge_points_average():
     a = np.array([[2.0, 3.0], [6.0, 1.0]])
     b = np.array([[2.3, 3.2], [1.9, 2.7], [8.6, 8.9]])
