@@ -15,6 +15,10 @@ toward the source), a pull toward (negative) or away from the image centre that 
 distance from it, and a constant offset. Prints one row per method, gap and sequence, then per
 method and gap the mean of each coefficient over the sequences. Errors that are independent from
 match to match give coefficients near zero. Use development sequences, never the evaluation seeds.
+
+`--rim-bins 0,6,12,20,30,45` adds a table per method over all sequences and gaps, binned by the
+distance (px) of the true target to the field-of-view rim (mask.png): the mean error along the true
+motion of the matches within 3 px (± its standard error) and the share of matches more than 3 px off.
 """
 import argparse
 from pathlib import Path
@@ -58,7 +62,9 @@ def main(argv=None):
   p.add_argument("--model", default="pretrained")
   p.add_argument("--gaps", default="1,2,3")
   p.add_argument("--methods", default="ddl,sift")
+  p.add_argument("--rim-bins", default="", help="comma-separated lower edges (px from the FOV rim), e.g. 0,6,12,20,30,45")
   args = p.parse_args(argv)
+  import cv2
   from ddl_jax.data import synthetic
   from ddl_jax.evaluation import describe_fns
   from ddl_jax.sfm.common import list_images, load_image, load_mask
@@ -71,11 +77,14 @@ def main(argv=None):
   print("| method | gap | sequence | matches | lag (px) | radial (px per 100 px) | offset x, y (px) | rms error (px) |\n"
         "|---|---:|---|---:|---:|---:|---:|---:|")
   fits = {}
+  rim_edges = [float(b) for b in args.rim_bins.split(",")] if args.rim_bins else []
+  rim = {}   # method -> lower edge -> [n within 3 px, sum along, sum along^2, n all, n > 3 px]
   for seq in (Path(s) for s in args.seqs.split(",")):
     names = list_images(seq)
     shape = load_image(seq, names[0]).shape[:2]
     mask = load_mask(seq, shape, margin=3)
     grid = np.rint(grid_keypoints(mask, 2)).astype(np.int32)
+    rim_dist = cv2.distanceTransform(load_mask(seq, shape).astype(np.uint8), cv2.DIST_L2, 5)
     for m in methods:
       for gap in gaps:
         errs, flows, pts = [], [], []
@@ -90,6 +99,10 @@ def main(argv=None):
           e = p1 - t
           ok = np.linalg.norm(e, axis=1) < 3.0
           errs.append(e[ok]), flows.append((t - p0)[ok]), pts.append(p0[ok])
+          if rim_edges:
+            unit = (t - p0) / np.maximum(np.linalg.norm(t - p0, axis=1, keepdims=True), 1e-9)
+            tq = np.clip(np.rint(t).astype(np.int64), 0, [shape[1] - 1, shape[0] - 1])
+            _rim_accumulate(rim.setdefault(m, {}), rim_edges, rim_dist[tq[:, 1], tq[:, 0]], (e * unit).sum(1), ok)
         f = fit_bias(np.concatenate(errs), np.concatenate(flows), np.concatenate(pts), shape)
         fits.setdefault((m, gap), []).append(f)
         print(f"| {m} | {gap} | {seq.name} | {f['n']} | {f['lag']:+.3f} ± {f['lag_se']:.3f} | "
@@ -101,6 +114,27 @@ def main(argv=None):
     rad = 100 * np.array([f["radial"] for f in fs])
     print(f"| {m} | {gap} | {len(fs)} | {lag.mean():+.3f} ({lag.min():+.3f} .. {lag.max():+.3f}) | "
           f"{rad.mean():+.2f} ({rad.min():+.2f} .. {rad.max():+.2f}) |")
+  if rim_edges:
+    print("\n| method | distance of the true target to the rim (px) | matches within 3 px | error along the motion "
+          "(px; negative: short of it) | share > 3 px off |\n|---|---|---:|---:|---:|")
+    for m, bins in rim.items():
+      for k, (lo, (n, s1, s2, n_all, n_bad)) in enumerate(sorted(bins.items())):
+        hi = rim_edges[k + 1] if k + 1 < len(rim_edges) else None
+        mean = s1 / max(n, 1)
+        se = np.sqrt(max(s2 / max(n, 1) - mean ** 2, 0.0) / max(n, 1))
+        print(f"| {m} | {lo:g}-{'' if hi is None else f'{hi:g}'} | {n} | {mean:+.3f} ± {se:.3f} | "
+              f"{n_bad / max(n_all, 1):.2f} |")
+
+
+def _rim_accumulate(acc: dict, edges: list, dist: np.ndarray, along: np.ndarray, ok: np.ndarray) -> None:
+  """Add one pair's matches to the per-bin sums (bins: [edge_k, edge_k+1), the last one open)."""
+  for k, lo in enumerate(edges):
+    hi = edges[k + 1] if k + 1 < len(edges) else np.inf
+    inb = (dist >= lo) & (dist < hi)
+    r = acc.setdefault(lo, [0, 0.0, 0.0, 0, 0])
+    s = inb & ok
+    r[0] += int(s.sum()); r[1] += float(along[s].sum()); r[2] += float((along[s] ** 2).sum())
+    r[3] += int(inb.sum()); r[4] += int((inb & ~ok).sum())
 
 
 if __name__ == "__main__":

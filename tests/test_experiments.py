@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-from match_lag import fit_bias  # noqa: E402
+from match_lag import _rim_accumulate, fit_bias  # noqa: E402
 import plot_dev_rotation as pdr  # noqa: E402
 
 
@@ -24,6 +24,24 @@ def test_fit_bias_recovers_a_lag_a_radial_pull_and_an_offset():
   # independent errors: no lag, no pull
   g = fit_bias(rng.normal(size=(4000, 2)) * 0.5, flow, pts, (h, w))
   assert abs(g["lag"]) < 4 * g["lag_se"] and abs(g["radial"]) < 4 * g["radial_se"]
+
+
+def test_rim_bins_sum_each_match_into_one_bin():
+  rng = np.random.default_rng(1)
+  dist = rng.uniform(0, 80, 500)
+  along = rng.normal(size=500)
+  ok = rng.uniform(size=500) < 0.7
+  acc = {}
+  edges = [0.0, 6.0, 20.0]
+  _rim_accumulate(acc, edges, dist, along, ok)
+  _rim_accumulate(acc, edges, dist[:100], along[:100], ok[:100])   # a second pair adds to the sums
+  d2, a2, ok2 = np.r_[dist, dist[:100]], np.r_[along, along[:100]], np.r_[ok, ok[:100]]
+  for lo, hi in [(0, 6), (6, 20), (20, np.inf)]:   # the last bin is open
+    inb = (d2 >= lo) & (d2 < hi)
+    n, s1, s2, n_all, n_bad = acc[float(lo)]
+    assert (n, n_all, n_bad) == ((inb & ok2).sum(), inb.sum(), (inb & ~ok2).sum())
+    np.testing.assert_allclose([s1, s2], [a2[inb & ok2].sum(), (a2[inb & ok2] ** 2).sum()])
+  assert sum(v[3] for v in acc.values()) == 600
 
 
 def test_plot_dev_rotation_reads_runs_and_places_dots_on_log_axes(tmp_path):
