@@ -94,7 +94,10 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     `colmap_sift_database`. descriptor_tag names the descriptor in the stage stamps (pass
     the checkpoint name: a new model with the same tag reuses old matches). subpixel=True
     refines the dense targets to sub-pixel precision (`match_dense`); bidirectional=True
-    matches every dense pair in both directions (`make_pairs`).
+    matches every dense pair in both directions (`make_pairs`). mask_margin: source keypoints
+    at least that many px inside mask.png; target_mask_margin: dense matches whose target lies
+    closer than that to the rim are dropped (0: anywhere inside the mask; docs/acceptance.md,
+    "The lag sits at the rim of the field of view").
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
