@@ -511,11 +511,17 @@ def _project(seq_dir, i, j, points):
     return uv[:, :2] / uv[:, 2:]
 
 
-def test_subpixel_dense_targets_are_closer_to_the_truth(toy_seq, tmp_path):
-    names = sfm.list_images(toy_seq)
-    kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="dog", max_keypoints=600)
+def _oracle_stage_inputs(seq, tmp_path, **keypoint_kwargs):
+    """(names, keypoints file, pairs file (window 2), match_dense kwargs with the oracle descriptors)."""
+    names = sfm.list_images(seq)
+    kp = sfm.extract_keypoints(seq, tmp_path / "kp.h5", **keypoint_kwargs)
     pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
-    kw = dict(describe_fn=oracle_describe_fn(toy_seq), match_fn=sfm.numpy_dense_match, descriptor_tag="oracle")
+    kw = dict(describe_fn=oracle_describe_fn(seq), match_fn=sfm.numpy_dense_match, descriptor_tag="oracle")
+    return names, kp, pairs, kw
+
+
+def test_subpixel_dense_targets_are_closer_to_the_truth(toy_seq, tmp_path):
+    names, kp, pairs, kw = _oracle_stage_inputs(toy_seq, tmp_path, method="dog", max_keypoints=600)
     raw_i = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "int.h5", **kw)
     raw_s = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "sub.h5", subpixel=True, **kw)
     with h5py.File(raw_s, "r") as f:
@@ -544,10 +550,7 @@ def test_subpixel_dense_targets_are_closer_to_the_truth(toy_seq, tmp_path):
 
 def test_target_mask_margin_drops_matches_near_the_rim(toy_seq, tmp_path):
     """target_mask_margin=M keeps exactly the margin-0 matches whose target is >= M px inside the FOV."""
-    names = sfm.list_images(toy_seq)
-    kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="grid", grid_step=3)
-    pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
-    kw = dict(describe_fn=oracle_describe_fn(toy_seq), match_fn=sfm.numpy_dense_match, descriptor_tag="oracle")
+    _, kp, pairs, kw = _oracle_stage_inputs(toy_seq, tmp_path, method="grid", grid_step=3)
     raw_0 = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "m0.h5", **kw)
     raw_m = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "m8.h5", target_mask_margin=8, **kw)
     # distance of every pixel to the nearest pixel outside the mask, brute force (independent of cv2.erode)
