@@ -583,6 +583,9 @@ def test_target_mask_margin_drops_matches_near_the_rim(toy_seq, tmp_path):
     assert dropped > 100 and kept > 1000
     with pytest.raises(ValueError, match="target_mask_margin"):
         sfm.match_dense(toy_seq, kp, pairs, tmp_path / "neg.h5", target_mask_margin=-1, **kw)
+    with pytest.raises(ValueError, match="target_mask_margin applies to the dense methods"):
+        sfm.run_sfm(toy_seq, tmp_path / "sift", method="sift", target_mask_margin=8)
+    assert not (tmp_path / "sift").exists()
 
 
 def test_merge_points_average():

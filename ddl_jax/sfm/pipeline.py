@@ -103,6 +103,9 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if mapper not in MAPPERS:
         raise ValueError(f"mapper must be one of {MAPPERS}, got {mapper!r}")
+    if target_mask_margin and method in ("sift", "colmap_sift"):
+        raise ValueError(f"target_mask_margin applies to the dense methods, not {method!r} "
+                         "(its targets are keypoints: mask_margin already keeps them off the rim)")
     seq, out = Path(seq_dir), Path(out_dir)
     if not seq.is_dir():
         raise SfMInputError(f"sequence folder {seq} does not exist")
