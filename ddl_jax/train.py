@@ -308,6 +308,8 @@ def validate_config(config, workdir=None) -> None:
   need(int(d.val_batch_size) % n_dev == 0, "data.val_batch_size",
        f"{d.val_batch_size} must be a multiple of the {n_dev} devices")
   need(int(d.sampling_size) >= 1, "data.sampling_size", "must be >= 1")
+  need(float(d.get("rim_band", 0.0)) >= 0, "data.rim_band", f"must be >= 0 (px), got {d.get('rim_band')}")
+  need(float(d.get("rim_weight", 1.0)) > 0, "data.rim_weight", f"must be > 0, got {d.get('rim_weight')}")
   o = config.optim
   need(0 < o.lr_min <= o.lr_max, "optim.lr_min", f"need 0 < lr_min <= lr_max, got {o.lr_min}, {o.lr_max}")
   need(int(o.half_cycle_steps) >= 1, "optim.half_cycle_steps", "must be >= 1")

@@ -64,8 +64,8 @@ def main(argv=None):
   p.add_argument("--methods", default="ddl,sift")
   p.add_argument("--rim-bins", default="", help="comma-separated lower edges (px from the FOV rim), e.g. 0,6,12,20,30,45")
   args = p.parse_args(argv)
-  import cv2
   from ddl_jax.data import synthetic
+  from ddl_jax.data.pairs import rim_distance
   from ddl_jax.evaluation import describe_fns
   from ddl_jax.sfm.common import list_images, load_image, load_mask
   from ddl_jax.sfm.keypoints import grid_keypoints
@@ -84,7 +84,7 @@ def main(argv=None):
     shape = load_image(seq, names[0]).shape[:2]
     mask = load_mask(seq, shape, margin=3)
     grid = np.rint(grid_keypoints(mask, 2)).astype(np.int32)
-    rim_dist = cv2.distanceTransform(load_mask(seq, shape).astype(np.uint8), cv2.DIST_L2, 5)
+    rim_dist = rim_distance(load_mask(seq, shape))
     for m in methods:
       for gap in gaps:
         errs, flows, pts = [], [], []

@@ -1,13 +1,16 @@
 """Pair lists, fixed-shape correspondence sampling, examples, augmentation, validation pairs."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from data_helpers import expected_observations, make_sequence
 from ddl_jax.data.augment import AugmentConfig, augment_image
 from ddl_jax.data.colmap import SfmDataError, load_sequence
-from ddl_jax.data.pairs import (ValidationPairs, build_pair_list, make_pair_example, round_points,
-                                sample_correspondences)
+from ddl_jax.data.pairs import (ValidationPairs, build_pair_list, common_points, make_pair_example,
+                                rim_distance, rim_weights, round_points, sample_correspondences)
+from ddl_jax.data.pipeline import PairExampleFn, PipelineConfig
 
 
 @pytest.fixture(scope="module")
@@ -164,3 +167,97 @@ def test_validation_pairs_are_fixed(scene):
         assert not batches[-1]["valid"][4 - n_pad:].any()
     sub = ValidationPairs.build([seq], adjacent_range=(1, 2), sampling_size=5, seed=0, max_pairs=3)
     assert len(sub) == 3
+
+
+def test_rim_distance_against_brute_force():
+    yy, xx = np.mgrid[:40, :50]
+    mask = ((xx - 24.5) ** 2 + (yy - 19.5) ** 2 < 17.0 ** 2).astype(np.uint8)
+    mask[:, :3] = 1  # a strip touching the frame's left edge: the edge itself is not rim
+    d = rim_distance(mask)
+    out = np.argwhere(mask == 0)
+    inside = np.argwhere(mask > 0)
+    exact = np.sqrt(((inside[:, None, :] - out[None, :, :]) ** 2).sum(-1)).min(1)
+    got = d[inside[:, 0], inside[:, 1]]
+    assert d.shape == mask.shape and (d[mask == 0] == 0).all()
+    # OpenCV's 5x5 L2 approximation: within 2 % (plus rounding) of the exact distance
+    np.testing.assert_allclose(got, exact, rtol=0.02, atol=0.05)
+    assert rim_distance(np.ones((5, 6))).min() > 1e3  # no outside pixel: far from any rim
+    with pytest.raises(SfmDataError, match="rim_distance needs an"):
+        rim_distance(np.ones((4, 4, 3)))
+
+
+def test_rim_weights_mark_a_source_or_target_near_the_rim():
+    dist = np.tile(np.arange(10, dtype=np.float32), (6, 1))  # distance = x
+    src = np.array([[1.0, 2.0], [7.0, 2.0], [7.0, 3.0], [8.6, 1.0], [2.4, 4.0]])
+    tgt = np.array([[8.0, 2.0], [2.0, 2.0], [7.0, 3.0], [8.4, 9.0], [2.6, -3.0]])
+    w = rim_weights(dist, src, tgt, band=3.0, weight=5.0)
+    # near source / near target / neither / neither (rounded to x = 9 and 8) / x rounds 2 and 3
+    np.testing.assert_array_equal(w, [5.0, 5.0, 1.0, 1.0, 5.0])
+    with pytest.raises(SfmDataError, match="rim weight must be > 0"):
+        rim_weights(dist, src, tgt, 3.0, 0.0)
+
+
+def _inclusion_probability_two_draws(p):
+    """P(item i is among two successive draws without replacement), from the definition."""
+    p = np.asarray(p, np.float64)
+    q = np.empty_like(p)
+    for i in range(p.size):
+        q[i] = p[i] + sum(p[j] * p[i] / (1 - p[j]) for j in range(p.size) if j != i)
+    return q
+
+
+def test_weighted_sampling_follows_the_weights():
+    xy = np.arange(12, dtype=np.float64).reshape(6, 2) * 3
+    w = np.array([4.0, 1.0, 1.0, 4.0, 1.0, 2.0])
+    rng = np.random.default_rng(0)
+    n = 8000
+    counts = np.zeros(6)
+    for _ in range(n):
+        ps, _, valid = sample_correspondences(xy, xy + 1, 2, rng, weights=w)
+        assert valid.all() and len({tuple(v) for v in ps}) == 2
+        counts[ps[:, 0] // 6] += 1  # x = 6 k identifies item k
+    expect = _inclusion_probability_two_draws(w / w.sum())
+    sigma = np.sqrt(expect * (1 - expect) / n)
+    assert np.all(np.abs(counts / n - expect) < 5 * sigma), (counts / n, expect)
+    for bad in (np.ones(5), np.array([1.0, 1, 1, 0, 1, 1]), np.array([1.0, 1, 1, np.nan, 1, 1])):
+        with pytest.raises(SfmDataError, match="sampling weights must be 6 finite positive"):
+            sample_correspondences(xy, xy, 3, rng, weights=bad)
+
+
+def test_pipeline_draws_near_rim_correspondences_more_often(scene):
+    _, seq = scene
+    pairs = build_pair_list(seq, (1, 3))
+    dist = rim_distance(seq.mask)
+    band = 8.0
+
+    def near_share(cfg, n=150):
+        fn = PairExampleFn([seq], pairs, cfg)
+        near = total = 0
+        for k in range(n):
+            ex = fn(k, np.random.default_rng(k))
+            v = ex["valid"]
+            d = np.minimum(dist[ex["points_src"][v, 1], ex["points_src"][v, 0]],
+                           dist[ex["points_tgt"][v, 1], ex["points_tgt"][v, 0]])
+            near += int((d < band).sum())
+            total += int(v.sum())
+        return near / total
+
+    base = PipelineConfig(sampling_size=6, adjacent_range=(1, 3), augment=None, random_swap=False)
+    # the share of near-rim correspondences among all candidates of the pairs used
+    cand = []
+    for _, i, j, _ in pairs:
+        a, b, _ = common_points(seq, int(i), int(j))
+        cand.append(rim_weights(dist, a, b, band, 2.0) == 2.0)
+    cand = np.concatenate(cand)
+    assert 0.1 < cand.mean() < 0.7  # the scene has both kinds
+    plain = near_share(base)
+    weighted = near_share(dataclasses.replace(base, rim_band=band, rim_weight=6.0))
+    assert weighted > plain + 0.15, (plain, weighted)
+    # a weight of 1 leaves the stream exactly as without a band
+    fn1 = PairExampleFn([seq], pairs, dataclasses.replace(base, rim_band=band, rim_weight=1.0))
+    fn0 = PairExampleFn([seq], pairs, base)
+    for k in range(5):
+        a, b = fn1(k, np.random.default_rng(k)), fn0(k, np.random.default_rng(k))
+        np.testing.assert_array_equal(a["points_src"], b["points_src"])
+    with pytest.raises(SfmDataError, match="rim_band must be >= 0 and rim_weight > 0"):
+        PairExampleFn([seq], pairs, dataclasses.replace(base, rim_band=band, rim_weight=-1.0))

@@ -194,6 +194,8 @@ def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_p
     ("data.image_height", 70, "config.data.image_height: 70 is not divisible by the network stride 4"),
     ("data.source", "sequences", "config.data.train_dirs: no training sequence folder"),
     ("data.tfds_data_dir", "/nonexistent/x", None),
+    ("data.rim_band", -1.0, "config.data.rim_band: must be >= 0 (px), got -1.0"),
+    ("data.rim_weight", 0.0, "config.data.rim_weight: must be > 0, got 0.0"),
 ])
 def test_bad_config_fails_before_compile(synth_root, tmp_path, monkeypatch, key, value, match):
   c = quick_config(synth_root, **{key: value})

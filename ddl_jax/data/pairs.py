@@ -95,14 +95,59 @@ def build_pair_list(sequences: SfmSequence | Sequence[SfmSequence], adjacent_ran
     return np.array(rows, np.int64).reshape(-1, 4)
 
 
+def rim_distance(mask: np.ndarray) -> np.ndarray:
+    """Distance of every pixel to the field-of-view rim.
+
+    Args:
+      mask: ``(H, W)`` field of view, nonzero inside.
+    Returns:
+      ``(H, W)`` float32: for a pixel inside, the distance (px) to the nearest pixel outside
+      (OpenCV's 5x5 L2 approximation, as ``experiments/match_lag.py --rim-bins`` bins by); 0
+      outside. The frame's edge is not a rim: a mask that is all inside is infinitely far
+      from it (a large value).
+    """
+    import cv2  # lazy: the sampling functions above and below need numpy only
+
+    m = np.asarray(mask)
+    if m.ndim != 2 or m.size == 0:
+        raise SfmDataError(f"rim_distance needs an (H, W) mask, got shape {m.shape}")
+    return cv2.distanceTransform((m > 0).astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def rim_weights(rim_dist: np.ndarray, xy_src: np.ndarray, xy_tgt: np.ndarray, band: float,
+                weight: float) -> np.ndarray:
+    """Sampling weights that favour correspondences near the rim.
+
+    Args:
+      rim_dist: ``(H, W)`` from :func:`rim_distance` (source and target frames share the mask).
+      xy_src, xy_tgt: ``(C, 2)`` float (x, y) matching points.
+      band: px; a correspondence whose source or target pixel (rounded, clipped to the frame)
+        is less than ``band`` from the rim gets ``weight``, the others 1.
+      weight: > 0.
+    Returns:
+      ``(C,)`` float64 weights.
+    """
+    if not weight > 0:
+        raise SfmDataError(f"rim weight must be > 0, got {weight!r}")
+    h, w = rim_dist.shape
+    near = np.zeros((xy_src.shape[0],), bool)
+    for xy in (xy_src, xy_tgt):
+        q = round_points(xy)
+        near |= rim_dist[np.clip(q[:, 1], 0, h - 1), np.clip(q[:, 0], 0, w - 1)] < band
+    return np.where(near, float(weight), 1.0)
+
+
 def sample_correspondences(xy_src: np.ndarray, xy_tgt: np.ndarray, sampling_size: int,
-                           rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                           rng: np.random.Generator | None,
+                           weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sample a fixed number of correspondences, padding when fewer are available.
 
     Args:
       xy_src, xy_tgt: ``(C, 2)`` float (x, y) matching points.
       sampling_size: S.
       rng: sampling generator; ``None`` takes the first ``S`` in the given order.
+      weights: optional ``(C,)`` positive relative probabilities of being drawn (successive
+        draws without replacement, numpy's ``Generator.choice(p=...)``); ``None`` = uniform.
     Returns:
       points_src ``(S, 2)`` int32, points_tgt ``(S, 2)`` int32 (rounded pixel centres; zeros
       in padding), valid ``(S,)`` bool (``False`` = padding). Without replacement; when
@@ -112,8 +157,15 @@ def sample_correspondences(xy_src: np.ndarray, xy_tgt: np.ndarray, sampling_size
     s = int(sampling_size)
     if s < 1:
         raise SfmDataError(f"sampling_size must be >= 1, got {sampling_size!r}")
+    if weights is not None:
+        weights = np.asarray(weights, np.float64)
+        if weights.shape != (c,) or not np.all(np.isfinite(weights)) or np.any(weights <= 0):
+            raise SfmDataError(f"sampling weights must be {c} finite positive values, got shape "
+                               f"{weights.shape}")
     if rng is None:
         idx = np.arange(min(c, s))
+    elif c > s and weights is not None:
+        idx = rng.choice(c, size=s, replace=False, p=weights / weights.sum())
     elif c > s:
         idx = rng.choice(c, size=s, replace=False)
     else:

@@ -36,7 +36,7 @@ import numpy as np
 from ddl_jax.data.augment import AugmentConfig, Augmenter
 from ddl_jax.data.colmap import SfmDataError, SfmSequence
 from ddl_jax.data.pairs import (EXAMPLE_KEYS, build_pair_list, check_example, common_points,
-                                make_pair_example, sample_correspondences)
+                                make_pair_example, rim_distance, rim_weights, sample_correspondences)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +52,10 @@ class PipelineConfig:
       augment: photometric augmentation options, ``None`` = off.
       homography_prob: probability that an element is a homographic pair from
         ``homography_fn`` instead of an SfM pair.
+      rim_band, rim_weight: correspondences of an SfM pair whose source or target lies less
+        than ``rim_band`` px from the field-of-view rim (the sequence's mask; see
+        :func:`~ddl_jax.data.pairs.rim_distance`) are drawn ``rim_weight`` times as often as
+        the others. ``rim_band = 0`` (default) = uniform sampling.
       num_workers: grain worker processes (0 = in the main process).
       worker_buffer_size: batches buffered per worker.
       read_threads: threads of the in-process prefetch.
@@ -64,6 +68,8 @@ class PipelineConfig:
     random_swap: bool = True
     augment: AugmentConfig | None = None
     homography_prob: float = 0.0
+    rim_band: float = 0.0
+    rim_weight: float = 1.0
     num_workers: int = 0
     worker_buffer_size: int = 2
     read_threads: int = 2
@@ -99,6 +105,12 @@ class PairExampleFn:
         self.height, self.width = check_same_size(self.sequences)
         if config.homography_prob > 0 and homography_fn is None:
             raise SfmDataError("homography_prob > 0 needs a homography_fn")
+        if not (config.rim_band >= 0 and config.rim_weight > 0):
+            raise SfmDataError(f"rim_band must be >= 0 and rim_weight > 0, got {config.rim_band!r} "
+                               f"and {config.rim_weight!r}")
+        self.rim_dist = None
+        if config.rim_band > 0 and config.rim_weight != 1:
+            self.rim_dist = [rim_distance(s.mask) for s in self.sequences]
 
     def __call__(self, index, rng: np.random.Generator) -> dict:
         cfg = self.config
@@ -113,7 +125,10 @@ class PairExampleFn:
             i, j = j, i
         seq = self.sequences[s]
         xy_i, xy_j, _ = common_points(seq, i, j)
-        pts = sample_correspondences(xy_i, xy_j, cfg.sampling_size, rng)
+        weights = None
+        if self.rim_dist is not None:
+            weights = rim_weights(self.rim_dist[s], xy_i, xy_j, cfg.rim_band, cfg.rim_weight)
+        pts = sample_correspondences(xy_i, xy_j, cfg.sampling_size, rng, weights)
         return make_pair_example(seq, i, j, cfg.sampling_size, rng, augment=self.augment, points=pts)
 
 
