@@ -7,6 +7,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from match_lag import _rim_accumulate, fit_bias  # noqa: E402
 import plot_dev_rotation as pdr  # noqa: E402
+from rim_share import rim_shares  # noqa: E402
 
 
 def test_fit_bias_recovers_a_lag_a_radial_pull_and_an_offset():
@@ -106,3 +107,31 @@ def test_device_train_script_quick_run_exports_a_loadable_model(tmp_path):
   _, v2 = load_any_model(str(out / "device_quick.msgpack"))
   np.testing.assert_array_equal(np.asarray(v2["params"]["finalconv"]["kernel"]),
                                 np.asarray(ref["params"]["finalconv"]["kernel"]))
+
+
+def test_rim_shares_against_brute_force_distances(tmp_path):
+  from data_helpers import make_sequence
+  from ddl_jax.data.colmap import load_sequence
+  from ddl_jax.data.pairs import common_points
+  gt = make_sequence(tmp_path, n_frames=5, n_points=60, seed=3)
+  seq = load_sequence(gt["dir"])
+  edges = [0.0, 5.0, 12.0]
+  corr, area, n = rim_shares([seq], (1, 2), edges)
+  out = np.argwhere(seq.mask == 0)
+  def exact(yx):  # distance to the nearest outside pixel, from the definition
+    return np.sqrt(((yx[:, None, :] - out[None, :, :]) ** 2).sum(-1)).min(1)
+  inside = np.argwhere(seq.mask > 0)
+  d_area = exact(inside)
+  d_corr = []
+  for i in range(5):
+    for j in range(i + 1, min(i + 3, 5)):
+      a, b, _ = common_points(seq, i, j)
+      ya, yb = (np.floor(v[:, ::-1] + 0.5).astype(int) for v in (a, b))
+      d_corr.append(np.minimum(exact(ya), exact(yb)))
+  d_corr = np.concatenate(d_corr)
+  assert n == d_corr.size > 50
+  for k, (lo, hi) in enumerate([(0, 5), (5, 12), (12, np.inf)]):
+    # OpenCV's approximate distances may put a point that sits within 2 % of an edge in the next bin
+    assert abs(corr[k] - np.mean((d_corr >= lo) & (d_corr < hi))) <= 0.03
+    assert abs(area[k] - np.mean((d_area >= lo) & (d_area < hi))) <= 0.03
+  assert 0.05 < corr[0] < 0.9 and abs(corr.sum() - 1) < 1e-9 and abs(area.sum() - 1) < 1e-9
