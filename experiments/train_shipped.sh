@@ -71,3 +71,13 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_hr0 --co
   --config.data.synthetic.height=256 --config.data.synthetic.width=320 \
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.eval_every=300 --config.checkpoint_every=50 ${COMMON/$DATA/$RUNS/synthetic_256x320}
+# 10. tried after stage 3 (docs/acceptance.md; rule: docs/decision_log.md, session 16): stage 3's weights fine-tuned
+#     with stage 3's data, loss and LR, but the correspondences whose source or target lies within 12 px of the
+#     field-of-view rim drawn 4x as often (data.rim_band / rim_weight); the candidate is the step-500 checkpoint,
+#     RUNS/rr_ft8@500 (the session's run had num_steps=1000 and was stopped after that checkpoint, for time; the
+#     cyclic LR and the data stream do not depend on num_steps). 2-core Intel Xeon VM: 4.2 s per step.
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft8 --config.num_steps=500 \
+  --config.init_from=pretrained --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,6)" \
+  --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
+  --config.data.rim_band=12 --config.data.rim_weight=4 \
+  --config.eval_every=250 --config.checkpoint_every=250 $COMMON
