@@ -68,6 +68,8 @@ def base_config() -> ml_collections.ConfigDict:
   d.homography_photos = ""
   d.rim_band = 0.0                # px; > 0 with rim_weight != 1: correspondences within rim_band of the
   d.rim_weight = 1.0              #   field-of-view rim (source or target) drawn rim_weight x as often
+  d.zoom_prob = 0.0               # scale augmentation: with this probability the target frame is
+  d.zoom_max = 1.0                #   magnified by [1, zoom_max] (log-uniform), the rim kept in place
   d.val_adjacent_range = (1, 20)  # the paper's PCK protocol
   d.val_sampling_size = 100
   d.val_max_pairs = 200

@@ -139,6 +139,7 @@ def make_inputs(config, workdir) -> Inputs:
                       augment=AugmentConfig() if d.augment else None,
                       homography_prob=float(d.get("homography_prob", 0.0)),
                       rim_band=float(d.get("rim_band", 0.0)), rim_weight=float(d.get("rim_weight", 1.0)),
+                      zoom_prob=float(d.get("zoom_prob", 0.0)), zoom_max=float(d.get("zoom_max", 1.0)),
                       num_workers=int(d.num_workers))
   loader = train_loader(train_seqs, pc, seed=int(config.seed),
                         homography_fn=_homography_fn(config, height, width))

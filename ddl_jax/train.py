@@ -310,6 +310,8 @@ def validate_config(config, workdir=None) -> None:
   need(int(d.sampling_size) >= 1, "data.sampling_size", "must be >= 1")
   need(float(d.get("rim_band", 0.0)) >= 0, "data.rim_band", f"must be >= 0 (px), got {d.get('rim_band')}")
   need(float(d.get("rim_weight", 1.0)) > 0, "data.rim_weight", f"must be > 0, got {d.get('rim_weight')}")
+  need(0 <= float(d.get("zoom_prob", 0.0)) <= 1, "data.zoom_prob", f"must be in [0, 1], got {d.get('zoom_prob')}")
+  need(float(d.get("zoom_max", 1.0)) >= 1, "data.zoom_max", f"must be >= 1, got {d.get('zoom_max')}")
   o = config.optim
   need(0 < o.lr_min <= o.lr_max, "optim.lr_min", f"need 0 < lr_min <= lr_max, got {o.lr_min}, {o.lr_max}")
   need(int(o.half_cycle_steps) >= 1, "optim.half_cycle_steps", "must be >= 1")

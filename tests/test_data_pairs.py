@@ -9,7 +9,8 @@ from data_helpers import expected_observations, make_sequence
 from ddl_jax.data.augment import AugmentConfig, augment_image
 from ddl_jax.data.colmap import SfmDataError, load_sequence
 from ddl_jax.data.pairs import (ValidationPairs, build_pair_list, common_points, make_pair_example,
-                                rim_distance, rim_weights, round_points, sample_correspondences)
+                                rim_distance, rim_weights, round_points, sample_correspondences,
+                                zoom_about_centre, zoom_points)
 from ddl_jax.data.pipeline import PairExampleFn, PipelineConfig
 
 
@@ -261,3 +262,67 @@ def test_pipeline_draws_near_rim_correspondences_more_often(scene):
         np.testing.assert_array_equal(a["points_src"], b["points_src"])
     with pytest.raises(SfmDataError, match="rim_band must be >= 0 and rim_weight > 0"):
         PairExampleFn([seq], pairs, dataclasses.replace(base, rim_band=band, rim_weight=-1.0))
+
+
+def _ramp_images(n, h, w):
+    """Frames whose red value is 2 x and green 2 y: a pixel's colour tells where it came from."""
+    yy, xx = np.mgrid[:h, :w]
+    one = np.stack([2 * xx, 2 * yy, np.full_like(xx, 128)], -1).astype(np.uint8)
+    return np.repeat(one[None], n, 0)
+
+
+def test_zoom_about_centre_moves_content_and_points_alike():
+    h, w = 64, 96
+    img = _ramp_images(1, h, w)[0]
+    yy, xx = np.mgrid[:h, :w]
+    mask = ((xx - 47.5) ** 2 / 44.0 ** 2 + (yy - 31.5) ** 2 / 30.0 ** 2 < 1).astype(np.uint8)
+    z = zoom_about_centre(img, mask, 1.25)
+    assert z.shape == img.shape and z.dtype == np.uint8 and (z[mask == 0] == 0).all()
+    # each pixel inside shows the content of c + (p - c) / 1.25 (a linear ramp: bilinear is exact)
+    src_x = 47.5 + (xx - 47.5) / 1.25
+    src_y = 31.5 + (yy - 31.5) / 1.25
+    inside = mask > 0
+    np.testing.assert_allclose(z[..., 0][inside] / 2.0, src_x[inside], atol=0.51)
+    np.testing.assert_allclose(z[..., 1][inside] / 2.0, src_y[inside], atol=0.51)
+    # zoom_points sends those sources back to the pixels
+    back = zoom_points(np.stack([src_x[inside], src_y[inside]], 1), h, w, 1.25)
+    np.testing.assert_allclose(back, np.stack([xx[inside], yy[inside]], 1), atol=1e-9)
+    np.testing.assert_array_equal(zoom_about_centre(img, mask, 1.0)[inside], img[inside])
+    with pytest.raises(SfmDataError, match="zoom scale must be >= 1"):
+        zoom_about_centre(img, mask, 0.9)
+
+
+def test_pipeline_zoom_moves_the_target_points_with_the_target_frame(tmp_path):
+    h, w = 64, 96
+    gt = make_sequence(tmp_path, n_frames=6, n_points=80, seed=2, images=_ramp_images(6, h, w))
+    seq = load_sequence(gt["dir"])
+    pairs = build_pair_list(seq, (1, 2))
+    cfg = PipelineConfig(sampling_size=8, adjacent_range=(1, 2), augment=None, random_swap=False,
+                         zoom_prob=1.0, zoom_max=1.3)
+    fn = PairExampleFn([seq], pairs, cfg)
+    c = np.array([(w - 1) / 2, (h - 1) / 2])
+    scales = []
+    for k in range(12):
+        ex = fn(k, np.random.default_rng(k))
+        _, i, j, _ = (int(v) for v in pairs[k % len(pairs)])
+        xy_i, xy_j, _ = common_points(seq, i, j)
+        v = ex["valid"]
+        ps, pt = ex["points_src"][v], ex["points_tgt"][v]
+        assert v.sum() >= 4
+        # the original target of each sampled source (sources are not moved)
+        src_r = round_points(xy_i)
+        orig = np.array([xy_j[np.flatnonzero((src_r == p).all(1))[0]] for p in ps])
+        d = orig - c
+        s = float((((pt - c) * d).sum()) / (d * d).sum())   # least-squares zoom
+        assert 1.0 - 0.02 <= s <= 1.3 + 0.02
+        # within rounding (0.5 px) plus the fitted zoom's own error
+        np.testing.assert_array_less(np.abs(pt - (c + s * d)), 0.8)
+        assert (seq.mask[pt[:, 1], pt[:, 0]] > 0).all()
+        # the target frame's content moved with them: the colour at each target tells the original spot
+        col = ex["image_tgt"][pt[:, 1], pt[:, 0], :2].astype(np.float64) / 2.0
+        np.testing.assert_allclose(col, orig, atol=1.0)
+        np.testing.assert_array_equal(ex["image_src"], seq.image(i))
+        scales.append(s)
+    assert sum(s > 1.02 for s in scales) >= 6
+    with pytest.raises(SfmDataError, match="zoom_prob must be in"):
+        PairExampleFn([seq], pairs, dataclasses.replace(cfg, zoom_max=0.8))

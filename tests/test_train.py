@@ -196,6 +196,7 @@ def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_p
     ("data.tfds_data_dir", "/nonexistent/x", None),
     ("data.rim_band", -1.0, "config.data.rim_band: must be >= 0 (px), got -1.0"),
     ("data.rim_weight", 0.0, "config.data.rim_weight: must be > 0, got 0.0"),
+    ("data.zoom_max", 0.5, "config.data.zoom_max: must be >= 1, got 0.5"),
 ])
 def test_bad_config_fails_before_compile(synth_root, tmp_path, monkeypatch, key, value, match):
   c = quick_config(synth_root, **{key: value})

@@ -137,6 +137,36 @@ def rim_weights(rim_dist: np.ndarray, xy_src: np.ndarray, xy_tgt: np.ndarray, ba
     return np.where(near, float(weight), 1.0)
 
 
+def zoom_about_centre(image: np.ndarray, mask: np.ndarray, scale: float) -> np.ndarray:
+    """Magnify a frame about its centre, keeping the field-of-view rim where it is.
+
+    The content is scaled by ``scale`` about the pixel-centre point ``((W - 1) / 2, (H - 1) / 2)``
+    (bilinear) and everything outside ``mask`` is set to 0, as an endoscope that moved closer
+    would see it. A point ``xy`` of the input maps to :func:`zoom_points` ``(xy)``.
+
+    Args:
+      image: ``(H, W, 3)`` uint8; mask: ``(H, W)``, nonzero inside; scale: >= 1.
+    Returns:
+      ``(H, W, 3)`` uint8.
+    """
+    import cv2  # lazy, as rim_distance
+
+    if not scale >= 1.0:
+        raise SfmDataError(f"zoom scale must be >= 1 (a smaller one would pull the rim inside), got {scale!r}")
+    h, w = image.shape[:2]
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    m = np.array([[scale, 0.0, cx * (1 - scale)], [0.0, scale, cy * (1 - scale)]], np.float64)
+    out = cv2.warpAffine(image, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    out[np.asarray(mask) == 0] = 0
+    return out
+
+
+def zoom_points(xy: np.ndarray, height: int, width: int, scale: float) -> np.ndarray:
+    """Where :func:`zoom_about_centre` moves float (x, y) points: ``c + scale * (xy - c)``; ``(C, 2)``."""
+    c = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+    return c + float(scale) * (np.asarray(xy, np.float64) - c)
+
+
 def sample_correspondences(xy_src: np.ndarray, xy_tgt: np.ndarray, sampling_size: int,
                            rng: np.random.Generator | None,
                            weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

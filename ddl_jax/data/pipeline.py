@@ -36,7 +36,8 @@ import numpy as np
 from ddl_jax.data.augment import AugmentConfig, Augmenter
 from ddl_jax.data.colmap import SfmDataError, SfmSequence
 from ddl_jax.data.pairs import (EXAMPLE_KEYS, build_pair_list, check_example, common_points,
-                                make_pair_example, rim_distance, rim_weights, sample_correspondences)
+                                make_pair_example, rim_distance, rim_weights, round_points,
+                                sample_correspondences, zoom_about_centre, zoom_points)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +57,11 @@ class PipelineConfig:
         than ``rim_band`` px from the field-of-view rim (the sequence's mask; see
         :func:`~ddl_jax.data.pairs.rim_distance`) are drawn ``rim_weight`` times as often as
         the others. ``rim_band = 0`` (default) = uniform sampling.
+      zoom_prob, zoom_max: with probability ``zoom_prob`` the target frame of an SfM pair is
+        magnified about its centre by a factor drawn log-uniformly in ``[1, zoom_max]`` with the
+        rim kept in place (:func:`~ddl_jax.data.pairs.zoom_about_centre`); its correspondences
+        move with it and those pushed out of the field of view are dropped (scale
+        augmentation; default off).
       num_workers: grain worker processes (0 = in the main process).
       worker_buffer_size: batches buffered per worker.
       read_threads: threads of the in-process prefetch.
@@ -70,6 +76,8 @@ class PipelineConfig:
     homography_prob: float = 0.0
     rim_band: float = 0.0
     rim_weight: float = 1.0
+    zoom_prob: float = 0.0
+    zoom_max: float = 1.0
     num_workers: int = 0
     worker_buffer_size: int = 2
     read_threads: int = 2
@@ -108,6 +116,9 @@ class PairExampleFn:
         if not (config.rim_band >= 0 and config.rim_weight > 0):
             raise SfmDataError(f"rim_band must be >= 0 and rim_weight > 0, got {config.rim_band!r} "
                                f"and {config.rim_weight!r}")
+        if not (0 <= config.zoom_prob <= 1 and config.zoom_max >= 1):
+            raise SfmDataError(f"zoom_prob must be in [0, 1] and zoom_max >= 1, got {config.zoom_prob!r} "
+                               f"and {config.zoom_max!r}")
         self.rim_dist = None
         if config.rim_band > 0 and config.rim_weight != 1:
             self.rim_dist = [rim_distance(s.mask) for s in self.sequences]
@@ -125,11 +136,25 @@ class PairExampleFn:
             i, j = j, i
         seq = self.sequences[s]
         xy_i, xy_j, _ = common_points(seq, i, j)
+        zoom = 1.0
+        if cfg.zoom_prob > 0 and cfg.zoom_max > 1 and rng.random() < cfg.zoom_prob:
+            zoom = float(np.exp(rng.uniform(0.0, np.log(cfg.zoom_max))))
+            moved = zoom_points(xy_j, self.height, self.width, zoom)
+            q = round_points(moved)
+            keep = ((q >= 0).all(1) & (q[:, 0] < self.width) & (q[:, 1] < self.height))
+            keep[keep] = seq.mask[q[keep, 1], q[keep, 0]] > 0
+            if keep.any():
+                xy_i, xy_j = xy_i[keep], moved[keep]
+            else:  # every correspondence would leave the field of view: no zoom for this pair
+                zoom = 1.0
         weights = None
         if self.rim_dist is not None:
             weights = rim_weights(self.rim_dist[s], xy_i, xy_j, cfg.rim_band, cfg.rim_weight)
         pts = sample_correspondences(xy_i, xy_j, cfg.sampling_size, rng, weights)
-        return make_pair_example(seq, i, j, cfg.sampling_size, rng, augment=self.augment, points=pts)
+        ex = make_pair_example(seq, i, j, cfg.sampling_size, rng, augment=self.augment, points=pts)
+        if zoom > 1.0:
+            ex["image_tgt"] = zoom_about_centre(ex["image_tgt"], seq.mask, zoom)
+        return ex
 
 
 class HomographyPairs:
