@@ -15,7 +15,7 @@ Structure (``grain`` 0.2.x)::
       .mp_prefetch(num_workers)                          # optional worker processes
 
 Every element's randomness (pair choice through the shuffle, correspondence sampling,
-source/target swap, augmentation, homography mixing) depends only on the seed and the
+source/target swap, zoom, augmentation, homography mixing) depends only on the seed and the
 element's global index, so the stream is identical for any number of workers, and host
 ``h`` of ``n`` sees global elements ``h, h + n, h + 2n, ...``. The iterator of the returned
 ``IterDataset`` supports ``get_state()`` / ``set_state()`` for exact resume.
