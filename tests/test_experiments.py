@@ -8,6 +8,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from match_lag import _rim_accumulate, fit_bias  # noqa: E402
 import plot_dev_rotation as pdr  # noqa: E402
 from rim_share import rim_shares  # noqa: E402
+import full_fov  # noqa: E402
 
 
 def test_fit_bias_recovers_a_lag_a_radial_pull_and_an_offset():
@@ -135,3 +136,32 @@ def test_rim_shares_against_brute_force_distances(tmp_path):
     assert abs(corr[k] - np.mean((d_corr >= lo) & (d_corr < hi))) <= 0.03
     assert abs(area[k] - np.mean((d_area >= lo) & (d_area < hi))) <= 0.03
   assert 0.05 < corr[0] < 0.9 and abs(corr.sum() - 1) < 1e-9 and abs(area.sum() - 1) < 1e-9
+
+
+def test_full_fov_folders_differ_only_outside_the_usual_view(tmp_path):
+  import cv2
+  from ddl_jax.data.synthetic import camera, render
+  h, w = 32, 40
+  full = tmp_path / "fullfov_seed1"
+  (full / "images").mkdir(parents=True)
+  (full / "meta.json").write_text("{}")
+  rng = np.random.default_rng(0)
+  frames = [rng.integers(1, 256, (h, w, 3), dtype=np.uint8) for _ in range(2)]
+  for k, f in enumerate(frames):
+    cv2.imwrite(str(full / "images" / f"{k:08d}.png"), f)
+  mask = camera.fov_mask(h, w)
+  context, cut = full_fov.make_pair_of_folders(full, tmp_path, 1, mask)
+  for d in (context, cut):
+    np.testing.assert_array_equal(cv2.imread(str(d / "mask.png"), cv2.IMREAD_GRAYSCALE), mask)
+  for k, f in enumerate(frames):
+    a = cv2.imread(str(context / "images" / f"{k:08d}.png"))
+    b = cv2.imread(str(cut / "images" / f"{k:08d}.png"))
+    np.testing.assert_array_equal(a, f)
+    np.testing.assert_array_equal(b[mask > 0], f[mask > 0])
+    assert (b[mask == 0] == 0).all() and (f[mask == 0] > 0).all()
+  # the vignetting keeps the renderer's fall-off away from the rim and continues it beyond
+  v, ref = full_fov._vignette_without_rim(h, w), render.vignette(h, w)
+  yy, xx = np.mgrid[:h, :w]
+  r = np.hypot(xx - (w - 1) / 2, yy - (h - 1) / 2) / (0.525 * np.sqrt(h * w))
+  np.testing.assert_allclose(v[r < 0.94], ref[r < 0.94], atol=1e-6)
+  assert (v[r > 1.0] >= 0.05).all() and (ref[r > 1.0] == 0).all()
