@@ -81,3 +81,11 @@ python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft8 --co
   --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
   --config.data.rim_band=12 --config.data.rim_weight=4 \
   --config.eval_every=250 --config.checkpoint_every=250 $COMMON
+# 11. tried after stage 3 (docs/acceptance.md; rule: docs/decision_log.md, session 16): as step 10 but, instead of
+#     the rim weighting, scale augmentation: half of the SfM pairs' target frames magnified by 1..1.3 about the
+#     centre with the rim kept (data.zoom_prob / zoom_max); 500 steps, the final checkpoint (RUNS/rr_ft9@500).
+python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr_ft9 --config.num_steps=500 \
+  --config.init_from=pretrained --config.data.synthetic.extra_train=36 --config.data.adjacent_range="(1,6)" \
+  --config.data.sampling_size=256 --config.optim.lr_min=1e-4 --config.optim.lr_max=3e-4 \
+  --config.data.zoom_prob=0.5 --config.data.zoom_max=1.3 \
+  --config.eval_every=250 --config.checkpoint_every=250 $COMMON
