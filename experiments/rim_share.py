@@ -18,16 +18,14 @@ def rim_shares(seqs, adjacent_range, edges):
 
   ``seqs``: loaded sequences; ``edges``: K lower edges (px), the last bin open.
   """
-  from ddl_jax.data.pairs import build_pair_list, common_points, rim_distance, round_points
+  from ddl_jax.data.pairs import build_pair_list, common_points, rim_distance, rim_distance_at
   corr, area = [], []
   for seq in seqs:
     dist = rim_distance(seq.mask)
     area.append(dist[seq.mask > 0])
-    h, w = dist.shape
     for _, i, j, _ in build_pair_list(seq, adjacent_range):
       a, b, _ = common_points(seq, int(i), int(j))
-      d = [dist[np.clip(q[:, 1], 0, h - 1), np.clip(q[:, 0], 0, w - 1)] for q in (round_points(a), round_points(b))]
-      corr.append(np.minimum(*d))
+      corr.append(np.minimum(rim_distance_at(dist, a), rim_distance_at(dist, b)))
   corr, area = np.concatenate(corr), np.concatenate(area)
   hi = list(edges[1:]) + [np.inf]
   share = lambda v: np.array([np.mean((v >= a) & (v < b)) for a, b in zip(edges, hi)])

@@ -114,6 +114,13 @@ def rim_distance(mask: np.ndarray) -> np.ndarray:
     return cv2.distanceTransform((m > 0).astype(np.uint8), cv2.DIST_L2, 5)
 
 
+def rim_distance_at(rim_dist: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``(C,)`` :func:`rim_distance` values at float (x, y) points ``(C, 2)`` (rounded, clipped to the frame)."""
+    h, w = rim_dist.shape
+    q = round_points(xy)
+    return rim_dist[np.clip(q[:, 1], 0, h - 1), np.clip(q[:, 0], 0, w - 1)]
+
+
 def rim_weights(rim_dist: np.ndarray, xy_src: np.ndarray, xy_tgt: np.ndarray, band: float,
                 weight: float) -> np.ndarray:
     """Sampling weights that favour correspondences near the rim.
@@ -129,11 +136,7 @@ def rim_weights(rim_dist: np.ndarray, xy_src: np.ndarray, xy_tgt: np.ndarray, ba
     """
     if not weight > 0:
         raise SfmDataError(f"rim weight must be > 0, got {weight!r}")
-    h, w = rim_dist.shape
-    near = np.zeros((xy_src.shape[0],), bool)
-    for xy in (xy_src, xy_tgt):
-        q = round_points(xy)
-        near |= rim_dist[np.clip(q[:, 1], 0, h - 1), np.clip(q[:, 0], 0, w - 1)] < band
+    near = np.minimum(rim_distance_at(rim_dist, xy_src), rim_distance_at(rim_dist, xy_tgt)) < band
     return np.where(near, float(weight), 1.0)
 
 
