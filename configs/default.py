@@ -36,6 +36,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.progress = True
   c.init_from = ""  # fine-tune: start from "pretrained", a .pt, a model dir or a workdir[@STEP]
   c.distributed = "auto"  # "auto": jax.distributed.initialize() when a cluster env is found
+  c.coordinator_address = ""  # clusters JAX does not detect: "host:port" of process 0,
+  c.num_processes = 0         #   the number of processes (0: from the environment)
+  c.process_id = -1           #   and this one's index (-1: from the environment)
 
   c.model = ml_collections.ConfigDict(dict(
       down_blocks=(3, 3, 3, 3, 3), up_blocks=(3, 3, 3, 3, 3), bottleneck_layers=4,

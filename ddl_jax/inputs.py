@@ -38,9 +38,25 @@ def _dirs(text: str) -> list[Path]:
   return [Path(t.strip()).expanduser() for t in str(text).split(",") if t.strip()]
 
 
+def _render(todo: list, workers: int) -> None:
+  """Render `(folder, generate_sequence kwargs)` jobs, in `workers` processes if > 1."""
+  from ddl_jax.data import synthetic
+  if workers > 1 and len(todo) > 1:
+    # separate (spawned) processes: rendering is numpy on the CPU, one sequence per process;
+    # each sequence is written to a temporary folder and renamed, so a crash leaves none half-made
+    import concurrent.futures
+    import multiprocessing
+    with concurrent.futures.ProcessPoolExecutor(
+        min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
+      for f in [pool.submit(synthetic.generate_sequence, d, **kw) for d, kw in todo]:
+        f.result()
+  else:
+    for d, kw in todo:
+      synthetic.generate_sequence(d, **kw)
+
+
 def synthetic_dirs(config, workdir: Path) -> tuple[list[Path], list[Path]]:
   """Generate (once) the synthetic training/validation sequences; return their folders."""
-  from ddl_jax.data import synthetic
   sc = config.data.synthetic
   root = Path(sc.out_dir) if sc.get("out_dir") else Path(workdir) / "synthetic_data"
   root.mkdir(parents=True, exist_ok=True)
@@ -64,18 +80,18 @@ def synthetic_dirs(config, workdir: Path) -> tuple[list[Path], list[Path]]:
                            num_points=int(sc.num_points), overwrite=True)))
     (out_train if is_train else out_val).append(d)
   workers = int(sc.get("workers", 1) or 1)
-  if workers > 1 and len(todo) > 1:
-    # separate (spawned) processes: rendering is numpy on the CPU, one sequence per process;
-    # each sequence is written to a temporary folder and renamed, so a crash leaves none half-made
-    import concurrent.futures
-    import multiprocessing
-    with concurrent.futures.ProcessPoolExecutor(
-        min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
-      for f in [pool.submit(synthetic.generate_sequence, d, **kw) for d, kw in todo]:
-        f.result()
+  import jax
+  if jax.process_count() > 1:
+    # several hosts: process 0 renders, the others wait (a shared file system then has each
+    # sequence once) and render whatever they still do not see (hosts with local disks)
+    from jax.experimental import multihost_utils
+    if jax.process_index() == 0:
+      _render(todo, workers)
+    multihost_utils.sync_global_devices("ddl_jax.inputs.synthetic_dirs")
+    if jax.process_index() != 0:
+      _render([(d, kw) for d, kw in todo if not (d / "meta.json").exists()], workers)
   else:
-    for d, kw in todo:
-      synthetic.generate_sequence(d, **kw)
+    _render(todo, workers)
   return out_train, out_val
 
 

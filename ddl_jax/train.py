@@ -20,7 +20,6 @@ by the number of devices).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 import time
@@ -253,10 +252,18 @@ def shard_batch(batch: dict, mesh: Mesh) -> dict:
 
 
 def evaluate(eval_step, state, val_batches, mesh, thresholds=metrics_lib.DEFAULT_PCK_THRESHOLDS):
-  """PCK over an iterable of validation batches: `{"pck@5": ..., ...}`."""
+  """PCK over an iterable of validation batches: `{"pck@5": ..., ...}`.
+
+  Every process iterates the same global batches (`(B, ...)` each); with several processes
+  each passes on only its own `B / process_count` rows, so every pair is counted once.
+  """
   total = np.zeros(len(thresholds))
   count = 0.0
+  n_proc, pid = jax.process_count(), jax.process_index()
   for batch in val_batches:
+    if n_proc > 1:
+      rows = len(next(iter(batch.values()))) // n_proc
+      batch = {k: np.asarray(v)[pid * rows:(pid + 1) * rows] for k, v in batch.items()}
     c, n = eval_step(state, shard_batch(batch, mesh))
     total += np.asarray(c)
     count += float(n)
@@ -395,9 +402,13 @@ def heatmap_figure(config, state, batch, rows: int = 2) -> np.ndarray:
 
 def _managers(workdir: Path, config):
   import orbax.checkpoint as ocp
-  opts = ocp.CheckpointManagerOptions(max_to_keep=int(config.keep_checkpoints), create=True)
-  best_opts = ocp.CheckpointManagerOptions(max_to_keep=1, best_fn=lambda m: m["pck@5"],
-                                           best_mode="max", create=True)
+  # two managers save at the same steps: on several hosts their barriers need distinct names
+  opts = ocp.CheckpointManagerOptions(
+      max_to_keep=int(config.keep_checkpoints), create=True,
+      multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="latest"))
+  best_opts = ocp.CheckpointManagerOptions(
+      max_to_keep=1, best_fn=lambda m: m["pck@5"], best_mode="max", create=True,
+      multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="best"))
   latest = ocp.CheckpointManager(workdir / "checkpoints", options=opts)
   best = ocp.CheckpointManager(workdir / "checkpoints_best", options=best_opts)
   return latest, best
@@ -426,21 +437,45 @@ def _set_data_state(it, st):
   it.set_state(bytes(st["bytes"]) if set(st) == {"bytes"} else st)
 
 
-def maybe_initialize_distributed(config) -> None:
-  """`jax.distributed.initialize()` when configured or when a cluster environment says so."""
-  want = config.get("distributed", "auto")
-  env = any(k in os.environ for k in ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS",
-                                      "SLURM_JOB_NUM_NODES", "OMPI_COMM_WORLD_SIZE",
-                                      "TPU_WORKER_HOSTNAMES"))
-  if want is True or want == "true" or (want == "auto" and env):
-    if env and "SLURM_JOB_NUM_NODES" in os.environ and os.environ["SLURM_JOB_NUM_NODES"] == "1" \
-        and want == "auto":
-      return
-    try:
-      jax.distributed.initialize()
-    except RuntimeError as e:  # already initialised
-      if "already" not in str(e):
-        raise
+_CLUSTER_ENV = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS", "SLURM_JOB_NUM_NODES",
+                "OMPI_COMM_WORLD_SIZE", "TPU_WORKER_HOSTNAMES")
+
+
+def maybe_initialize_distributed(config) -> bool:
+  """`jax.distributed.initialize()` when configured or when a cluster environment says so.
+
+  `config.distributed`: "auto" (initialise when `config.coordinator_address` is set or the
+  environment names a cluster: SLURM with more than one node, Open MPI, TPU pods,
+  `JAX_COORDINATOR_ADDRESS`), true, or false. `config.coordinator_address` ("host:port"),
+  `config.num_processes` (0: from the environment) and `config.process_id` (-1: from the
+  environment) are passed on to JAX, for clusters it cannot detect. Must run before anything
+  else touches JAX's devices. Returns whether JAX runs distributed after the call.
+  """
+  want = str(config.get("distributed", "auto")).strip().lower()
+  if want not in ("auto", "true", "false"):
+    raise ConfigError(f"config.distributed: {config.get('distributed')!r}; use auto, true or false")
+  addr = str(config.get("coordinator_address", "") or "") or None
+  nproc = int(config.get("num_processes", 0) or 0) or None
+  pid = int(config.get("process_id", -1))
+  pid = pid if pid >= 0 else None
+  if jax.distributed.is_initialized():
+    return True
+  if want == "false":
+    return False
+  if want == "auto":
+    env = [k for k in _CLUSTER_ENV if k in os.environ]
+    if os.environ.get("SLURM_JOB_NUM_NODES") == "1":  # one SLURM node: an ordinary process
+      env.remove("SLURM_JOB_NUM_NODES")
+    if not (env or addr):
+      return False
+  try:
+    jax.distributed.initialize(coordinator_address=addr, num_processes=nproc, process_id=pid)
+  except (ValueError, TypeError) as e:
+    raise ConfigError(
+        f"config.distributed={want}: jax.distributed.initialize() could not work out the cluster "
+        f"({e}); where JAX does not detect it (SLURM, Open MPI, TPU pods), set "
+        "config.coordinator_address=HOST:PORT, config.num_processes and config.process_id") from e
+  return True
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -492,11 +527,11 @@ def train_and_evaluate(config, workdir) -> dict:
         last["steps_per_s"] = rate
         writer.scalars(step, last, "train/")
         bar.set_postfix(loss=f"{last['loss']:.4f}", lr=f"{last['lr']:.2e}", sps=f"{rate:.2f}")
-        if last["skipped"]:
+        if last["skipped"] and jax.process_index() == 0:
           bar.write(f"step {step}: non-finite loss/gradients, update skipped "
                     f"({int(last['nan_skips'])} so far)")
       bar.update(1)
-      if config.image_every and step % int(config.image_every) == 0:
+      if config.image_every and step % int(config.image_every) == 0 and jax.process_index() == 0:
         writer.image(step, "heatmaps", heatmap_figure(config, state, batch))
       do_eval = inputs.val_pairs is not None and (
           step % int(config.eval_every) == 0 or step == int(config.num_steps))
@@ -504,7 +539,8 @@ def train_and_evaluate(config, workdir) -> dict:
         val_pck = evaluate(eval_step, state,
                            inputs.val_pairs.batches(int(config.data.val_batch_size)), mesh)
         writer.scalars(step, val_pck, "val/")
-        bar.write(f"step {step}: validation " + ", ".join(f"{k}={v:.3f}" for k, v in val_pck.items()))
+        if jax.process_index() == 0:
+          bar.write(f"step {step}: validation " + ", ".join(f"{k}={v:.3f}" for k, v in val_pck.items()))
       if step % int(config.checkpoint_every) == 0 or step == int(config.num_steps):
         _save(latest, step, state, _data_state(inputs.train_iter))
       if do_eval and np.isfinite(val_pck.get("pck@5", np.nan)):

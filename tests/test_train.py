@@ -159,6 +159,69 @@ def test_four_devices_equal_one_device(synth_root, tmp_path):
   assert not np.allclose(np.asarray(init.params["finalconv"]["kernel"]), p4["finalconv"]["kernel"])
 
 
+def _free_port() -> int:
+  import socket
+  with socket.socket() as s:
+    s.bind(("localhost", 0))
+    return s.getsockname()[1]
+
+
+def test_two_processes_equal_one_process(quick_run, tmp_path):
+  """train.py on two "hosts" (two CPU processes, jax.distributed + gloo collectives, one device
+  each) ends where the one-process run ends: each host feeds its half of every global batch,
+  the gradients are reduced over both, both hosts write the checkpoints, process 0 alone the
+  logs. The synthetic data is rendered afresh (by process 0, the other waiting)."""
+  ref_wd, ref = quick_run
+  wd = tmp_path / "two_hosts"
+  cmd = [sys.executable, str(ROOT / "train.py"), f"--config={ROOT / 'configs' / 'default.py'}:quick",
+         f"--workdir={wd}", f"--config.data.synthetic.out_dir={tmp_path / 'data'}",
+         "--config.progress=False", "--config.distributed=true",
+         f"--config.coordinator_address=localhost:{_free_port()}", "--config.num_processes=2"]
+  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
+  procs = [subprocess.Popen(cmd + [f"--config.process_id={i}"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
+           for i in range(2)]
+  try:
+    logs = [p.communicate(timeout=300)[0] for p in procs]
+  except subprocess.TimeoutExpired:
+    pytest.fail("the two processes did not finish within 300 s (a hang in a collective or at a "
+                "checkpoint barrier)")
+  finally:
+    for p in procs:
+      if p.poll() is None:
+        os.killpg(p.pid, signal.SIGKILL)
+  for i, (p, log) in enumerate(zip(procs, logs)):
+    assert p.returncode == 0, f"process {i}:\n{log[-3000:]}"
+  assert "validation" in logs[0] and "validation" not in logs[1]
+  _, v = T.load_checkpoint_variables(wd)
+  for a, b in zip(jax.tree_util.tree_leaves((ref["state"].params, ref["state"].batch_stats)),
+                  jax.tree_util.tree_leaves((v["params"], v["batch_stats"]))):
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-5, rtol=1e-5)
+  # one metrics stream (no host writes twice), the same numbers as the one-process run's
+  read = lambda d: [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
+  two, one = read(wd), read(ref_wd)
+  assert [sorted(l) for l in two] == [sorted(l) for l in one]
+  for a, b in zip(two, one):
+    for k in a:
+      if k != "train/steps_per_s":
+        assert a[k] == pytest.approx(b[k], rel=1e-4, abs=1e-6), k
+  assert sorted(int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit()) == [4, 8]
+
+
+@pytest.mark.parametrize("flags,match", [
+    (["--config.distributed=true"], "config.coordinator_address=HOST:PORT, config.num_processes"),
+    (["--config.distributed=maybe"], "config.distributed: 'maybe'; use auto, true or false"),
+])
+def test_distributed_without_a_cluster_is_a_clear_error(tmp_path, flags, match):
+  env = {k: v for k, v in os.environ.items() if k not in T._CLUSTER_ENV}
+  r = subprocess.run([sys.executable, str(ROOT / "train.py"),
+                      f"--config={ROOT / 'configs' / 'default.py'}:quick", f"--workdir={tmp_path / 'w'}",
+                      *flags], capture_output=True, text=True, env=dict(env, JAX_PLATFORMS="cpu"),
+                     timeout=300)
+  assert r.returncode == 2 and match in r.stderr, r.stderr[-2000:]
+  assert not (tmp_path / "w").exists()  # nothing written
+
+
 def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_path):
   ref_wd, ref = quick_run
   wd = tmp_path / "killed"
