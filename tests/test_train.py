@@ -166,17 +166,9 @@ def _free_port() -> int:
     return s.getsockname()[1]
 
 
-def test_two_processes_equal_one_process(quick_run, tmp_path):
-  """train.py on two "hosts" (two CPU processes, jax.distributed + gloo collectives, one device
-  each) ends where the one-process run ends: each host feeds its half of every global batch,
-  the gradients are reduced over both, both hosts write the checkpoints, process 0 alone the
-  logs. The synthetic data is rendered afresh (by process 0, the other waiting)."""
-  ref_wd, ref = quick_run
-  wd = tmp_path / "two_hosts"
-  cmd = [sys.executable, str(ROOT / "train.py"), f"--config={ROOT / 'configs' / 'default.py'}:quick",
-         f"--workdir={wd}", f"--config.data.synthetic.out_dir={tmp_path / 'data'}",
-         "--config.progress=False", "--config.distributed=true",
-         f"--config.coordinator_address=localhost:{_free_port()}", "--config.num_processes=2"]
+def _run_two_hosts(cmd: list[str]) -> list[str]:
+  """Run `cmd` as processes 0 and 1 of a two-process jax.distributed job; their logs."""
+  cmd = cmd + [f"--config.coordinator_address=localhost:{_free_port()}", "--config.num_processes=2"]
   env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
   procs = [subprocess.Popen(cmd + [f"--config.process_id={i}"], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
@@ -192,6 +184,23 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
         os.killpg(p.pid, signal.SIGKILL)
   for i, (p, log) in enumerate(zip(procs, logs)):
     assert p.returncode == 0, f"process {i}:\n{log[-3000:]}"
+  return logs
+
+
+def test_two_processes_equal_one_process(quick_run, tmp_path):
+  """train.py on two "hosts" (two CPU processes, jax.distributed + gloo collectives, one device
+  each), stopped after 4 steps and resumed to 8, ends where the uninterrupted one-process run
+  ends: each host feeds its half of every global batch, the gradients are reduced over both,
+  both hosts take part in the checkpoint saves and restores, process 0 alone writes the logs.
+  The synthetic data is rendered afresh (by process 0, the other waiting)."""
+  ref_wd, ref = quick_run
+  wd = tmp_path / "two_hosts"
+  cmd = [sys.executable, str(ROOT / "train.py"), f"--config={ROOT / 'configs' / 'default.py'}:quick",
+         f"--workdir={wd}", f"--config.data.synthetic.out_dir={tmp_path / 'data'}",
+         "--config.progress=False", "--config.distributed=true"]
+  logs = _run_two_hosts(cmd + ["--config.num_steps=4"])
+  assert all("done: step 4," in log for log in logs)
+  logs = _run_two_hosts(cmd)
   assert "validation" in logs[0] and "validation" not in logs[1]
   _, v = T.load_checkpoint_variables(wd)
   for a, b in zip(jax.tree_util.tree_leaves((ref["state"].params, ref["state"].batch_stats)),
