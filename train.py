@@ -19,10 +19,14 @@ def main(argv):
   from absl import logging
   if not any(a.lstrip("-").startswith(("v=", "verbosity")) or a == "-v" for a in sys.argv[1:]):
     logging.set_verbosity(logging.WARNING)  # Orbax logs every file operation at INFO
+  from ddl_jax.convert import CheckpointError
+  from ddl_jax.data.colmap import SfmDataError
+  from ddl_jax.torch_pickle import TorchFileError
   from ddl_jax.train import ConfigError, train_and_evaluate
   try:
     out = train_and_evaluate(flags.FLAGS.config, flags.FLAGS.workdir)
-  except ConfigError as e:
+  except (ConfigError, SfmDataError, CheckpointError, TorchFileError, FileNotFoundError) as e:
+    # bad input (config, sequences, frames, reconstructions, checkpoints): the message names it
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
   val = out["val"]

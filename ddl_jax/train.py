@@ -492,8 +492,8 @@ def train_and_evaluate(config, workdir) -> dict:
   maybe_initialize_distributed(config)
   validate_config(config, workdir)
   workdir = Path(workdir).absolute()
+  inputs = make_inputs(config, workdir)  # bad data fails here, before the workdir is made
   workdir.mkdir(parents=True, exist_ok=True)
-  inputs = make_inputs(config, workdir)
   mesh = make_mesh()
   state = create_train_state(config)
   latest, best = _managers(workdir, config)

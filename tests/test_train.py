@@ -231,6 +231,37 @@ def test_distributed_without_a_cluster_is_a_clear_error(tmp_path, flags, match):
   assert not (tmp_path / "w").exists()  # nothing written
 
 
+@pytest.mark.parametrize("damage,match", [
+    ("corrupt_frame", "cannot read image file"),
+    ("no_points", "the reconstruction has no 3D point"),
+])
+def test_bad_training_sequence_is_a_clear_error(quick_run, synth_root, tmp_path, damage, match):
+  """train.py on a COLMAP sequence with a broken frame or an empty reconstruction: exit 2,
+  the message names the file, no traceback, no workdir."""
+  import shutil
+  import pycolmap
+  seq = tmp_path / "seq"
+  shutil.copytree(synth_root / "synth_01000", seq)
+  frame = sorted((seq / "images").iterdir())[2]
+  if damage == "corrupt_frame":
+    frame.write_bytes(frame.read_bytes()[:100])
+  else:
+    rec = pycolmap.Reconstruction(str(seq / "sparse" / "0"))
+    for pid in list(rec.points3D):
+      rec.delete_point3D(pid)
+    rec.write(str(seq / "sparse" / "0"))
+  wd = tmp_path / "w"
+  r = subprocess.run([sys.executable, str(ROOT / "train.py"),
+                      f"--config={ROOT / 'configs' / 'default.py'}:quick", f"--workdir={wd}",
+                      "--config.data.source=sequences", f"--config.data.train_dirs={seq}",
+                      "--config.progress=False"], capture_output=True, text=True,
+                     env=dict(os.environ, JAX_PLATFORMS="cpu"), timeout=300)
+  assert r.returncode == 2, r.stderr[-3000:]
+  assert match in r.stderr and "Traceback" not in r.stderr, r.stderr[-3000:]
+  assert (str(frame) if damage == "corrupt_frame" else str(seq / "sparse" / "0")) in r.stderr
+  assert not wd.exists()
+
+
 def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_path):
   ref_wd, ref = quick_run
   wd = tmp_path / "killed"
