@@ -207,3 +207,23 @@ def test_pipeline_input_errors(built, memory_seqs, tmp_path):
         train_dataset(memory_seqs + [other], CFG, shard_index=0, shard_count=1)
     with pytest.raises(SfmDataError, match="sfm_pairs"):
         load_tfds_sequences(root / "out", "train", config_name="nope")
+
+
+def test_build_cli_bad_sequence_is_a_clear_error_and_leaves_nothing(built, tmp_path, capsys):
+    import shutil
+    root, _ = built
+    seqs = tmp_path / "seqs"
+    shutil.copytree(root / "seqs", seqs)
+    frame = sorted((seqs / "gamma" / "images").iterdir())[1]
+    frame.write_bytes(frame.read_bytes()[:50])
+    fresh = tmp_path / "fresh"
+    assert build.cli(["--manual_dir", str(seqs), "--data_dir", str(fresh)]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot read image file {frame}" in err and "Traceback" not in err
+    assert not fresh.exists()
+    # into a data dir that holds another build: that build is kept, the failed one leaves no folder
+    before = sorted(p.relative_to(root / "out") for p in (root / "out").rglob("*"))
+    assert build.cli(["--manual_dir", str(seqs), "--data_dir", str(root / "out"),
+                      "--config_name", "broken"]) == 2
+    assert sorted(p.relative_to(root / "out") for p in (root / "out").rglob("*")) == before
+    assert [s.name for s in load_tfds_sequences(root / "out", "train")] == ["alpha", "gamma"]

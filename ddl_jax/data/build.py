@@ -14,6 +14,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -75,17 +76,35 @@ def main(argv=None) -> int:
     val = tuple(s for s in args.validation_sequences.split(",") if s)
     config = SfmPairsConfig(name=args.config_name, processing=processing, validation_sequences=val,
                             validation_fraction=args.validation_fraction)
-    with tempfile.TemporaryDirectory(prefix="ddl_synthetic_") as tmp:
-        manual = args.manual_dir
-        if args.synthetic > 0:
-            manual = Path(tmp)
-            generate_synthetic(manual, args.synthetic, args.synthetic_frames, args.synthetic_size, args.seed)
-        builder = build_tfds(manual, args.data_dir, config)
+    # the folders this build would create: removed again if it fails (nothing half-made is left)
+    new = [d for d in (args.data_dir, args.data_dir / "downloads", args.data_dir / "sfm_pairs",
+                       args.data_dir / "sfm_pairs" / args.config_name) if not d.exists()]
+    try:
+        with tempfile.TemporaryDirectory(prefix="ddl_synthetic_") as tmp:
+            manual = args.manual_dir
+            if args.synthetic > 0:
+                manual = Path(tmp)
+                generate_synthetic(manual, args.synthetic, args.synthetic_frames, args.synthetic_size, args.seed)
+            builder = build_tfds(manual, args.data_dir, config)
+    except BaseException:
+        for d in new:  # shallowest first: a removed folder takes the newer ones inside it along
+            shutil.rmtree(d, ignore_errors=True)
+        raise
     for name, split in builder.info.splits.items():
         print(f"{name}: {split.num_examples} records")
     print(f"built sfm_pairs/{args.config_name} in {builder.data_dir}")
     return 0
 
 
+def cli(argv=None) -> int:
+    """`main` for the command line: bad input is one line naming it and exit status 2."""
+    from ddl_jax.data.colmap import SfmDataError
+    try:
+        return main(argv)
+    except (SfmDataError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())
