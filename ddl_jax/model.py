@@ -297,12 +297,12 @@ def describe(model: FCDenseNet, variables, images_uint8, batch_size: int = 4,
     input had none).
   """
   images = np.asarray(images_uint8)
+  if images.ndim not in (3, 4) or images.shape[-1] != model.in_channels:
+    raise ValueError(f"describe expects (B, H, W, {model.in_channels}) or (H, W, {model.in_channels}) "
+                     f"uint8 images, got shape {images.shape}")
   single = images.ndim == 3
   if single:
     images = images[None]
-  if images.ndim != 4 or images.shape[-1] != model.in_channels:
-    raise ValueError(f"describe expects (B, H, W, {model.in_channels}) uint8 images, "
-                     f"got shape {images.shape}")
   if images.dtype != np.uint8:
     raise ValueError(f"describe expects uint8 images, got dtype {images.dtype}")
   if images.shape[0] == 0:

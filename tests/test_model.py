@@ -130,6 +130,9 @@ def test_describe_rejects_bad_input(tiny_model):
     ddl_jax.describe(model, variables, np.zeros((1, 8, 8, 3), np.float32))
   with pytest.raises(ValueError, match="empty"):
     ddl_jax.describe(model, variables, np.zeros((0, 8, 8, 3), np.uint8))
+  for shape in [(2, 8, 8), (2, 8, 8, 4), (8, 8), (1, 2, 8, 8, 3)]:  # grey batch, RGBA, one grey, 5-D
+    with pytest.raises(ValueError, match=fr"got shape \({shape[0]}, "):
+      ddl_jax.describe(model, variables, np.zeros(shape, np.uint8))
 
 
 def test_cross_device_bn_axis_name_matches_global_batch(tiny_model):
