@@ -189,19 +189,26 @@ def _run_two_hosts(cmd: list[str]) -> list[str]:
 
 def test_two_processes_equal_one_process(quick_run, tmp_path):
   """train.py on two "hosts" (two CPU processes, jax.distributed + gloo collectives, one device
-  each), stopped after 4 steps and resumed to 8, ends where the uninterrupted one-process run
-  ends: each host feeds its half of every global batch, the gradients are reduced over both,
-  both hosts take part in the checkpoint saves and restores, process 0 alone writes the logs.
-  The synthetic data is rendered afresh (by process 0, the other waiting)."""
+  each) resumes the one-process run's step-4 checkpoint and ends at that run's step 8: each host
+  restores the state and the data position, feeds its half of every global batch, the
+  gradients are reduced over both, both hosts take part in the saves (the latest and the best
+  checkpoint at the same step), process 0 alone writes the logs. The synthetic data is rendered
+  afresh (by process 0, the other waiting)."""
+  import shutil
   ref_wd, ref = quick_run
   wd = tmp_path / "two_hosts"
+  shutil.copytree(ref_wd, wd)
+  for d in ("checkpoints", "checkpoints_best"):  # as if stopped after step 4
+    for step in (wd / d).iterdir():
+      if step.name.isdigit() and int(step.name) > 4:
+        shutil.rmtree(step)
   cmd = [sys.executable, str(ROOT / "train.py"), f"--config={ROOT / 'configs' / 'default.py'}:quick",
          f"--workdir={wd}", f"--config.data.synthetic.out_dir={tmp_path / 'data'}",
          "--config.progress=False", "--config.distributed=true"]
-  logs = _run_two_hosts(cmd + ["--config.num_steps=4"])
-  assert all("done: step 4," in log for log in logs)
   logs = _run_two_hosts(cmd)
+  assert all("done: step 8," in log for log in logs)
   assert "validation" in logs[0] and "validation" not in logs[1]
+  assert (tmp_path / "data" / "synth_01000" / "meta.json").is_file()
   _, v = T.load_checkpoint_variables(wd)
   for a, b in zip(jax.tree_util.tree_leaves((ref["state"].params, ref["state"].batch_stats)),
                   jax.tree_util.tree_leaves((v["params"], v["batch_stats"]))):
@@ -215,6 +222,7 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
       if k != "train/steps_per_s":
         assert a[k] == pytest.approx(b[k], rel=1e-4, abs=1e-6), k
   assert sorted(int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit()) == [4, 8]
+  assert [p.name for p in (wd / "checkpoints_best").iterdir() if p.name.isdigit()] == ["8"]
 
 
 @pytest.mark.parametrize("flags,match", [
