@@ -225,18 +225,23 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
   assert [p.name for p in (wd / "checkpoints_best").iterdir() if p.name.isdigit()] == ["8"]
 
 
-@pytest.mark.parametrize("flags,match", [
-    (["--config.distributed=true"], "config.coordinator_address=HOST:PORT, config.num_processes"),
-    (["--config.distributed=maybe"], "config.distributed: 'maybe'; use auto, true or false"),
-])
-def test_distributed_without_a_cluster_is_a_clear_error(tmp_path, flags, match):
-  env = {k: v for k, v in os.environ.items() if k not in T._CLUSTER_ENV}
+def test_distributed_without_a_cluster_is_a_clear_error(tmp_path, monkeypatch):
+  for k in T._CLUSTER_ENV:
+    monkeypatch.delenv(k, raising=False)
+  env = dict(os.environ)
   r = subprocess.run([sys.executable, str(ROOT / "train.py"),
                       f"--config={ROOT / 'configs' / 'default.py'}:quick", f"--workdir={tmp_path / 'w'}",
-                      *flags], capture_output=True, text=True, env=dict(env, JAX_PLATFORMS="cpu"),
-                     timeout=300)
-  assert r.returncode == 2 and match in r.stderr, r.stderr[-2000:]
+                      "--config.distributed=true"], capture_output=True, text=True,
+                     env=dict(env, JAX_PLATFORMS="cpu"), timeout=300)
+  assert r.returncode == 2, r.stderr[-2000:]
+  assert "config.coordinator_address=HOST:PORT, config.num_processes" in r.stderr, r.stderr[-2000:]
   assert not (tmp_path / "w").exists()  # nothing written
+  c = default_config.get_config("quick")
+  c.distributed = "maybe"
+  with pytest.raises(T.ConfigError, match="config.distributed: 'maybe'; use auto, true or false"):
+    T.maybe_initialize_distributed(c)
+  c.distributed = "auto"  # no cluster in the environment, no coordinator given: one process
+  assert T.maybe_initialize_distributed(c) is False
 
 
 @pytest.mark.parametrize("damage,match", [
