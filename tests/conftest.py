@@ -9,6 +9,12 @@ import pytest
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# XLA's CPU backend without LLVM's optimisation passes, in the workers and in the subprocesses the
+# tests start: the tests' programs are small, so compiling them is most of the suite's time. A
+# fresh clone's suite took 6 min 47 s with it and 8 min 47 s without, back to back on the 2-core
+# Intel Xeon VM (session 17); both passed. DDL_TEST_XLA_OPT=1 runs the suite at XLA's default.
+if os.environ.get("DDL_TEST_XLA_OPT") != "1" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 # Reference vectors of the original PyTorch implementation (copied from shared/testdata;
 # see tests/data/original_parity/README.md). DDL_PARITY_DIR overrides the location.

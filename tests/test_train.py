@@ -169,7 +169,7 @@ def _free_port() -> int:
 def _run_two_hosts(cmd: list[str]) -> list[str]:
   """Run `cmd` as processes 0 and 1 of a two-process jax.distributed job; their logs."""
   cmd = cmd + [f"--config.coordinator_address=localhost:{_free_port()}", "--config.num_processes=2"]
-  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
+  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1")
   procs = [subprocess.Popen(cmd + [f"--config.process_id={i}"], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
            for i in range(2)]
@@ -204,7 +204,8 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
         shutil.rmtree(step)
   cmd = [sys.executable, str(ROOT / "train.py"), f"--config={ROOT / 'configs' / 'default.py'}:quick",
          f"--workdir={wd}", f"--config.data.synthetic.out_dir={tmp_path / 'data'}",
-         "--config.progress=False", "--config.distributed=true"]
+         "--config.progress=False", "--config.distributed=true",
+         "--config.image_every=0"]  # (the heatmap figure is process 0's alone: one compile less)
   logs = _run_two_hosts(cmd)
   assert all("done: step 8," in log for log in logs)
   assert "validation" in logs[0] and "validation" not in logs[1]
