@@ -169,7 +169,8 @@ def _free_port() -> int:
 def _run_two_hosts(cmd: list[str]) -> list[str]:
   """Run `cmd` as processes 0 and 1 of a two-process jax.distributed job; their logs."""
   cmd = cmd + [f"--config.coordinator_address=localhost:{_free_port()}", "--config.num_processes=2"]
-  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1")
+  env = dict(os.environ, JAX_PLATFORMS="cpu",
+             XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1")
   procs = [subprocess.Popen(cmd + [f"--config.process_id={i}"], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
            for i in range(2)]
@@ -193,7 +194,7 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
   restores the state and the data position, feeds its half of every global batch, the
   gradients are reduced over both, both hosts take part in the saves (the latest and the best
   checkpoint at the same step), process 0 alone writes the logs. The synthetic data is rendered
-  afresh (by process 0, the other waiting)."""
+  afresh, through the several-hosts path (process 0 renders, then a barrier)."""
   import shutil
   ref_wd, ref = quick_run
   wd = tmp_path / "two_hosts"
@@ -229,11 +230,10 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
 def test_distributed_without_a_cluster_is_a_clear_error(tmp_path, monkeypatch):
   for k in T._CLUSTER_ENV:
     monkeypatch.delenv(k, raising=False)
-  env = dict(os.environ)
   r = subprocess.run([sys.executable, str(ROOT / "train.py"),
                       f"--config={ROOT / 'configs' / 'default.py'}:quick", f"--workdir={tmp_path / 'w'}",
                       "--config.distributed=true"], capture_output=True, text=True,
-                     env=dict(env, JAX_PLATFORMS="cpu"), timeout=300)
+                     env=dict(os.environ, JAX_PLATFORMS="cpu"), timeout=300)
   assert r.returncode == 2, r.stderr[-2000:]
   assert "config.coordinator_address=HOST:PORT, config.num_processes" in r.stderr, r.stderr[-2000:]
   assert not (tmp_path / "w").exists()  # nothing written
