@@ -22,7 +22,7 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m ddl_jax.demo --out demo_out
 
-## The test suite (CPU; about 6.5 minutes on the slower of our 2-core VMs after installation)
+## The test suite (CPU; 6.5-8 minutes on the slower of our 2-core VMs after installation)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
