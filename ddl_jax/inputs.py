@@ -81,7 +81,9 @@ def synthetic_dirs(config, workdir: Path) -> tuple[list[Path], list[Path]]:
     (out_train if is_train else out_val).append(d)
   workers = int(sc.get("workers", 1) or 1)
   import jax
-  if jax.process_count() > 1:
+  # (is_initialized first: a single process, e.g. experiments/render_synthetic.py, then never starts
+  # a JAX backend here)
+  if jax.distributed.is_initialized() and jax.process_count() > 1:
     # several hosts: process 0 renders, the others wait (a shared file system then has each
     # sequence once) and render whatever they still do not see (hosts with local disks)
     from jax.experimental import multihost_utils
