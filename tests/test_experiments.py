@@ -165,3 +165,25 @@ def test_full_fov_folders_differ_only_outside_the_usual_view(tmp_path):
   r = np.hypot(xx - (w - 1) / 2, yy - (h - 1) / 2) / (0.525 * np.sqrt(h * w))
   np.testing.assert_allclose(v[r < 0.94], ref[r < 0.94], atol=1e-6)
   assert (v[r > 1.0] >= 0.05).all() and (ref[r > 1.0] == 0).all()
+
+
+def _rot(axis, deg):
+  c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+  i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
+  r = np.eye(3)
+  r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+  return r
+
+
+def test_relative_rotation_errors_against_known_rotations():
+  from relative_rotations import relative_rotation_errors
+
+  names = ["a", "b", "c"]
+  # true camera rotations: 10 deg, then 20 deg more about z; the estimate turns 8 deg about z, then 5 about x
+  gt = {"a": np.eye(3), "b": _rot("z", 10), "c": _rot("z", 30)}
+  est = {"a": np.eye(3), "b": _rot("z", 8), "c": _rot("z", 8) @ _rot("x", 5)}
+  errs, short = relative_rotation_errors(names, est, gt)
+  np.testing.assert_allclose(short, [8 - 10, 5 - 20], atol=1e-9)
+  # second pair: the error Rz(8) Rx(5) Rz(-8) Rz(-20) is conjugate to Rx(5) Rz(-20); angle from its trace
+  ref = np.degrees(np.arccos((np.trace(_rot("x", 5) @ _rot("z", -20)) - 1) / 2))
+  np.testing.assert_allclose(errs, [2.0, ref], atol=1e-9)
