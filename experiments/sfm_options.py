@@ -13,6 +13,13 @@ the matches where they can (only the changed stages rerun). This is how the pipe
 learned descriptor `ddl_jax.describe(..., shift_average=True)` (its run folders end in `_shiftavg`).
 `--size 256x320` renders the sequences at another size (same scenes and camera paths; give it its
 own `--out`, the sequence folders are named by seed only).
+`--lag-correction LAG,RADIAL` moves each dense target against a measured lag before the database
+(`experiments/match_lag.py`'s fit: LAG px along the motion, RADIAL px per px from the image centre):
+the pipeline's sub-pixel target (`ddl_jax.matching.refine_subpixel`, replaced in this process by
+`lag_corrected_refine`) is moved by -LAG along its matched displacement and by -RADIAL times its
+offset from the centre, then rounded to the pixel, so that targets merge with the grid as usual
+(run folders end in `_lagfixLAG_RADIAL`). Each row also gives the consecutive pairs' rotation-angle
+shortfall (`experiments/relative_rotations.py`: estimated minus true angle, mean per pair).
 """
 import argparse
 import sys
@@ -21,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from relative_rotations import consecutive_errors  # noqa: E402
+from relative_rotations import consecutive_errors, consecutive_shortfall  # noqa: E402
 
 VARIANTS = {  # name -> run_sfm keyword arguments
     "colmap": dict(threshold_scale="colmap"),          # COLMAP's pixel thresholds
@@ -62,6 +69,19 @@ VARIANTS = {  # name -> run_sfm keyword arguments
 }
 
 
+def lag_corrected_refine(refine, lag: float, radial: float):
+  """`refine_subpixel` -> targets (N, 2) moved by -lag along (target - source) and by -radial * (target -
+  centre), rounded to the pixel and clipped to the image (see the module docstring)."""
+  def corrected(desc_a, desc_b, points_a, points_b):
+    sub = np.asarray(refine(desc_a, desc_b, points_a, points_b), np.float64)
+    h, w = desc_b.shape[:2]
+    flow = sub - np.rint(np.asarray(points_a, np.float64))
+    unit = flow / np.maximum(np.linalg.norm(flow, axis=1, keepdims=True), 1e-9)
+    out = np.rint(sub - lag * unit - radial * (sub - np.array([w / 2.0, h / 2.0])))
+    return np.clip(out, 0, [w - 1, h - 1]).astype(np.float32)
+  return corrected
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--seeds", default="6000,6001,6002,6003")
@@ -75,8 +95,10 @@ def main(argv=None):
   p.add_argument("--out", type=Path, default=Path("dev_sfm"))
   p.add_argument("--size", default="128x160",
                  help="HxW of the rendered sequences (the demo's 128x160); use a separate --out per size")
+  p.add_argument("--lag-correction", default="", metavar="LAG,RADIAL",
+                 help="move dense targets against a measured lag (match_lag.py's fit), e.g. -0.15,-0.0025")
   args = p.parse_args(argv)
-  from ddl_jax import demo
+  from ddl_jax import demo, matching
   from ddl_jax.evaluation import describe_fns
   from ddl_jax.sfm.pipeline import run_sfm
   seeds = [int(s) for s in args.seeds.split(",")]
@@ -84,9 +106,14 @@ def main(argv=None):
   if any(5000 <= s <= 5002 for s in seeds):
     raise SystemExit("seeds 5000-5002 are the evaluation sequences: choose others")
   methods, variants = args.methods.split(","), args.variants.split(",")
+  lagfix = tuple(float(v) for v in args.lag_correction.split(",")) if args.lag_correction else None
+  if lagfix is not None:
+    if len(lagfix) != 2:
+      raise SystemExit(f"--lag-correction: LAG,RADIAL, got {args.lag_correction}")
+    matching.refine_subpixel = lag_corrected_refine(matching.refine_subpixel, *lagfix)
   fns = describe_fns(["ddl"], args.model, shift_average=args.shift_average) if "dense" in methods else {}
-  rows = ["| seed | method | variant | registered | points | rotation error | rel. median | rel. worst |",
-          "|---:|---|---|---:|---:|---:|---:|---:|"]
+  rows = ["| seed | method | variant | registered | points | rotation error | rel. median | rel. worst | "
+          "angle shortfall per pair |", "|---:|---|---|---:|---:|---:|---:|---:|---:|"]
   errors = {}   # (method, variant) -> rotation errors over the seeds
   for seed in seeds:
     seq = demo._sequence(args.out, seed, 20, height, width)
@@ -108,10 +135,13 @@ def main(argv=None):
           tag += "_shiftavg"
         if m == "dense" and "+" in args.model:
           tag += f"_ensemble{len(args.model.split('+'))}"
+        if m == "dense" and lagfix is not None:
+          tag += f"_lagfix{lagfix[0]:g}_{lagfix[1]:g}"
+          kw["subpixel"] = True
         out = args.out / f"sfm{seed}" / (m + tag)
         if m == "dense":
-          st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"],
-                       descriptor_tag=fns["ddl"].descriptor_tag, **kw)
+          tag_d = fns["ddl"].descriptor_tag + ("" if lagfix is None else f"_lagfix{lagfix[0]:g}_{lagfix[1]:g}")
+          st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"], descriptor_tag=tag_d, **kw)
         else:
           kw.pop("subpixel", None)
           kw.pop("bidirectional", None)
@@ -120,9 +150,9 @@ def main(argv=None):
           st = run_sfm(seq, out, method=m, colmap_preset="paper_dog", **kw)
         try:
           names, errs = consecutive_errors(seq, out / "sparse")
-          rel = f"{np.median(errs):.2f} | {max(errs):.2f}"
+          rel = f"{np.median(errs):.2f} | {max(errs):.2f} | {np.mean(consecutive_shortfall(seq, out / 'sparse')[1]):+.3f}"
         except (OSError, ValueError):
-          rel = "- | -"
+          rel = "- | - | -"
         rot = st.get("rotation_error_deg_rotation_aligned")
         rot = float("nan") if rot is None else rot   # None: no model to align
         row = (f"| {seed} | {m} | {v} | {st['registered']}/{st['total']} | {st['points']} | "

@@ -187,3 +187,18 @@ def test_relative_rotation_errors_against_known_rotations():
   # second pair: the error Rz(8) Rx(5) Rz(-8) Rz(-20) is conjugate to Rx(5) Rz(-20); angle from its trace
   ref = np.degrees(np.arccos((np.trace(_rot("x", 5) @ _rot("z", -20)) - 1) / 2))
   np.testing.assert_allclose(errs, [2.0, ref], atol=1e-9)
+
+
+def test_lag_corrected_refine_moves_targets_along_the_motion_and_rounds():
+  from sfm_options import lag_corrected_refine
+
+  sub = np.array([[10.3, 20.0], [50.0, 40.4], [0.2, 0.1]], np.float32)
+  src = np.array([[5, 20], [50, 45], [3, 4]])
+  corrected = lag_corrected_refine(lambda *a: sub, lag=-0.6, radial=0.0)(None, np.zeros((64, 80, 1)), src, None)
+  # +0.6 px along (sub - source): (10.9, 20) -> (11, 20); (50, 39.8) -> (50, 40); the third is clipped at 0
+  np.testing.assert_array_equal(corrected, [[11, 20], [50, 40], [0, 0]])
+  assert corrected.dtype == np.float32
+  # a radial term only, radial = -0.02: + 0.02 * (sub - centre (40, 32)):
+  # (10.3, 20) -> (9.706, 19.76) -> (10, 20); (50, 40.4) -> (50.2, 40.568) -> (50, 41)
+  radial = lag_corrected_refine(lambda *a: sub, lag=0.0, radial=-0.02)(None, np.zeros((64, 80, 1)), src, None)
+  np.testing.assert_array_equal(radial[:2], [[10, 20], [50, 41]])
