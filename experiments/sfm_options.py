@@ -13,7 +13,7 @@ the matches where they can (only the changed stages rerun). This is how the pipe
 learned descriptor `ddl_jax.describe(..., shift_average=True)` (its run folders end in `_shiftavg`).
 `--size 256x320` renders the sequences at another size (same scenes and camera paths; give it its
 own `--out`, the sequence folders are named by seed only).
-`--lag-correction LAG,RADIAL` moves each dense target against a measured lag before the database
+`--lag-correction=LAG,RADIAL` (with "=", the values are negative) moves each dense target against a measured lag before the database
 (`experiments/match_lag.py`'s fit: LAG px along the motion, RADIAL px per px from the image centre):
 the pipeline's sub-pixel target (`ddl_jax.matching.refine_subpixel`, replaced in this process by
 `lag_corrected_refine`) is moved by -LAG along its matched displacement and by -RADIAL times its
@@ -96,7 +96,7 @@ def main(argv=None):
   p.add_argument("--size", default="128x160",
                  help="HxW of the rendered sequences (the demo's 128x160); use a separate --out per size")
   p.add_argument("--lag-correction", default="", metavar="LAG,RADIAL",
-                 help="move dense targets against a measured lag (match_lag.py's fit), e.g. -0.15,-0.0025")
+                 help="move dense targets against a measured lag (match_lag.py's fit), e.g. --lag-correction=-0.15,-0.0025 (with =)")
   args = p.parse_args(argv)
   from ddl_jax import demo, matching
   from ddl_jax.evaluation import describe_fns
