@@ -13,12 +13,12 @@ the matches where they can (only the changed stages rerun). This is how the pipe
 learned descriptor `ddl_jax.describe(..., shift_average=True)` (its run folders end in `_shiftavg`).
 `--size 256x320` renders the sequences at another size (same scenes and camera paths; give it its
 own `--out`, the sequence folders are named by seed only).
-`--lag-correction=LAG,RADIAL` (with "=", the values are negative) moves each dense target against a measured lag before the database
-(`experiments/match_lag.py`'s fit: LAG px along the motion, RADIAL px per px from the image centre):
-the pipeline's sub-pixel target (`ddl_jax.matching.refine_subpixel`, replaced in this process by
-`lag_corrected_refine`) is moved by -LAG along its matched displacement and by -RADIAL times its
-offset from the centre, then rounded to the pixel, so that targets merge with the grid as usual
-(run folders end in `_lagfixLAG_RADIAL`). Each row also gives the consecutive pairs' rotation-angle
+`--lag-correction=LAG,RADIAL` (with "=": the values are negative) moves each dense target against a
+measured lag before the database (`experiments/match_lag.py`'s fit: LAG px along the motion, RADIAL px
+per px from the image centre): the pipeline's sub-pixel target (`ddl_jax.matching.refine_subpixel`,
+replaced in this process by `lag_corrected_refine`) is moved by -LAG along its matched displacement and
+by -RADIAL times its offset from the centre, then rounded to the pixel, so that targets merge with the
+grid as usual (run folders end in `_lagfixLAG_RADIAL`). Each row also gives the consecutive pairs' rotation-angle
 shortfall (`experiments/relative_rotations.py`: estimated minus true angle, mean per pair).
 """
 import argparse
