@@ -64,6 +64,9 @@ VARIANTS = {  # name -> run_sfm keyword arguments
                                      mask_margin=12, target_mask_margin=12),
     "auto_window3_grid2_rim20": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
                                      mask_margin=20, target_mask_margin=20),
+    # the demo's ddl settings, also matching each pair backward (decision_log, session 18)
+    "auto_window3_grid2_bidirectional": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
+                                             bidirectional=True),
     # half the scaled thresholds (RANSAC 0.5 px at 128x160)
     "half_window4_grid2": dict(threshold_scale=0.125, window=4, keypoints="grid", grid_step=2),
 }
