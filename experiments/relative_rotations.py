@@ -39,24 +39,17 @@ def relative_rotation_errors(names, est, gt_r):
   return errs, short
 
 
-def consecutive_errors(seq_dir, sparse_dir):
-  """(names, per consecutive pair error angle in deg) of a model against ground truth."""
+def consecutive_rotations(seq_dir, sparse_dir):
+  """(names, error angles, estimated - true angles), deg per consecutive pair, of a model against ground truth."""
   names, est, gt_r = _rotations(seq_dir, sparse_dir)
-  return names, relative_rotation_errors(names, est, gt_r)[0]
-
-
-def consecutive_shortfall(seq_dir, sparse_dir):
-  """(names, per consecutive pair estimated minus true rotation angle in deg)."""
-  names, est, gt_r = _rotations(seq_dir, sparse_dir)
-  return names, relative_rotation_errors(names, est, gt_r)[1]
+  return (names, *relative_rotation_errors(names, est, gt_r))
 
 
 def main(argv):
   if len(argv) < 2:
     raise SystemExit(__doc__)
   for sparse in argv[1:]:
-    names, est, gt_r = _rotations(argv[0], sparse)
-    errs, short = relative_rotation_errors(names, est, gt_r)
+    names, errs, short = consecutive_rotations(argv[0], sparse)
     worst = int(np.argmax(errs))
     print(f"{sparse}: median {np.median(errs):.2f} deg, worst {errs[worst]:.2f} deg "
           f"({names[worst]} -> {names[worst + 1]}); all: {' '.join(f'{e:.1f}' for e in errs)}")

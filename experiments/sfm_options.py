@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from relative_rotations import consecutive_errors, consecutive_shortfall  # noqa: E402
+from relative_rotations import consecutive_rotations  # noqa: E402
 
 VARIANTS = {  # name -> run_sfm keyword arguments
     "colmap": dict(threshold_scale="colmap"),          # COLMAP's pixel thresholds
@@ -110,10 +110,12 @@ def main(argv=None):
     raise SystemExit("seeds 5000-5002 are the evaluation sequences: choose others")
   methods, variants = args.methods.split(","), args.variants.split(",")
   lagfix = tuple(float(v) for v in args.lag_correction.split(",")) if args.lag_correction else None
+  lagtag = ""   # names the run folders and the descriptor (so corrected matches never reuse plain ones)
   if lagfix is not None:
     if len(lagfix) != 2:
       raise SystemExit(f"--lag-correction: LAG,RADIAL, got {args.lag_correction}")
     matching.refine_subpixel = lag_corrected_refine(matching.refine_subpixel, *lagfix)
+    lagtag = f"_lagfix{lagfix[0]:g}_{lagfix[1]:g}"
   fns = describe_fns(["ddl"], args.model, shift_average=args.shift_average) if "dense" in methods else {}
   rows = ["| seed | method | variant | registered | points | rotation error | rel. median | rel. worst | "
           "angle shortfall per pair |", "|---:|---|---|---:|---:|---:|---:|---:|---:|"]
@@ -139,12 +141,12 @@ def main(argv=None):
         if m == "dense" and "+" in args.model:
           tag += f"_ensemble{len(args.model.split('+'))}"
         if m == "dense" and lagfix is not None:
-          tag += f"_lagfix{lagfix[0]:g}_{lagfix[1]:g}"
+          tag += lagtag
           kw["subpixel"] = True
         out = args.out / f"sfm{seed}" / (m + tag)
         if m == "dense":
-          tag_d = fns["ddl"].descriptor_tag + ("" if lagfix is None else f"_lagfix{lagfix[0]:g}_{lagfix[1]:g}")
-          st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"], descriptor_tag=tag_d, **kw)
+          st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"],
+                       descriptor_tag=fns["ddl"].descriptor_tag + lagtag, **kw)
         else:
           kw.pop("subpixel", None)
           kw.pop("bidirectional", None)
@@ -152,8 +154,8 @@ def main(argv=None):
           kw.pop("target_mask_margin", None)
           st = run_sfm(seq, out, method=m, colmap_preset="paper_dog", **kw)
         try:
-          names, errs = consecutive_errors(seq, out / "sparse")
-          rel = f"{np.median(errs):.2f} | {max(errs):.2f} | {np.mean(consecutive_shortfall(seq, out / 'sparse')[1]):+.3f}"
+          names, errs, short = consecutive_rotations(seq, out / "sparse")
+          rel = f"{np.median(errs):.2f} | {max(errs):.2f} | {np.mean(short):+.3f}"
         except (OSError, ValueError):
           rel = "- | - | -"
         rot = st.get("rotation_error_deg_rotation_aligned")
