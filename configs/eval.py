@@ -30,5 +30,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                                          keypoints="dog", grid_step=4, colmap_preset="paper_dog",
                                          max_keypoints=0, subpixel=False, threshold_scale="auto",
                                          ddl_window=0,     # > 0: ddl's own pair window
+                                         bidirectional=False,  # ddl: match each pair both ways
                                          mapper="incremental"))  # or "global" (GLOMAP)
   return c

@@ -323,7 +323,7 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
              cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
              keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog",
              max_keypoints: int = 0, subpixel: bool = False, threshold_scale="auto",
-             ddl_window: int = 0, mapper: str = "incremental") -> dict:
+             ddl_window: int = 0, mapper: str = "incremental", bidirectional: bool = False) -> dict:
   """Registered views, sparse points, track lengths (and pose error with ground truth).
 
   `rotation_error_deg` is the mean camera rotation error after aligning the estimated
@@ -343,6 +343,8 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   COLMAP's pixel thresholds and a sequential overlap of at least COLMAP's default (10).
   `mapper`: "incremental" (COLMAP's incremental mapper) or "global" (COLMAP's global SfM,
   GLOMAP), for every method.
+  `bidirectional` (ddl only) matches each pair in both directions (sources in either frame),
+  so the dense targets' errors do not all point the same way along time.
   """
   from ddl_jax.sfm.pipeline import run_sfm
   methods = _check_methods("sfm", methods)
@@ -364,7 +366,7 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
         kw["window"] = int(ddl_window) or window
         st = run_sfm(sd, out, method="dense", describe_fn=fns["ddl"], keypoints=keypoints,
                      grid_step=grid_step, cycle_threshold=cycle_threshold, subpixel=subpixel,
-                     descriptor_tag=getattr(fns["ddl"], "descriptor_tag", None)
+                     bidirectional=bool(bidirectional), descriptor_tag=getattr(fns["ddl"], "descriptor_tag", None)
                      or getattr(model_spec, "__qualname__", str(model_spec)), **kw)
       else:
         if m == "colmap_sift":  # COLMAP's own pipeline: its pixel thresholds, >= its overlap

@@ -140,14 +140,17 @@ def test_shift_average_describe_fn_is_tagged_and_averaged(tmp_path):
 
 
 def test_sfm_task_ddl_window_is_ddl_only(seq, tmp_path):
-  """ddl_window gives the learned descriptor its own pair window; the others keep `window`."""
+  """ddl_window and bidirectional apply to the learned descriptor; the others keep `window`."""
   E.sfm_task([seq], methods=["ddl", "sift"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
-             window=2, ddl_window=3)
+             window=2, ddl_window=3, bidirectional=True)
   params = {m: json.loads((tmp_path / "sfm" / Path(seq).name / m / "stats.json").read_text())["params"]
             for m in ("ddl", "sift")}
   assert params["ddl"]["window"] == 3 and params["sift"]["window"] == 2
   pairs = (tmp_path / "sfm" / Path(seq).name / "ddl" / "pairs.txt").read_text().splitlines()
-  assert len(pairs) == sum(min(3, 5 - i) for i in range(5))   # 6 frames, every pair <= 3 apart
+  n_fwd = sum(min(3, 5 - i) for i in range(5))   # 6 frames, every pair <= 3 apart
+  assert len(pairs) == 2 * n_fwd                  # bidirectional: each pair both ways (ddl only)
+  assert len((tmp_path / "sfm" / Path(seq).name / "sift" / "pairs.txt").read_text().splitlines()) == \
+      sum(min(2, 5 - i) for i in range(5))
   with pytest.raises(E.EvalError, match="ddl_window"):
     E.sfm_task([seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
                ddl_window=-1)
