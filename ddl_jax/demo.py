@@ -24,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TASK_FLAGS = {
     "pck": ["--config.pck.interval=10", "--config.pck.max_pairs=60", "--config.pck.max_points=300"],
     "flow": ["--config.flow.gaps=(1,3,6)", "--config.flow.num_sources=3", "--config.flow.step=2"],
-    "sfm": ["--config.sfm.window=4", "--config.sfm.ddl_window=3", "--config.sfm.keypoints=grid", "--config.sfm.grid_step=2"],
+    "sfm": ["--config.sfm.window=4", "--config.sfm.ddl_window=3", "--config.sfm.keypoints=grid", "--config.sfm.grid_step=2",
+            "--config.sfm.bidirectional=True"],
 }
 
 
