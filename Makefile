@@ -2,24 +2,29 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
+CORE   := $(VENV)/.installed-core
 STAMP  := $(VENV)/.installed
 
 .PHONY: demo test venv clean
 
-$(STAMP): pyproject.toml
+$(CORE): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check --upgrade pip
-	$(PY) -m pip install -q --disable-pip-version-check --no-compile -e '.[test]'
-	@# pip byte-compiles on one core: do it on all of them instead, except torch and its
-	@# sympy/networkx (the tests' reference only; compiled on import). About 1 min less here.
+	$(PY) -m pip install -q --disable-pip-version-check --no-compile -e .
+	@# pip byte-compiles on one core: do it on all of them instead (about 1 min less here), except
+	@# torch and its sympy/networkx where a later `make test` installed them (compiled on import).
 	@# (`|| true`: a few packages ship files that do not compile; pip skips those silently too.)
 	$(PY) -m compileall -qq -j 0 -x '/site-packages/(torch|sympy|networkx|mpmath)/' $(VENV)/lib || true
+	touch $(CORE)
+
+## The tests' extra (pytest, pytest-xdist and torch, the reference for the checkpoint reader);
+## the demo does not need it, so `make demo` on a fresh machine does not install torch.
+$(STAMP): $(CORE)
+	$(PY) -m pip install -q --disable-pip-version-check --no-compile -e '.[test]'
 	touch $(STAMP)
 
-venv: $(STAMP)
-
 ## The main job: held-out synthetic endoscopy sequence -> descriptor + SIFT baselines -> tables, figures
-demo: $(STAMP)
+demo: $(CORE)
 	$(PY) -m ddl_jax.demo --out demo_out
 
 ## The test suite (CPU; 6.5-8 minutes on the slower of our 2-core VMs after installation)
