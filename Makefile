@@ -23,6 +23,8 @@ $(STAMP): $(CORE)
 	$(PY) -m pip install -q --disable-pip-version-check --no-compile -e '.[test]'
 	touch $(STAMP)
 
+venv: $(STAMP)
+
 ## The main job: held-out synthetic endoscopy sequence -> descriptor + SIFT baselines -> tables, figures
 demo: $(CORE)
 	$(PY) -m ddl_jax.demo --out demo_out
