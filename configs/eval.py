@@ -31,5 +31,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                                          max_keypoints=0, subpixel=False, threshold_scale="auto",
                                          ddl_window=0,     # > 0: ddl's own pair window
                                          bidirectional=False,  # ddl: match each pair both ways
-                                         mapper="incremental"))  # or "global" (GLOMAP)
+                                         mapper="incremental",  # or "global" (GLOMAP)
+                                         mapping_retries=2))  # no model: rerun with seed+1, ...
   return c

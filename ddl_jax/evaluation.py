@@ -323,7 +323,8 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
              cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
              keypoints: str = "dog", grid_step: int = 4, colmap_preset: str = "paper_dog",
              max_keypoints: int = 0, subpixel: bool = False, threshold_scale="auto",
-             ddl_window: int = 0, mapper: str = "incremental", bidirectional: bool = False) -> dict:
+             ddl_window: int = 0, mapper: str = "incremental", bidirectional: bool = False,
+             mapping_retries: int = 2) -> dict:
   """Registered views, sparse points, track lengths (and pose error with ground truth).
 
   `rotation_error_deg` is the mean camera rotation error after aligning the estimated
@@ -345,6 +346,9 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   GLOMAP), for every method.
   `bidirectional` (ddl only) matches each pair in both directions (sources in either frame),
   so the dense targets' errors do not all point the same way along time.
+  `mapping_retries`: when COLMAP's mapper makes no model, it runs again with seed+1, ... (at
+  most that many times, every method; `ddl_jax.sfm.run_mapping`); `mapping_attempts` counts
+  the mapper runs (1 per sequence when the first seed made a model).
   """
   from ddl_jax.sfm.pipeline import run_sfm
   methods = _check_methods("sfm", methods)
@@ -355,13 +359,16 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
   from ddl_jax.sfm.mapping import MAPPERS
   if mapper not in MAPPERS:
     raise EvalError(f"sfm.mapper must be one of {MAPPERS}, got {mapper!r}")
+  if int(mapping_retries) != mapping_retries or mapping_retries < 0:
+    raise EvalError(f"sfm.mapping_retries must be an integer >= 0, got {mapping_retries!r}")
   fns = describe_fns([m for m in methods if m == "ddl"], model_spec)
   per_seq = collections.defaultdict(list)
   for sd in seq_dirs:
     for m in methods:
       out = Path(workdir) / "sfm" / Path(sd).name / m
       kw = dict(window=window, seed=seed, num_threads=num_threads,
-                max_keypoints=int(max_keypoints) or None, threshold_scale=threshold_scale, mapper=mapper)
+                max_keypoints=int(max_keypoints) or None, threshold_scale=threshold_scale, mapper=mapper,
+                mapping_retries=int(mapping_retries))
       if m == "ddl":
         kw["window"] = int(ddl_window) or window
         st = run_sfm(sd, out, method="dense", describe_fn=fns["ddl"], keypoints=keypoints,
@@ -376,13 +383,13 @@ def sfm_task(seq_dirs, methods=None, model_spec=None, workdir=None, window: int 
                 rotation_error_deg_centre_aligned=st.get("rotation_error_deg"))
       per_seq[m].append(st)
   keys = ("registered", "total", "points", "track_length", "distinct_images_per_track",
-          "rotation_error_deg", "rotation_error_deg_centre_aligned", "translation_error")
+          "rotation_error_deg", "rotation_error_deg_centre_aligned", "translation_error", "mapping_attempts")
   res = {}
   for m, stats in per_seq.items():
     if len(stats) == 1:
       res[m] = {k: stats[0][k] for k in keys if k in stats[0] and stats[0][k] is not None}
     else:  # sums of counts, means of averages over sequences
-      res[m] = {k: (float(np.sum([s[k] for s in stats])) if k in ("registered", "total", "points")
+      res[m] = {k: (float(np.sum([s[k] for s in stats])) if k in ("registered", "total", "points", "mapping_attempts")
                     else float(np.mean([s[k] for s in stats]))) for k in keys
                 if all(k in s and s[k] is not None for s in stats)}
   return res
@@ -401,7 +408,8 @@ _LABELS = {"pck@5": "PCK@5", "pck@10": "PCK@10", "pck@20": "PCK@20",
            "rotation_error_deg": "Rotation error (deg)",
            "rotation_error_deg_centre_aligned": "Rotation error, centre-aligned (deg)",
            "translation_error": "Translation error",
-           "correspondences": "Correspondences", "features": "#Features"}
+           "correspondences": "Correspondences", "features": "#Features",
+           "mapping_attempts": "Mapper runs (> 1: retried, no model)"}
 _PERCENT = {"pck@5", "pck@10", "pck@20", "putative_match_ratio", "precision", "matching_score"}
 
 

@@ -158,13 +158,21 @@ def test_sfm_task_ddl_window_is_ddl_only(seq, tmp_path):
 
 def test_sfm_task_runs_colmap_sift_as_colmap_does(seq, tmp_path):
   """COLMAP's own baseline keeps COLMAP's pixel thresholds and at least its sequential overlap."""
-  E.sfm_task([seq], methods=["colmap_sift", "sift"], workdir=tmp_path, window=3)
+  res = E.sfm_task([seq], methods=["colmap_sift", "sift"], workdir=tmp_path, window=3)
+  from ddl_jax.sfm import mapping_info
+  for m in ("colmap_sift", "sift"):   # mapper runs as recorded (> 1: no model at seed 0, retried)
+    info = mapping_info(tmp_path / "sfm" / Path(seq).name / m)
+    assert res[m]["mapping_attempts"] == info["attempts"] == info["seed_used"] + 1 <= 3
+  assert "Mapper runs" in E.markdown_table("sfm", res)
   p_colmap = json.loads((tmp_path / "sfm" / Path(seq).name / "colmap_sift" / "stats.json").read_text())["params"]
   p_sift = json.loads((tmp_path / "sfm" / Path(seq).name / "sift" / "stats.json").read_text())["params"]
   assert p_colmap["window"] == E.COLMAP_SEQUENTIAL_OVERLAP == 10
   assert p_colmap["threshold_scale"] == "colmap" and p_colmap["verification_options"] is None
   assert p_sift["window"] == 3 and p_sift["threshold_scale"] == "auto"
   assert p_sift["verification_options"]["ransac.max_error"] == pytest.approx(4.0 * 80 / 640)
+  assert p_colmap["mapping_retries"] == p_sift["mapping_retries"] == 2   # retried alike when no model
+  with pytest.raises(E.EvalError, match="mapping_retries"):
+    E.sfm_task([seq], methods=["sift"], workdir=tmp_path, mapping_retries=-1)
 
 
 def test_ensemble_describe_fn_concatenates_scaled_unit_descriptors(tmp_path):

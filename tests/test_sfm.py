@@ -693,3 +693,42 @@ def test_global_mapper_reuses_matches_and_recovers_poses(oracle_run, toy_seq, tm
     inc = sfm.run_sfm(toy_seq, out, describe_fn=boom, match_fn=boom, **kw)   # back to incremental: remaps
     assert (out / "mapping.done").stat().st_mtime_ns != done
     assert inc["points"] == st["points"] and inc["registered"] == 8
+
+
+def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(oracle_run, toy_seq, tmp_path,
+                                                                           monkeypatch):
+    """No model at seed s -> rerun at s+1, ... (at most `mapping_retries` times); the first model is kept."""
+    src, st = oracle_run
+    assert st["mapping_attempts"] == 1 and st["mapping_seed"] == 0   # a model at the first seed: no retry
+    real, seeds = pycolmap.incremental_mapping, []
+
+    def fails_first(n):
+        def mapping(db, images, out, opts, **kw):
+            seeds.append((opts.random_seed, opts.mapper.random_seed))
+            return {} if len(seeds) <= n else real(db, images, out, opts, **kw)
+        return mapping
+
+    kw = dict(method="dense", describe_fn=oracle_describe_fn(toy_seq), match_fn=sfm.numpy_dense_match,
+              descriptor_tag="oracle", keypoints="dog", max_keypoints=800, window=30, num_threads=THREADS)
+    out = tmp_path / "out"
+    shutil.copytree(src, out)
+    monkeypatch.setattr(pycolmap, "incremental_mapping", fails_first(1))
+    r = sfm.run_sfm(toy_seq, out, seed=3, mapping_retries=2, **kw)
+    assert seeds == [(3, 3), (4, 4)]
+    assert r["registered"] == 8 and r["mapping_seed"] == 4 and r["mapping_attempts"] == 2
+    info = sfm.mapping_info(out)
+    assert info["seed_used"] == 4 and info["attempts"] == 2 and info["registered"] == 8
+    assert json.loads((out / "stats.json").read_text())["params"]["mapping_retries"] == 2
+
+    seeds.clear()   # never a model: seeds 3, 4, 5, then no model (and no stale sparse/ left behind)
+    monkeypatch.setattr(pycolmap, "incremental_mapping", fails_first(99))
+    r = sfm.run_sfm(toy_seq, out, seed=3, mapping_retries=2, overwrite=False, mapper_options={"min_model_size": 3},
+                    **kw)
+    assert [s for s, _ in seeds] == [3, 4, 5]
+    assert r["registered"] == 0 and r["mapping_attempts"] == 3 and not (out / "sparse").exists()
+
+    seeds.clear()   # retries=0: one run, as COLMAP alone
+    sfm.run_sfm(toy_seq, out, seed=3, mapping_retries=0, **kw)
+    assert [s for s, _ in seeds] == [3]
+    with pytest.raises(ValueError, match="retries"):
+        sfm.run_mapping(out / "database.db", toy_seq / "images", out, retries=-1)

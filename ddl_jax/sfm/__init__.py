@@ -12,8 +12,8 @@ from .dense import (DescriptorCache, match_dense, numpy_dense_match, numpy_dense
 from .evaluate import (camera_poses, export_ply, pose_errors, reconstruction_stats,
                        save_reprojection_overlay, umeyama)
 from .keypoints import DOG_PARAMS, detect_dog, extract_keypoints, grid_keypoints, opencv_sift
-from .mapping import (MAPPERS, global_mapper_options, largest_model, load_model, mapper_options, pixel_thresholds,
-                      run_mapping, verify_database)
+from .mapping import (MAPPERS, global_mapper_options, largest_model, load_model, mapper_options, mapping_info,
+                      pixel_thresholds, run_mapping, verify_database)
 from .pairs import AdaptiveSearch, make_pairs, read_pairs, temporal_pairs
 from .pipeline import METHODS, model_describe_fn, run_sfm
 from .sift import (colmap_sift_database, dense_sift_describe_fn, dense_sift_descriptors, match_sift,
@@ -26,7 +26,7 @@ __all__ = [
     "camera_poses", "export_ply", "pose_errors", "reconstruction_stats", "save_reprojection_overlay", "umeyama",
     "DOG_PARAMS", "detect_dog", "extract_keypoints", "grid_keypoints", "opencv_sift",
     "MAPPERS", "global_mapper_options", "largest_model", "load_model", "mapper_options", "pixel_thresholds",
-    "run_mapping", "verify_database",
+    "run_mapping", "verify_database", "mapping_info",
     "AdaptiveSearch", "make_pairs", "read_pairs", "temporal_pairs",
     "METHODS", "model_describe_fn", "run_sfm",
     "colmap_sift_database", "dense_sift_describe_fn", "dense_sift_descriptors", "match_sift", "mutual_nn",

@@ -19,11 +19,12 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
-from .common import (SfMInputError, colmap_log_level, is_done, logger, progress, read_sparse_model,
-                     remove_output, write_stamp)
+from .common import (FORMAT_KEY, SfMInputError, colmap_log_level, is_done, logger, progress, read_sparse_model,
+                     remove_output, stamp_path, write_stamp)
 from .database import check_database, database_summary, open_database
 from .dense import upstream_params
 
@@ -189,19 +190,48 @@ def largest_model(models: dict):
     return k, models[k]
 
 
+def _map_once(mapper, db_path, image_dir, models_dir, seed, num_threads, fix_intrinsics, options,
+              num_images, verbose):
+    """One run of COLMAP's mapper with `seed` into models_dir: {index: Reconstruction}."""
+    import pycolmap
+
+    pycolmap.set_random_seed(seed)
+    if mapper == "global":
+        opts = global_mapper_options(seed, num_threads, fix_intrinsics, options)
+        bar = progress(total=1, desc=f"global mapping (seed {seed})")
+        with colmap_log_level(verbose):
+            models = pycolmap.global_mapping(db_path, Path(image_dir), models_dir, opts)
+        bar.update(1)
+    else:
+        opts = mapper_options(seed, num_threads, fix_intrinsics, options)
+        bar = progress(total=num_images, desc=f"incremental mapping (seed {seed})", unit="img")
+        with colmap_log_level(verbose):
+            models = pycolmap.incremental_mapping(
+                db_path, Path(image_dir), models_dir, opts,
+                initial_image_pair_callback=lambda: bar.update(2),
+                next_image_callback=lambda: bar.update(1))
+    bar.close()
+    return models
+
+
 def run_mapping(db_path, image_dir, out_dir, seed: int = 0, num_threads: int = 2,
                 fix_intrinsics: bool = False, options: dict | None = None, verbose: bool = False,
-                overwrite: bool = False, mapper: str = "incremental") -> Path:
+                overwrite: bool = False, mapper: str = "incremental", retries: int = 0) -> Path:
     """Stage 5b: incremental or global mapping; returns OUT/sparse (largest model; may be absent if none).
 
     The database must be verified (verify_database, or COLMAP's matchers). options:
     dotted-name overrides of IncrementalPipelineOptions (mapper="incremental") or
-    GlobalPipelineOptions (mapper="global"). Progress bar counts registered images
-    (incremental) or the one global run. Skips when OUT/sparse's stamp matches.
+    GlobalPipelineOptions (mapper="global"). retries: when the mapper returns no model at
+    all (e.g. it finds no initial pair), run it again with seed+1, ..., seed+retries and
+    keep the first attempt that returns any model; attempts are never compared.
+    OUT/mapping.done's stamp records `seed_used` and `attempts` (`mapping_info`). Progress
+    bar counts registered images (incremental) or the one global run. Skips when
+    OUT/sparse's stamp matches.
     """
-    import pycolmap
-
     _check_mapper(mapper)
+    if int(retries) != retries or retries < 0:
+        raise ValueError(f"mapping retries must be an integer >= 0, got {retries!r}")
+    retries = int(retries)
     db_path, out_dir = Path(db_path), Path(out_dir)
     best_dir = out_dir / "sparse"
     verified = db_path.with_name(db_path.name + ".verified")
@@ -209,6 +239,8 @@ def run_mapping(db_path, image_dir, out_dir, seed: int = 0, num_threads: int = 2
                   database=upstream_params(verified if verified.exists() else db_path))
     if mapper != "incremental":  # only when set, so stamps of earlier versions stay valid
         params["mapper"] = mapper
+    if retries:  # likewise
+        params["retries"] = retries
     summary = database_summary(db_path)  # read-only validation
     num_images = summary["images"]
     if summary["verified_pairs"] == 0:
@@ -218,35 +250,42 @@ def run_mapping(db_path, image_dir, out_dir, seed: int = 0, num_threads: int = 2
         return best_dir
     for p in (out_dir / "models", best_dir, marker):
         remove_output(p)
-    (out_dir / "models").mkdir(parents=True, exist_ok=True)
-    pycolmap.set_random_seed(seed)
-    if mapper == "global":
-        opts = global_mapper_options(seed, num_threads, fix_intrinsics, options)
-        bar = progress(total=1, desc="global mapping")
-        with colmap_log_level(verbose):
-            models = pycolmap.global_mapping(db_path, Path(image_dir), out_dir / "models", opts)
-        bar.update(1)
-    else:
-        opts = mapper_options(seed, num_threads, fix_intrinsics, options)
-        bar = progress(total=num_images, desc="incremental mapping", unit="img")
-        with colmap_log_level(verbose):
-            models = pycolmap.incremental_mapping(
-                db_path, Path(image_dir), out_dir / "models", opts,
-                initial_image_pair_callback=lambda: bar.update(2),
-                next_image_callback=lambda: bar.update(1))
-    bar.close()
+    models, attempt = {}, 0
+    for attempt in range(retries + 1):
+        remove_output(out_dir / "models")
+        (out_dir / "models").mkdir(parents=True, exist_ok=True)
+        models = _map_once(mapper, db_path, image_dir, out_dir / "models", seed + attempt, num_threads,
+                           fix_intrinsics, options, num_images, verbose)
+        if models:
+            break
+        if attempt < retries:
+            logger.warning("mapping %s with seed %d produced no model: retrying with seed %d",
+                           db_path, seed + attempt, seed + attempt + 1)
     k, rec = largest_model(models)
     info = dict(num_models=len(models), best_model=k,
                 registered=0 if rec is None else rec.num_reg_images(),
-                points=0 if rec is None else rec.num_points3D())
+                points=0 if rec is None else rec.num_points3D(),
+                seed_used=seed + attempt, attempts=attempt + 1)
     if rec is not None:
         best_dir.mkdir(parents=True, exist_ok=True)
         rec.write(best_dir)
     else:
-        logger.warning("mapping produced no model from %s", db_path)
+        logger.warning("mapping produced no model from %s (%d attempt(s), seeds %d-%d)", db_path,
+                       attempt + 1, seed, seed + attempt)
     marker.write_text(str(info) + "\n")
     write_stamp(marker, MAP_STAGE, params, **info)
     return best_dir
+
+
+def mapping_info(out_dir) -> dict:
+    """What `run_mapping` recorded in OUT/mapping.done's stamp: num_models, registered,
+    points, seed_used and attempts (the last two absent in stamps of earlier versions)."""
+    sp = stamp_path(Path(out_dir) / "mapping.done")
+    try:
+        meta = json.loads(sp.read_text())
+    except (OSError, ValueError) as e:
+        raise SfMInputError(f"no readable mapping stamp {sp}: {e}") from e
+    return {k: v for k, v in meta.items() if k not in (FORMAT_KEY, "stage", "params")}
 
 
 def load_model(model_dir):

@@ -28,7 +28,7 @@ from .database import build_database, database_summary
 from .dense import match_dense
 from .evaluate import export_ply, reconstruction_stats, save_reprojection_overlay
 from .keypoints import extract_keypoints
-from .mapping import MAPPERS, load_model, pixel_thresholds, run_mapping, verify_database
+from .mapping import MAPPERS, load_model, mapping_info, pixel_thresholds, run_mapping, verify_database
 from .pairs import make_pairs
 from .sift import colmap_sift_database, dense_sift_describe_fn, match_sift
 
@@ -72,6 +72,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
             colmap_matcher: str = "sequential", colmap_preset: str = "default",
             colmap_extraction: dict | None = None, verification_options: dict | None = None,
             mapper_options: dict | None = None, threshold_scale="auto", mapper: str = "incremental",
+            mapping_retries: int = 2,
             export: bool = True,
             overlay_image: str | None = None,
             allow_gaps: bool = False, verbose: bool = False, overwrite: bool = False) -> dict:
@@ -83,7 +84,9 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
     output paths. intrinsics: 'auto' (ground_truth.npz K, else sparse/0), 'ground_truth',
     'sparse', 'none' (estimated), or a pycolmap.Camera; known intrinsics are held constant
     unless refine_intrinsics. mapper: "incremental" (COLMAP's incremental mapper) or "global"
-    (COLMAP's global SfM, GLOMAP). mapper_options / verification_options: dotted-name overrides
+    (COLMAP's global SfM, GLOMAP); mapping_retries: when the mapper returns no model, it runs
+    again with seed+1, ... (at most that many times; `run_mapping`), and stats record
+    `mapping_seed` and `mapping_attempts`. mapper_options / verification_options: dotted-name overrides
     of IncrementalPipelineOptions (GlobalPipelineOptions with mapper="global") /
     TwoViewGeometryOptions (e.g.
     {'mapper.init_min_tri_angle': 8.0}, {'ransac.max_num_trials': 2000}); they win over
@@ -163,10 +166,12 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
               options=verification_options, verbose=verbose, overwrite=overwrite)
     sparse = timed("mapping", run_mapping, db, seq / "images", out, seed=seed, num_threads=num_threads,
                    fix_intrinsics=fix, options=mapper_options, verbose=verbose, overwrite=overwrite,
-                   mapper=mapper)
+                   mapper=mapper, retries=mapping_retries)
     rec = load_model(sparse)
+    info = mapping_info(out)
     stats = reconstruction_stats(rec, len(names), load_ground_truth(seq))
-    stats.update(method=method, sequence=str(seq), database=database_summary(db), timings=timings)
+    stats.update(method=method, sequence=str(seq), database=database_summary(db), timings=timings,
+                 mapping_seed=info.get("seed_used", seed), mapping_attempts=info.get("attempts", 1))
     if export and rec is not None:
         stats["ply"] = str(export_ply(rec, out / "points.ply"))
         if overlay_image is None:
@@ -181,7 +186,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
                                                                    params=list(camera.params)),
                            mask_margin=mask_margin, target_mask_margin=target_mask_margin,
                            descriptor_tag=descriptor_tag, subpixel=subpixel, bidirectional=bidirectional,
-                           threshold_scale=threshold_scale, mapper=mapper,
+                           threshold_scale=threshold_scale, mapper=mapper, mapping_retries=mapping_retries,
                            mapper_options=mapper_options,
                            verification_options=verification_options)
     (out / "stats.json").write_text(json.dumps(stats, indent=1, default=str))
