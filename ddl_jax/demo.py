@@ -1,7 +1,8 @@
 """The one-command demo (`make demo`): held-out synthetic endoscopy -> descriptor vs SIFT.
 
 1. Renders a synthetic endoscopy sequence with a seed never used in training
-   (`--seed`, default 5000; training used 1000-1013) at the shipped model's 128x160.
+   (`--seed`, default 5000; the shipped model trained on 1000-1013 and 2000-2035, development
+   used 6000-6023) at the shipped model's 128x160.
 2. Runs `eval.py` for the three tasks (PCK, flow, SfM) with the shipped model
    (`--model`, default `pretrained`) and the SIFT baselines.
 3. Prints the tables and writes `OUT/summary.md`, `OUT/{pck,flow,sfm}/results.{json,md}`
