@@ -9,6 +9,7 @@ from match_lag import _rim_accumulate, fit_bias  # noqa: E402
 import plot_dev_rotation as pdr  # noqa: E402
 from rim_share import rim_shares  # noqa: E402
 import full_fov  # noqa: E402
+import acceptance_table  # noqa: E402
 
 
 def test_fit_bias_recovers_a_lag_a_radial_pull_and_an_offset():
@@ -202,3 +203,37 @@ def test_lag_corrected_refine_moves_targets_along_the_motion_and_rounds():
   # (10.3, 20) -> (9.706, 19.76) -> (10, 20); (50, 40.4) -> (50.2, 40.568) -> (50, 41)
   radial = lag_corrected_refine(lambda *a: sub, lag=0.0, radial=-0.02)(None, np.zeros((64, 80, 1)), src, None)
   np.testing.assert_array_equal(radial[:2], [[10, 20], [50, 41]])
+
+
+def test_acceptance_table_judges_each_criterion_per_seed(tmp_path):
+  """Two fake demo runs: the table's cells, its met / not-met marks and counts follow the criteria."""
+  import json
+
+  import pytest
+
+  def write(seed, pck, ms, views, pts, rot, attempts=1):
+    d = tmp_path / f"seed{seed}"
+    res = {"pck": {"ddl": {"pck@5": pck[0]}, "sift": {"pck@5": pck[1]}, "dense_sift": {"pck@5": 0.3}},
+           "flow": {"ddl": {"matching_score": ms[0]}, "dense_sift": {"matching_score": ms[1]}},
+           "sfm": {"ddl": {"registered": views[0], "points": pts[0], "rotation_error_deg": rot[0],
+                           "mapping_attempts": attempts},
+                   "sift": {"registered": 20, "points": 2000, "rotation_error_deg": rot[1]},
+                   "colmap_sift": {"registered": views[1], "points": pts[1]}}}
+    for task, methods in res.items():
+      (d / task).mkdir(parents=True)
+      (d / task / "results.json").write_text(json.dumps({"task": task, "methods": methods}))
+
+  write(1, (0.45, 0.30), (0.7, 0.6), (20, 14), (1000, 200), (0.5, 1.0), attempts=2)   # met, but PCK exactly 1.5x
+  write(2, (0.40, 0.30), (0.6, 0.7), (0, 14), (0, 300), (None, 1.0))                   # no model
+  t = acceptance_table.table(tmp_path, [1, 2])
+  rows = {r.split(" | ")[0].lstrip("| "): r for r in t.splitlines()[2:]}
+  assert "seed 1 (mapper retried)" in t.splitlines()[0] and "seed 2 |" in t.splitlines()[0]
+  assert rows["PCK@5 >= 1.5x DoG+SIFT+MNN on the same pairs"].endswith("| 1 of 2 |")
+  assert "45.0 vs 30.0 % (1.5x) |" in t and "40.0 vs 30.0 % (1.3x) **x**" in t
+  assert rows["matching score (flow) above dense SIFT"].endswith("| 1 of 2 |")
+  assert rows["registers >= as many views as COLMAP SIFT"].endswith("| 1 of 2 |")
+  assert rows[">= 5x COLMAP SIFT's sparse points"].endswith("| 1 of 2 |")    # 1000 = 5 x 200: met
+  rot = rows["rotation error no worse than SIFT's (deg)"]
+  assert "0.50 vs 1.00 (COLMAP SIFT: 14 views)" in rot and "no model vs 1.00" in rot and rot.endswith("| 1 of 2 |")
+  with pytest.raises(SystemExit, match="seed3"):
+    acceptance_table.table(tmp_path, [1, 3])
