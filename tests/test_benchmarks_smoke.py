@@ -12,6 +12,7 @@ SCRIPTS = {
     "describe": ("results",),
     "train_step": ("results",),
     "matching_options": ("results",),
+    "pair_batching": ("results",),
 }
 
 
@@ -39,3 +40,8 @@ def test_benchmark_tiny_run_writes_json(name, tmp_path):
   if name == "matching_options":
     methods = {r["method"] for r in data["results"]}
     assert {"dense float32", "dense bfloat16", "coarse-to-fine float32"} <= methods
+  if name == "pair_batching":   # 6 frames, window 2, both ways: 2, 3, 4, 4, 3, 2 targets per frame
+    fixed, bucketed = data["results"]
+    assert fixed["pairs"] == bucketed["pairs"] == 18
+    assert fixed["computed_pairs"] == 6 * 4 and bucketed["computed_pairs"] == 2 + 4 + 4 + 4 + 4 + 2
+    assert bucketed["same_as_first"] is True

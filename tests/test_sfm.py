@@ -732,3 +732,13 @@ def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(oracle
     assert [s for s, _ in seeds] == [3]
     with pytest.raises(ValueError, match="retries"):
         sfm.run_mapping(out / "database.db", toy_seq / "images", out, retries=-1)
+
+
+def test_a_short_last_pair_batch_is_padded_to_the_next_power_of_two():
+    from ddl_jax.sfm.dense import batch_bucket
+    assert [batch_bucket(n, 4) for n in (1, 2, 3, 4)] == [1, 2, 4, 4]
+    assert [batch_bucket(n, 6) for n in range(1, 7)] == [1, 2, 4, 4, 6, 6]
+    assert batch_bucket(3, 3) == 3 and batch_bucket(1, 1) == 1
+    for bad in (0, 5):
+        with pytest.raises(ValueError, match="batch"):
+            batch_bucket(bad, 4)

@@ -179,6 +179,14 @@ def source_points(keypoints: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return q[np.sort(first)].astype(np.int32)
 
 
+def batch_bucket(n: int, batch_size: int) -> int:
+    """Batch size a batch of n <= batch_size pairs is padded to: batch_size if n is, else the
+    next power of two (at most batch_size), so few shapes compile and few pairs are padding."""
+    if not 1 <= n <= batch_size:
+        raise ValueError(f"batch of {n} pairs for a batch size of {batch_size}")
+    return n if n == batch_size else min(batch_size, 1 << (n - 1).bit_length())
+
+
 def _pad_points(points: np.ndarray, bucket: int) -> np.ndarray:
     """Pad (N, 2) to a multiple of `bucket` rows by repeating the last row (fixed jit shapes)."""
     n = len(points)
@@ -260,8 +268,9 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
     describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C) float32; match_fn: dense_match API;
     match_batched_fn: dense_match_batched API (used when given, or when neither is given:
     ddl_jax's). Source frames are processed in order; each batch matches one source frame
-    into up to `pair_batch_size` targets (padded to a fixed batch and `point_bucket`
-    multiple so jitted matchers compile once per shape). `adaptive=True` extends each
+    into up to `pair_batch_size` targets (a shorter last batch padded to the next power of
+    two, `batch_bucket`, and the points to a `point_bucket` multiple, so jitted matchers
+    compile once per shape and little is matched twice). `adaptive=True` extends each
     source frame's pairs past the window (`AdaptiveSearch`). `descriptor_tag` names the
     descriptor (e.g. the checkpoint) in the stamp, so a new model recomputes. Resumes a
     half-written file pair by pair; skips when done. Descriptors are passed to the matcher
@@ -326,7 +335,7 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
             descs_b = [d.astype(match_dtype) for d in descs_b]
         if match_batched_fn is not None:
             p = len(targets)
-            full = descs_b + [descs_b[-1]] * (pair_batch_size - p) if p < pair_batch_size else descs_b
+            full = descs_b + [descs_b[-1]] * (batch_bucket(p, pair_batch_size) - p)
             stack_b = _stack(full)
             stack_a = _stack([desc_a] * len(full))
             res = match_batched_fn(stack_a, stack_b, np.broadcast_to(padded, (len(full),) + padded.shape), **kw)
