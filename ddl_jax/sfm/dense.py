@@ -257,7 +257,7 @@ def _open_partial(partial: Path, params: dict) -> h5py.File:
 
 def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Callable,
                 match_fn: Callable | None = None, match_batched_fn: Callable | None = None,
-                cycle_threshold: float = 3.0, pair_batch_size: int = 4,
+                cycle_threshold: float = 3.0, pair_batch_size: int = 2,
                 describe_batch_size: int = 4, cache_size: int | None = None,
                 storage_dtype="float16", match_dtype=None, adaptive: bool = False,
                 adaptive_max_extra: int = 30, point_bucket: int = 512, match_kwargs: dict | None = None,
@@ -270,7 +270,8 @@ def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Call
     ddl_jax's). Source frames are processed in order; each batch matches one source frame
     into up to `pair_batch_size` targets (a shorter last batch padded to the next power of
     two, `batch_bucket`, and the points to a `point_bucket` multiple, so jitted matchers
-    compile once per shape and little is matched twice). `adaptive=True` extends each
+    compile once per shape and little is matched twice; the default 2 was the fastest of
+    1, 2 and 4 in `benchmarks/pair_batching.py`, and the matches do not depend on it). `adaptive=True` extends each
     source frame's pairs past the window (`AdaptiveSearch`). `descriptor_tag` names the
     descriptor (e.g. the checkpoint) in the stamp, so a new model recomputes. Resumes a
     half-written file pair by pair; skips when done. Descriptors are passed to the matcher

@@ -65,7 +65,7 @@ def run_sfm(seq_dir, out_dir, method: str = "dense", describe_fn: Callable | Non
             cycle_threshold: float = 3.0, seed: int = 0, num_threads: int = 2,
             intrinsics="auto", refine_intrinsics: bool = False, mask_margin: int = 3,
             target_mask_margin: int = 0,
-            max_keypoints: int | None = None, pair_batch_size: int = 4, describe_batch_size: int = 4,
+            max_keypoints: int | None = None, pair_batch_size: int = 2, describe_batch_size: int = 4,
             storage_dtype="float16", point_bucket: int = 512, match_kwargs: dict | None = None,
             cache_size: int | None = None, descriptor_tag: str | None = None, subpixel: bool = False,
             bidirectional: bool = False, sift_ratio: float | None = None,
