@@ -9,6 +9,9 @@
   copied to OUT/sparse. `mapper="global"` runs COLMAP's global SfM instead
   (`pycolmap.global_mapping`, GLOMAP: rotation averaging, global positioning, then bundle
   adjustment and retriangulation), seeded and with the same constant intrinsics.
+  `retries=N`: when the mapper returns no model at all, it runs again with seed+1, ...,
+  seed+N and the first attempt with any model is kept (attempts are never compared);
+  `mapping_info(OUT)` reads the seed used and the number of attempts.
 * Pixel thresholds: COLMAP's defaults (RANSAC 4 px, absolute pose 12 px, reprojection
   filters 4 px) are meant for photographs of a thousand pixels and more. `pixel_thresholds`
   scales them with the image size: by max(H, W) / 640 below 640 px (so 1 px RANSAC and
