@@ -251,11 +251,10 @@ def run_mapping(db_path, image_dir, out_dir, seed: int = 0, num_threads: int = 2
     marker = out_dir / "mapping.done"
     if is_done(marker, MAP_STAGE, params, overwrite):
         return best_dir
-    for p in (out_dir / "models", best_dir, marker):
+    for p in (best_dir, marker):
         remove_output(p)
-    models, attempt = {}, 0
     for attempt in range(retries + 1):
-        remove_output(out_dir / "models")
+        remove_output(out_dir / "models")  # no stale models of an earlier run or attempt
         (out_dir / "models").mkdir(parents=True, exist_ok=True)
         models = _map_once(mapper, db_path, image_dir, out_dir / "models", seed + attempt, num_threads,
                            fix_intrinsics, options, num_images, verbose)
