@@ -160,21 +160,22 @@ def main(argv=None):
             "--pixel-block", str(a.pixel_block), "--chunk", str(a.chunk),
             "--threads", str(a.threads)]
   import tempfile
-  tmp = tempfile.mkdtemp(prefix="ddl_bench_")
   results, torch_results = [], []
-  for n in sizes:
-    chk = f"{tmp}/match_{n}.npz"
-    r = C.run_child(__file__, common + ["--n", str(n), "--check-file", chk])
-    results.append(r)
-    print(f"N={n}: {r['time_s']:.3f} s, floor {r['floor_s']:.3f} s, ratio {r['ratio_to_floor']:.2f}, "
-          f"extra {r['extra_peak_mb']:.0f} MB", flush=True)
-    if n in tsizes:
-      t = C.run_child(__file__, common + ["--n", str(n), "--_impl", "torch", "--check-file", chk])
-      t["speedup_ddl_jax"] = t["time_s"] / r["time_s"]
-      t["memory_ratio_ddl_jax"] = r["extra_peak_mb"] / max(t["extra_peak_mb"], 1e-9)
-      torch_results.append(t)
-      print(f"  torch: {t['time_s']:.3f} s, extra {t['extra_peak_mb']:.0f} MB, "
-            f"same result: {t.get('same_as_ddl_jax')}", flush=True)
+  # The check files (one matching result per N) live only as long as the run.
+  with tempfile.TemporaryDirectory(prefix="ddl_bench_") as tmp:
+    for n in sizes:
+      chk = f"{tmp}/match_{n}.npz"
+      r = C.run_child(__file__, common + ["--n", str(n), "--check-file", chk])
+      results.append(r)
+      print(f"N={n}: {r['time_s']:.3f} s, floor {r['floor_s']:.3f} s, ratio {r['ratio_to_floor']:.2f}, "
+            f"extra {r['extra_peak_mb']:.0f} MB", flush=True)
+      if n in tsizes:
+        t = C.run_child(__file__, common + ["--n", str(n), "--_impl", "torch", "--check-file", chk])
+        t["speedup_ddl_jax"] = t["time_s"] / r["time_s"]
+        t["memory_ratio_ddl_jax"] = r["extra_peak_mb"] / max(t["extra_peak_mb"], 1e-9)
+        torch_results.append(t)
+        print(f"  torch: {t['time_s']:.3f} s, extra {t['extra_peak_mb']:.0f} MB, "
+              f"same result: {t.get('same_as_ddl_jax')}", flush=True)
   hdr = ["N", "dense_match (s)", "floor: 2x jnp.dot same shape (s)", "ratio", "GFLOP/s",
          "ratio to 2048^3-matmul rate", "extra peak RSS (MB)"]
   rows = [[r["n"], r["time_s"], r["floor_s"], r["ratio_to_floor"], r["gflops"],

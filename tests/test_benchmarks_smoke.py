@@ -1,5 +1,6 @@
 """Each benchmark script runs end to end with --tiny and writes the JSON it promises."""
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,9 +20,16 @@ SCRIPTS = {
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
 def test_benchmark_tiny_run_writes_json(name, tmp_path):
   out = tmp_path / f"{name}.json"
+  scratch = tmp_path / "tmpdir"   # the script's TMPDIR: whatever it puts there it must remove
+  scratch.mkdir()
+  env = {**os.environ, "TMPDIR": str(scratch)}
   p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--tiny",
-                      "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+                      "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT,
+                     env=env)
   assert p.returncode == 0, p.stderr[-3000:]
+  # (torch.compile's own cache, torchinductor_<user>, is shared by design and not the script's)
+  left = [q.name for q in scratch.iterdir() if not q.name.startswith("torchinductor_")]
+  assert not left, f"{name} left temporary files: {left}"
   data = json.loads(out.read_text())
   assert data["benchmark"] == name and data["tiny"] is True
   assert "cpu_model" in data["machine"] and "|" in data["table_md"]
