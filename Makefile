@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 CORE   := $(VENV)/.installed-core
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test venv clean
+.PHONY: demo test lint venv clean
 
 $(CORE): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,6 +32,11 @@ demo: $(CORE)
 ## The test suite (CPU; 6.5-8 minutes on the slower of our 2-core VMs after installation)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
+
+## Style (ruff, pinned in the test extra): what CI checks before the tests
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

@@ -1,7 +1,8 @@
 r"""Evaluate descriptors: thin entry point, flags -> ddl_jax.evaluation.
 
-  python eval.py --config=configs/eval.py --config.task=sfm --config.sequences=SEQ --workdir=out
+python eval.py --config=configs/eval.py --config.task=sfm --config.sequences=SEQ --workdir=out
 """
+
 import sys
 
 from absl import app, flags
@@ -15,9 +16,11 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
   del argv
   from absl import logging
+
   if not any(a.lstrip("-").startswith(("v=", "verbosity")) or a == "-v" for a in sys.argv[1:]):
     logging.set_verbosity(logging.WARNING)  # Orbax logs every file operation at INFO
   from ddl_jax import evaluation as E
+
   cfg, workdir = flags.FLAGS.config, flags.FLAGS.workdir
   try:
     if cfg.task not in E.TASKS:
@@ -38,8 +41,12 @@ def main(argv):
   except (E.EvalError, ValueError, FileNotFoundError, RuntimeError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
-  E.write_results(workdir, cfg.task, res, extra={"model": cfg.model, "shift_average": bool(cfg.shift_average),
-                                                 "sequences": seqs})
+  E.write_results(
+    workdir,
+    cfg.task,
+    res,
+    extra={"model": cfg.model, "shift_average": bool(cfg.shift_average), "sequences": seqs},
+  )
   print(E.markdown_table(cfg.task, res))
 
 

@@ -1,4 +1,5 @@
 """Shared helpers of the benchmark scripts: timing, peak-memory probes, subprocesses, output."""
+
 from __future__ import annotations
 
 import json
@@ -15,8 +16,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 # the network of the `--tiny` smoke runs (stride 4, 16-d descriptors)
-TINY_MODEL = dict(down_blocks=(1, 1), up_blocks=(1, 1), bottleneck_layers=1, growth_rate=4,
-                  first_conv_channels=8, feature_length=16)
+TINY_MODEL = dict(
+  down_blocks=(1, 1),
+  up_blocks=(1, 1),
+  bottleneck_layers=1,
+  growth_rate=4,
+  first_conv_channels=8,
+  feature_length=16,
+)
 
 
 def cpu_seconds() -> float:
@@ -34,8 +41,12 @@ def time_calls(fn, repeats: int, warmup: int = 1) -> dict:
     fn()
     wall.append(time.perf_counter() - t0)
     cpu.append(cpu_seconds() - c0)
-  return {"median_s": float(np.median(wall)), "min_s": float(np.min(wall)),
-          "cpu_median_s": float(np.median(cpu)), "all_s": [round(w, 4) for w in wall]}
+  return {
+    "median_s": float(np.median(wall)),
+    "min_s": float(np.min(wall)),
+    "cpu_median_s": float(np.median(cpu)),
+    "all_s": [round(w, 4) for w in wall],
+  }
 
 
 def _status_kb(key: str) -> int | None:
@@ -89,8 +100,13 @@ def run_child(script: str, args: list[str], timeout: float = 3600, env: dict | N
   e.setdefault("PYTHONPATH", str(ROOT))
   if str(ROOT) not in e["PYTHONPATH"].split(os.pathsep):
     e["PYTHONPATH"] = str(ROOT) + os.pathsep + e["PYTHONPATH"]
-  p = subprocess.run([sys.executable, script, "--_child", *args], capture_output=True, text=True,
-                     timeout=timeout, env=e)
+  p = subprocess.run(
+    [sys.executable, script, "--_child", *args],
+    capture_output=True,
+    text=True,
+    timeout=timeout,
+    env=e,
+  )
   if p.returncode != 0:
     raise RuntimeError(f"child {script} {args} failed ({p.returncode}):\n{p.stderr[-4000:]}")
   lines = [l for l in p.stdout.strip().splitlines() if l.startswith("{")]
@@ -110,11 +126,13 @@ def machine_info() -> dict:
   try:
     import jax
     import jaxlib
+
     info.update(jax=jax.__version__, jaxlib=jaxlib.__version__)
   except ImportError:
     pass
   try:
     import torch
+
     info["torch"] = torch.__version__
   except ImportError:
     pass
@@ -136,10 +154,12 @@ def write_json(path: str | None, payload: dict) -> None:
 
 def print_table(headers: list[str], rows: list[list]) -> str:
   """Print (and return) a Markdown table."""
+
   def fmt(v):
     if isinstance(v, float):
       return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
     return str(v)
+
   lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
   lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
   text = "\n".join(lines)
@@ -153,7 +173,8 @@ def unit_maps(h: int, w: int, c: int, shift=(2, 3), noise: float = 0.3, seed: in
   a = rng.standard_normal((h, w, c), dtype=np.float32)
   a /= np.linalg.norm(a, axis=-1, keepdims=True)
   b = np.roll(a, shift, axis=(0, 1)) + np.float32(noise / np.sqrt(c)) * rng.standard_normal(
-      (h, w, c), dtype=np.float32)
+    (h, w, c), dtype=np.float32
+  )
   b /= np.linalg.norm(b, axis=-1, keepdims=True)
   return a.astype(np.float32), b.astype(np.float32)
 
@@ -177,8 +198,9 @@ def _blur(x: np.ndarray, sigma: float) -> np.ndarray:
   return x.astype(np.float32)
 
 
-def smooth_pair(h: int, w: int, c: int, sigma: float = 2.0, white: float = 0.5,
-                noise: float = 0.3, seed: int = 0):
+def smooth_pair(
+  h: int, w: int, c: int, sigma: float = 2.0, white: float = 0.5, noise: float = 0.3, seed: int = 0
+):
   """A synthetic image pair's descriptor maps with known dense correspondences.
 
   Map A is a spatially smooth random field (Gaussian blur `sigma` px, plus a `white`
@@ -190,6 +212,7 @@ def smooth_pair(h: int, w: int, c: int, sigma: float = 2.0, white: float = 0.5,
   each B pixel (-1 where none).
   """
   rng = np.random.default_rng(seed)
+
   def field():
     f = _blur(rng.standard_normal((h, w, c), dtype=np.float32), sigma)
     f /= np.linalg.norm(f, axis=-1, keepdims=True)
@@ -197,6 +220,7 @@ def smooth_pair(h: int, w: int, c: int, sigma: float = 2.0, white: float = 0.5,
     g /= np.linalg.norm(g, axis=-1, keepdims=True)
     f = f + np.float32(white) * g
     return (f / np.linalg.norm(f, axis=-1, keepdims=True)).astype(np.float32)
+
   a = field()
   ys, xs = np.mgrid[0:h, 0:w]
   dx = np.rint(3 + 2 * np.sin(2 * np.pi * ys / h)).astype(int)

@@ -5,6 +5,7 @@ Written from the architecture description in
 FC-DenseNet in NCHW, the soft-thresholded response + relative response loss in both
 directions, and dense matching that materialises the full `(N, H*W)` response.
 """
+
 from __future__ import annotations
 
 import torch
@@ -13,8 +14,9 @@ from torch import nn
 
 class _DenseLayer(nn.Sequential):
   def __init__(self, cin: int, growth: int):
-    super().__init__(nn.BatchNorm2d(cin), nn.ReLU(inplace=True),
-                     nn.Conv2d(cin, growth, 3, padding=1, bias=True))
+    super().__init__(
+      nn.BatchNorm2d(cin), nn.ReLU(inplace=True), nn.Conv2d(cin, growth, 3, padding=1, bias=True)
+    )
 
 
 class _DenseBlock(nn.Module):
@@ -34,29 +36,38 @@ class _DenseBlock(nn.Module):
 
 class _TransitionDown(nn.Sequential):
   def __init__(self, c: int):
-    super().__init__(nn.BatchNorm2d(c), nn.ReLU(inplace=True), nn.Conv2d(c, c, 1, bias=True),
-                     nn.MaxPool2d(2))
+    super().__init__(
+      nn.BatchNorm2d(c), nn.ReLU(inplace=True), nn.Conv2d(c, c, 1, bias=True), nn.MaxPool2d(2)
+    )
 
 
 class _TransitionUp(nn.Module):
   def __init__(self, c: int):
     super().__init__()
-    self.conv = nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"),
-                              nn.Conv2d(c, c, 3, padding=1, bias=True))
+    self.conv = nn.Sequential(
+      nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(c, c, 3, padding=1, bias=True)
+    )
 
   def forward(self, x, skip):
     x = self.conv(x)
     h, w = skip.shape[2:]
     dy, dx = (x.shape[2] - h) // 2, (x.shape[3] - w) // 2
-    return torch.cat([x[:, :, dy:dy + h, dx:dx + w], skip], 1)
+    return torch.cat([x[:, :, dy : dy + h, dx : dx + w], skip], 1)
 
 
 class TorchFCDenseNet(nn.Module):
   """Same layout as `ddl_jax.FCDenseNet` (NCHW)."""
 
-  def __init__(self, down_blocks=(3, 3, 3, 3, 3), up_blocks=(3, 3, 3, 3, 3),
-               bottleneck_layers=4, growth_rate=10, first_conv_channels=16,
-               feature_length=256, in_channels=3):
+  def __init__(
+    self,
+    down_blocks=(3, 3, 3, 3, 3),
+    up_blocks=(3, 3, 3, 3, 3),
+    bottleneck_layers=4,
+    growth_rate=10,
+    first_conv_channels=16,
+    feature_length=256,
+    in_channels=3,
+  ):
     super().__init__()
     g = growth_rate
     self.firstconv = nn.Conv2d(in_channels, first_conv_channels, 3, padding=1, bias=True)
@@ -102,7 +113,7 @@ def rr_loss(src_map, tgt_map, src_idx, tgt_idx, scale=20.0, threshold=0.9, eps=1
   src = src_map.reshape(b, c, h * w)
   tgt = tgt_map.reshape(b, c, h * w)
   v = torch.gather(src, 2, src_idx[:, None, :].expand(b, c, src_idx.shape[1]))  # (B, C, S)
-  cos = torch.bmm(v.transpose(1, 2), tgt)                                     # (B, S, HW)
+  cos = torch.bmm(v.transpose(1, 2), tgt)  # (B, S, HW)
   e = torch.exp(scale * (0.5 * cos + 0.5 - threshold))
   resp = e / e.sum(-1, keepdim=True)
   resp = resp / resp.sum(-1, keepdim=True)
@@ -122,7 +133,7 @@ def full_response_match(map1, map2, keypoints, cycle_threshold=3.0):
   query vectors as kernels, takes the arg-max, then the same backwards.
   """
   c, h, w = map1.shape
-  q = map1.reshape(c, h * w)[:, keypoints].T                          # (N, C)
+  q = map1.reshape(c, h * w)[:, keypoints].T  # (N, C)
   fwd = torch.nn.functional.conv2d(map2[None], q[:, :, None, None])[0]  # (N, H, W)
   t = fwd.reshape(len(keypoints), -1).argmax(1)
   del fwd

@@ -19,6 +19,7 @@ backward product), whose kept queries and targets are also checked against ours.
   python benchmarks/matching.py --out benchmarks/results/matching.json
   python benchmarks/matching.py --tiny --out /tmp/m.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,19 +75,31 @@ def _child_jax(a):
   sq = jnp.asarray(rng.standard_normal((2048, 2048), dtype=np.float32))
   sqdot = jax.jit(lambda x: jnp.dot(x, x, precision=jax.lax.Precision.HIGHEST))
   t_sq = C.time_calls(lambda: jax.block_until_ready(sqdot(sq)), a.repeats, warmup=1)
-  peak_gflops = 2 * 2048 ** 3 / t_sq["min_s"] / 1e9
+  peak_gflops = 2 * 2048**3 / t_sq["min_s"] / 1e9
   match_s = min(t_match["median_s"], t2["median_s"])
   floor_s = min(t_floor["median_s"], f2["median_s"]) * scale
   flops = matching.matching_flops(a.n, a.height, a.width, a.channels)
   valid = np.asarray(out["valid"])
   res = {
-      "impl": "ddl_jax", "n": a.n, "height": a.height, "width": a.width, "channels": a.channels,
-      "dtype": a.dtype, "time_s": match_s, "time_detail": [t_match, t2],
-      "floor_s": floor_s, "floor_detail": [t_floor, f2], "floor_measured_n": nf,
-      "ratio_to_floor": match_s / floor_s, "gflops": flops / match_s / 1e9,
-      "floor_gflops": flops / floor_s / 1e9, "extra_peak_mb": mem.extra_mb,
-      "peak_matmul_gflops": peak_gflops, "ratio_to_peak_floor": match_s / (flops / peak_gflops / 1e9),
-      "rss_before_mb": mem.start_mb, "kept": int(valid.sum()),
+    "impl": "ddl_jax",
+    "n": a.n,
+    "height": a.height,
+    "width": a.width,
+    "channels": a.channels,
+    "dtype": a.dtype,
+    "time_s": match_s,
+    "time_detail": [t_match, t2],
+    "floor_s": floor_s,
+    "floor_detail": [t_floor, f2],
+    "floor_measured_n": nf,
+    "ratio_to_floor": match_s / floor_s,
+    "gflops": flops / match_s / 1e9,
+    "floor_gflops": flops / floor_s / 1e9,
+    "extra_peak_mb": mem.extra_mb,
+    "peak_matmul_gflops": peak_gflops,
+    "ratio_to_peak_floor": match_s / (flops / peak_gflops / 1e9),
+    "rss_before_mb": mem.start_mb,
+    "kept": int(valid.sum()),
   }
   if a.check_file:
     np.savez(a.check_file, valid=valid, points_b=np.asarray(out["points_b"]))
@@ -96,7 +109,6 @@ def _child_jax(a):
 def _child_torch(a):
   import numpy as np
   import torch
-
   from _torch_ref import full_response_match
 
   torch.set_num_threads(a.threads)
@@ -113,20 +125,32 @@ def _child_torch(a):
   kept, targets = run()
   with C.PeakRSS() as mem:
     t = C.time_calls(run, a.repeats, warmup=0)
-  res = {"impl": "torch_full_response", "n": a.n, "height": a.height, "width": a.width,
-         "channels": a.channels, "time_s": t["median_s"], "time_detail": [t],
-         "extra_peak_mb": mem.extra_mb, "rss_before_mb": mem.start_mb,
-         "kept": int(len(kept)), "torch_threads": a.threads}
+  res = {
+    "impl": "torch_full_response",
+    "n": a.n,
+    "height": a.height,
+    "width": a.width,
+    "channels": a.channels,
+    "time_s": t["median_s"],
+    "time_detail": [t],
+    "extra_peak_mb": mem.extra_mb,
+    "rss_before_mb": mem.start_mb,
+    "kept": int(len(kept)),
+    "torch_threads": a.threads,
+  }
   if a.check_file:
     ours = np.load(a.check_file)
     ok = np.flatnonzero(ours["valid"])
-    res["same_as_ddl_jax"] = bool(np.array_equal(ok, kept.numpy()) and
-                                  np.array_equal(ours["points_b"][ok], targets.numpy()))
+    res["same_as_ddl_jax"] = bool(
+      np.array_equal(ok, kept.numpy()) and np.array_equal(ours["points_b"][ok], targets.numpy())
+    )
   return res
 
 
 def main(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   p.add_argument("--sizes", default="100,1000,3000,10000,20000", help="numbers of queries N")
   p.add_argument("--torch-sizes", default="3000", help="N for the PyTorch reference ('' for none)")
   p.add_argument("--height", type=int, default=256)
@@ -147,6 +171,7 @@ def main(argv=None):
   a = p.parse_args(argv)
   if a._child:
     import json
+
     res = _child_torch(a) if a._impl == "torch" else _child_jax(a)
     print(json.dumps(res), flush=True)
     return res
@@ -155,11 +180,28 @@ def main(argv=None):
     a.sizes, a.torch_sizes, a.repeats = "100,300", "300", 2
   sizes = [int(s) for s in a.sizes.split(",") if s]
   tsizes = [int(s) for s in a.torch_sizes.split(",") if s]
-  common = ["--height", str(a.height), "--width", str(a.width), "--channels", str(a.channels),
-            "--repeats", str(a.repeats), "--floor-max-n", str(a.floor_max_n), "--dtype", a.dtype,
-            "--pixel-block", str(a.pixel_block), "--chunk", str(a.chunk),
-            "--threads", str(a.threads)]
+  common = [
+    "--height",
+    str(a.height),
+    "--width",
+    str(a.width),
+    "--channels",
+    str(a.channels),
+    "--repeats",
+    str(a.repeats),
+    "--floor-max-n",
+    str(a.floor_max_n),
+    "--dtype",
+    a.dtype,
+    "--pixel-block",
+    str(a.pixel_block),
+    "--chunk",
+    str(a.chunk),
+    "--threads",
+    str(a.threads),
+  ]
   import tempfile
+
   results, torch_results = [], []
   # The check files (one matching result per N) live only as long as the run.
   with tempfile.TemporaryDirectory(prefix="ddl_bench_") as tmp:
@@ -167,32 +209,81 @@ def main(argv=None):
       chk = f"{tmp}/match_{n}.npz"
       r = C.run_child(__file__, common + ["--n", str(n), "--check-file", chk])
       results.append(r)
-      print(f"N={n}: {r['time_s']:.3f} s, floor {r['floor_s']:.3f} s, ratio {r['ratio_to_floor']:.2f}, "
-            f"extra {r['extra_peak_mb']:.0f} MB", flush=True)
+      print(
+        f"N={n}: {r['time_s']:.3f} s, floor {r['floor_s']:.3f} s, ratio {r['ratio_to_floor']:.2f}, "
+        f"extra {r['extra_peak_mb']:.0f} MB",
+        flush=True,
+      )
       if n in tsizes:
         t = C.run_child(__file__, common + ["--n", str(n), "--_impl", "torch", "--check-file", chk])
         t["speedup_ddl_jax"] = t["time_s"] / r["time_s"]
         t["memory_ratio_ddl_jax"] = r["extra_peak_mb"] / max(t["extra_peak_mb"], 1e-9)
         torch_results.append(t)
-        print(f"  torch: {t['time_s']:.3f} s, extra {t['extra_peak_mb']:.0f} MB, "
-              f"same result: {t.get('same_as_ddl_jax')}", flush=True)
-  hdr = ["N", "dense_match (s)", "floor: 2x jnp.dot same shape (s)", "ratio", "GFLOP/s",
-         "ratio to 2048^3-matmul rate", "extra peak RSS (MB)"]
-  rows = [[r["n"], r["time_s"], r["floor_s"], r["ratio_to_floor"], r["gflops"],
-           r["ratio_to_peak_floor"], r["extra_peak_mb"]] for r in results]
+        print(
+          f"  torch: {t['time_s']:.3f} s, extra {t['extra_peak_mb']:.0f} MB, "
+          f"same result: {t.get('same_as_ddl_jax')}",
+          flush=True,
+        )
+  hdr = [
+    "N",
+    "dense_match (s)",
+    "floor: 2x jnp.dot same shape (s)",
+    "ratio",
+    "GFLOP/s",
+    "ratio to 2048^3-matmul rate",
+    "extra peak RSS (MB)",
+  ]
+  rows = [
+    [
+      r["n"],
+      r["time_s"],
+      r["floor_s"],
+      r["ratio_to_floor"],
+      r["gflops"],
+      r["ratio_to_peak_floor"],
+      r["extra_peak_mb"],
+    ]
+    for r in results
+  ]
   print()
   table = C.print_table(hdr, rows)
   ttable = ""
   if torch_results:
     print()
     ttable = C.print_table(
-        ["N", "PyTorch full response (s)", "ddl_jax (s)", "speed-up", "PyTorch extra MB",
-         "ddl_jax extra MB", "memory ratio", "same kept/targets"],
-        [[t["n"], t["time_s"], t["time_s"] / t["speedup_ddl_jax"], t["speedup_ddl_jax"],
-          t["extra_peak_mb"], t["extra_peak_mb"] * t["memory_ratio_ddl_jax"],
-          t["memory_ratio_ddl_jax"], t.get("same_as_ddl_jax")] for t in torch_results])
-  payload = {"benchmark": "matching", "machine": C.machine_info(), "tiny": a.tiny,
-             "results": results, "torch": torch_results, "table_md": table, "torch_table_md": ttable}
+      [
+        "N",
+        "PyTorch full response (s)",
+        "ddl_jax (s)",
+        "speed-up",
+        "PyTorch extra MB",
+        "ddl_jax extra MB",
+        "memory ratio",
+        "same kept/targets",
+      ],
+      [
+        [
+          t["n"],
+          t["time_s"],
+          t["time_s"] / t["speedup_ddl_jax"],
+          t["speedup_ddl_jax"],
+          t["extra_peak_mb"],
+          t["extra_peak_mb"] * t["memory_ratio_ddl_jax"],
+          t["memory_ratio_ddl_jax"],
+          t.get("same_as_ddl_jax"),
+        ]
+        for t in torch_results
+      ],
+    )
+  payload = {
+    "benchmark": "matching",
+    "machine": C.machine_info(),
+    "tiny": a.tiny,
+    "results": results,
+    "torch": torch_results,
+    "table_md": table,
+    "torch_table_md": ttable,
+  }
   C.write_json(a.out, payload)
   return payload
 

@@ -16,6 +16,7 @@ and whether its matches are identical to the first setting's (every dataset equa
   python benchmarks/pair_batching.py --out benchmarks/results/pair_batching.json
   python benchmarks/pair_batching.py --tiny --out /tmp/pb.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,8 +37,16 @@ def _prepare(a, work: Path) -> Path:
   from ddl_jax.sfm.keypoints import extract_keypoints
   from ddl_jax.sfm.pairs import make_pairs
 
-  seq = synthetic.generate_sequence(work / "seq", seed=a.seed, frames=a.frames, height=a.height,
-                                    width=a.width, texture_scarcity=0.7, num_points=2000, overwrite=True)
+  seq = synthetic.generate_sequence(
+    work / "seq",
+    seed=a.seed,
+    frames=a.frames,
+    height=a.height,
+    width=a.width,
+    texture_scarcity=0.7,
+    num_points=2000,
+    overwrite=True,
+  )
   extract_keypoints(seq, work / "keypoints.h5", method="grid", grid_step=2, mask_margin=3)
   make_pairs(list_images(seq), work / "pairs.txt", window=a.window, bidirectional=True)
   return seq
@@ -69,9 +78,18 @@ def _child(a):
 
   out = work / f"matches_{a.setting.replace(' ', '_')}.h5"
   t0 = time.perf_counter()
-  match_dense(work / "seq", work / "keypoints.h5", work / "pairs.txt", out, describe_fn=describe,
-              match_batched_fn=batched, cycle_threshold=3.0, pair_batch_size=bs, descriptor_tag=a.model,
-              overwrite=True)
+  match_dense(
+    work / "seq",
+    work / "keypoints.h5",
+    work / "pairs.txt",
+    out,
+    describe_fn=describe,
+    match_batched_fn=batched,
+    cycle_threshold=3.0,
+    pair_batch_size=bs,
+    descriptor_tag=a.model,
+    overwrite=True,
+  )
   t["wall_s"] = time.perf_counter() - t0
   t["out"] = str(out)
   print(json.dumps(t))
@@ -90,16 +108,24 @@ def _same(path_a, path_b) -> bool:
 
 def main():
   ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  ap.add_argument("--settings", default="fixed 4,bucketed 4,bucketed 2,bucketed 1",
-                  help="comma-separated 'fixed N' (every batch padded to N) or 'bucketed N' (match_dense)")
-  ap.add_argument("--seed", type=int, default=6000, help="synthetic sequence seed (a development seed)")
+  ap.add_argument(
+    "--settings",
+    default="fixed 4,bucketed 4,bucketed 2,bucketed 1",
+    help="comma-separated 'fixed N' (every batch padded to N) or 'bucketed N' (match_dense)",
+  )
+  ap.add_argument(
+    "--seed", type=int, default=6000, help="synthetic sequence seed (a development seed)"
+  )
   ap.add_argument("--frames", type=int, default=20)
   ap.add_argument("--height", type=int, default=128)
   ap.add_argument("--width", type=int, default=160)
   ap.add_argument("--window", type=int, default=3)
   ap.add_argument("--model", default="pretrained")
-  ap.add_argument("--tiny", action="store_true",
-                  help="6 frames at 48x64, window 2, a tiny random network, two settings (smoke test)")
+  ap.add_argument(
+    "--tiny",
+    action="store_true",
+    help="6 frames at 48x64, window 2, a tiny random network, two settings (smoke test)",
+  )
   ap.add_argument("--out")
   ap.add_argument("--work", help=argparse.SUPPRESS)
   ap.add_argument("--setting", help=argparse.SUPPRESS)
@@ -121,26 +147,64 @@ def main():
     _prepare(a, work)
     if a.tiny:  # a tiny random network: the smoke test should not compile the shipped one
       import ddl_jax
+
       model = ddl_jax.FCDenseNet(**C.TINY_MODEL)
-      a.model = str(ddl_jax.save_model(work / "tiny_model", model, ddl_jax.init_variables(model, seed=0)))
+      a.model = str(
+        ddl_jax.save_model(work / "tiny_model", model, ddl_jax.init_variables(model, seed=0))
+      )
     pairs = len((work / "pairs.txt").read_text().split("\n")) - 1
     rows, results = [], []
     for s in settings:
-      r = C.run_child(__file__, ["--work", str(work), "--setting", s, "--model", a.model,
-                                 *(["--tiny"] if a.tiny else [])])
-      r.update(setting=s, pairs=pairs, same_as_first=_same(results[0]["out"], r["out"]) if results else True)
+      r = C.run_child(
+        __file__,
+        ["--work", str(work), "--setting", s, "--model", a.model, *(["--tiny"] if a.tiny else [])],
+      )
+      r.update(
+        setting=s,
+        pairs=pairs,
+        same_as_first=_same(results[0]["out"], r["out"]) if results else True,
+      )
       results.append(r)
-      rows.append([s, pairs, r["computed_pairs"], r["wall_s"], r["matcher_s"], r["matcher_s"] / r["computed_pairs"],
-                   r["same_as_first"]])
-    print(f"sequence seed {a.seed}, {a.frames} frames {a.height}x{a.width}, 2-px grid, window {a.window}, "
-          f"both directions, model {a.model}")
-    table = C.print_table(["setting", "pairs", "pairs computed", "match_dense (s)", "in the matcher (s)",
-                           "s per computed pair", "same matches as the first"], rows)
+      rows.append(
+        [
+          s,
+          pairs,
+          r["computed_pairs"],
+          r["wall_s"],
+          r["matcher_s"],
+          r["matcher_s"] / r["computed_pairs"],
+          r["same_as_first"],
+        ]
+      )
+    print(
+      f"sequence seed {a.seed}, {a.frames} frames {a.height}x{a.width}, 2-px grid, window {a.window}, "
+      f"both directions, model {a.model}"
+    )
+    table = C.print_table(
+      [
+        "setting",
+        "pairs",
+        "pairs computed",
+        "match_dense (s)",
+        "in the matcher (s)",
+        "s per computed pair",
+        "same matches as the first",
+      ],
+      rows,
+    )
   for r in results:
     r.pop("out")
-  C.write_json(a.out, {"benchmark": "pair_batching", "tiny": a.tiny, "machine": C.machine_info(),
-                       "args": {k: v for k, v in vars(a).items() if not k.startswith("_")},
-                       "results": results, "table_md": table})
+  C.write_json(
+    a.out,
+    {
+      "benchmark": "pair_batching",
+      "tiny": a.tiny,
+      "machine": C.machine_info(),
+      "args": {k: v for k, v in vars(a).items() if not k.startswith("_")},
+      "results": results,
+      "table_md": table,
+    },
+  )
 
 
 if __name__ == "__main__":

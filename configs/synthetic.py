@@ -18,6 +18,7 @@ Variants as in configs/default.py (quick, natural, loss=NAME), plus:
            apart, 48 training sequences of 40 frames rendered by 16 processes, batch 8, 64
            correspondences per pair, checkpoints every 500 steps.
 """
+
 import os
 import sys
 
@@ -52,8 +53,9 @@ def get_config(arg: str | None = None):
     d.val_sampling_size = 50
     d.val_max_pairs = 40
     d.val_batch_size = 4
-    d.synthetic.update(dict(num_train=12, num_val=2, frames=40, height=128, width=160,
-                            num_points=2000, seed0=1000))
+    d.synthetic.update(
+      dict(num_train=12, num_val=2, frames=40, height=128, width=160, num_points=2000, seed0=1000)
+    )
   if "gpu128" in tokens:
     tokens.remove("gpu128")
     c.num_steps = 1_000_000  # stopped by the run's time budget; the latest checkpoint is used
@@ -72,6 +74,16 @@ def get_config(arg: str | None = None):
     d.val_sampling_size = 50
     d.val_max_pairs = 40
     d.val_batch_size = 8
-    d.synthetic.update(dict(num_train=48, num_val=2, frames=40, height=128, width=160,
-                            num_points=2000, seed0=1000, workers=16))
+    d.synthetic.update(
+      dict(
+        num_train=48,
+        num_val=2,
+        frames=40,
+        height=128,
+        width=160,
+        num_points=2000,
+        seed0=1000,
+        workers=16,
+      )
+    )
   return default.apply_variant(c, ",".join(tokens))

@@ -7,6 +7,7 @@ The names below (and every submodule, e.g. `ddl_jax.sfm`) load on first use, so 
 that need no jax (`python -m ddl_jax.data.synthetic`, its worker processes) start
 without importing it.
 """
+
 import importlib
 import zlib  # noqa: F401  (load libz before pycolmap can: see ddl_jax/sfm/common.py)
 
@@ -14,21 +15,46 @@ __version__ = "0.1.0"
 
 # public name -> the submodule that defines it
 _EXPORTS = {
-    "FCDenseNet": "model", "preprocess": "model", "describe": "model",
-    "init_variables": "model", "count_params": "model", "model_from_config": "model",
-    "poi_heatmaps": "losses", "sample_descriptors": "losses", "soft_response": "losses",
-    "relative_response_loss": "losses", "symmetric_loss": "losses", "LOSSES": "losses",
-    "dense_match": "matching", "dense_match_batched": "matching",
-    "load_torch_checkpoint": "convert", "save_model": "convert", "load_model": "convert",
-    "load_pretrained": "pretrained",
+  "FCDenseNet": "model",
+  "preprocess": "model",
+  "describe": "model",
+  "init_variables": "model",
+  "count_params": "model",
+  "model_from_config": "model",
+  "poi_heatmaps": "losses",
+  "sample_descriptors": "losses",
+  "soft_response": "losses",
+  "relative_response_loss": "losses",
+  "symmetric_loss": "losses",
+  "LOSSES": "losses",
+  "dense_match": "matching",
+  "dense_match_batched": "matching",
+  "load_torch_checkpoint": "convert",
+  "save_model": "convert",
+  "load_model": "convert",
+  "load_pretrained": "pretrained",
 }
 
 __all__ = [
-    "FCDenseNet", "preprocess", "describe", "init_variables", "count_params",
-    "model_from_config", "poi_heatmaps", "sample_descriptors", "soft_response",
-    "relative_response_loss", "symmetric_loss", "LOSSES", "dense_match",
-    "dense_match_batched", "metrics", "load_torch_checkpoint", "save_model", "load_model",
-    "load_pretrained",
+  "FCDenseNet",
+  "preprocess",
+  "describe",
+  "init_variables",
+  "count_params",
+  "model_from_config",
+  "poi_heatmaps",
+  "sample_descriptors",
+  "soft_response",
+  "relative_response_loss",
+  "symmetric_loss",
+  "LOSSES",
+  "dense_match",
+  "dense_match_batched",
+  "metrics",
+  "load_torch_checkpoint",
+  "save_model",
+  "load_model",
+  "load_pretrained",
 ]
 
 

@@ -15,6 +15,7 @@ price is that a true match whose coarse cell does not win at 1/`factor` resoluti
 missed (or lands elsewhere), and ties are broken within the window, not over the map.
 `benchmarks/matching_options.py` measures both on a synthetic pair.
 """
+
 from __future__ import annotations
 
 import functools
@@ -26,7 +27,7 @@ import numpy as np
 from ddl_jax import matching, ops
 
 _HI = jax.lax.Precision.HIGHEST
-DEFAULT_WINDOW_BYTES = 64 * 2 ** 20  # gathered refinement windows per chunk (upper bound)
+DEFAULT_WINDOW_BYTES = 64 * 2**20  # gathered refinement windows per chunk (upper bound)
 
 
 def pool_descriptors(desc, factor: int):
@@ -73,17 +74,19 @@ def _locate(q, coarse, fine, factor: int, radius: int, pixel_block: int):
     win = jax.lax.dynamic_slice(rows, (y, x * c), (sh, sw * c)).reshape(sh * sw, c)
     return jnp.dot(win, v, precision=_HI, preferred_element_type=jnp.float32)
 
-  s = jax.vmap(window_scores)(y0, x0, q)                                 # (Q, sh * sw)
+  s = jax.vmap(window_scores)(y0, x0, q)  # (Q, sh * sw)
   k = jnp.argmax(s, axis=-1).astype(jnp.int32)
   score = jnp.take_along_axis(s, k[:, None], axis=1)[:, 0]
   nan = nan | jnp.any(jnp.isnan(score))
   return (y0 + k // sw) * w + (x0 + k % sw), score, nan
 
 
-@functools.partial(jax.jit, static_argnames=("factor", "radius", "chunk", "compute_dtype",
-                                             "pixel_block"))
-def _c2f_jit(desc_a, desc_b, idx_a, cycle_threshold, factor, radius, chunk, compute_dtype,
-             pixel_block):
+@functools.partial(
+  jax.jit, static_argnames=("factor", "radius", "chunk", "compute_dtype", "pixel_block")
+)
+def _c2f_jit(
+  desc_a, desc_b, idx_a, cycle_threshold, factor, radius, chunk, compute_dtype, pixel_block
+):
   h, w, c = desc_a.shape
   dt = compute_dtype
   fa, fb = desc_a.astype(dt), desc_b.astype(dt)
@@ -97,16 +100,22 @@ def _c2f_jit(desc_a, desc_b, idx_a, cycle_threshold, factor, radius, chunk, comp
     return t, r, score, nan_a | nan_b
 
   t, r, score, nan = jax.lax.map(one_chunk, idx_a.reshape(-1, chunk))
-  out = matching._finish(idx_a, t.reshape(-1), r.reshape(-1), score.reshape(-1), w,
-                         cycle_threshold)
+  out = matching._finish(idx_a, t.reshape(-1), r.reshape(-1), score.reshape(-1), w, cycle_threshold)
   out["has_nan"] = jnp.any(nan)
   return out
 
 
-def coarse_to_fine_match(desc_a, desc_b, points_a, cycle_threshold: float = 3.0,
-                         factor: int = 4, radius: int | None = None,
-                         chunk_size: int | None = None, compute_dtype="float32",
-                         pixel_block: int | None = None):
+def coarse_to_fine_match(
+  desc_a,
+  desc_b,
+  points_a,
+  cycle_threshold: float = 3.0,
+  factor: int = 4,
+  radius: int | None = None,
+  chunk_size: int | None = None,
+  compute_dtype="float32",
+  pixel_block: int | None = None,
+):
   """Approximate `dense_match`: match at 1/`factor` resolution, refine at full resolution.
 
   Args:
@@ -147,9 +156,17 @@ def coarse_to_fine_match(desc_a, desc_b, points_a, cycle_threshold: float = 3.0,
   padded, chunk = matching.query_bucket(n, chunk)
   block = matching.pixel_block_size(hc * wc, pixel_block, chunk)
   idx = np.pad(idx, (0, padded - n))
-  out = _c2f_jit(desc_a, desc_b, jnp.asarray(idx), jnp.float32(cycle_threshold), factor=factor,
-                 radius=radius, chunk=chunk, compute_dtype=jnp.dtype(compute_dtype),
-                 pixel_block=block)
+  out = _c2f_jit(
+    desc_a,
+    desc_b,
+    jnp.asarray(idx),
+    jnp.float32(cycle_threshold),
+    factor=factor,
+    radius=radius,
+    chunk=chunk,
+    compute_dtype=jnp.dtype(compute_dtype),
+    pixel_block=block,
+  )
   if bool(out.pop("has_nan")):
     raise ValueError("coarse_to_fine_match: desc_a or desc_b contains NaN")
   if padded == n:
@@ -157,8 +174,14 @@ def coarse_to_fine_match(desc_a, desc_b, points_a, cycle_threshold: float = 3.0,
   return {k: v[:n] for k, v in out.items()}
 
 
-def coarse_to_fine_flops(num_queries: int, height: int, width: int, channels: int,
-                         factor: int = 4, radius: int | None = None) -> float:
+def coarse_to_fine_flops(
+  num_queries: int,
+  height: int,
+  width: int,
+  channels: int,
+  factor: int = 4,
+  radius: int | None = None,
+) -> float:
   """Multiply-add work (as flops) of the coarse products and refinement windows."""
   radius = max(1, factor // 2) if radius is None else radius
   hc, wc = -(-height // factor), -(-width // factor)

@@ -7,6 +7,7 @@ CLI::
 writes an Orbax checkpoint of `{'params', 'batch_stats'}` plus `model_config.json`
 into `OUT_DIR` (atomically: nothing is left behind on failure).
 """
+
 from __future__ import annotations
 
 import json
@@ -35,6 +36,7 @@ class CheckpointError(ValueError):
 def _read_state_dict(path: Path) -> dict[str, np.ndarray]:
   """The checkpoint's (prefix-stripped) state dict as numpy arrays; torch is not needed."""
   from ddl_jax import torch_pickle
+
   if not path.is_file():
     raise CheckpointError(f"{path}: no such checkpoint file")
   try:
@@ -44,11 +46,16 @@ def _read_state_dict(path: Path) -> dict[str, np.ndarray]:
     raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({reason})") from e
   if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
     obj = obj["model"]
-  if not isinstance(obj, dict) or not obj or not all(
-      isinstance(k, str) and isinstance(v, np.ndarray) for k, v in obj.items()):
-    raise CheckpointError(f"{path}: expected a state dict (or a dict with a 'model' state dict) "
-                          f"of tensors, got {type(obj).__name__}")
-  return {(k[len("module."):] if k.startswith("module.") else k): v for k, v in obj.items()}
+  if (
+    not isinstance(obj, dict)
+    or not obj
+    or not all(isinstance(k, str) and isinstance(v, np.ndarray) for k, v in obj.items())
+  ):
+    raise CheckpointError(
+      f"{path}: expected a state dict (or a dict with a 'model' state dict) "
+      f"of tensors, got {type(obj).__name__}"
+    )
+  return {(k[len("module.") :] if k.startswith("module.") else k): v for k, v in obj.items()}
 
 
 def _count(keys, pattern: str) -> list[int]:
@@ -66,8 +73,9 @@ def infer_config(state: dict[str, np.ndarray], source: str = "checkpoint") -> di
   downs = _count(keys, r"denseBlocksDown\.(\d+)\.")
   ups = _count(keys, r"denseBlocksUp\.(\d+)\.")
   if not downs or downs != list(range(len(downs))) or ups != list(range(len(ups))):
-    raise CheckpointError(f"{source}: dense blocks are not numbered 0..n-1 "
-                          f"(down {downs}, up {ups})")
+    raise CheckpointError(
+      f"{source}: dense blocks are not numbered 0..n-1 (down {downs}, up {ups})"
+    )
   down_blocks = [len(_count(keys, rf"denseBlocksDown\.{i}\.layers\.(\d+)\.")) for i in downs]
   up_blocks = [len(_count(keys, rf"denseBlocksUp\.{i}\.layers\.(\d+)\.")) for i in ups]
   bottleneck = len(_count(keys, r"bottleneck\.bottleneck\.layers\.(\d+)\."))
@@ -76,9 +84,15 @@ def infer_config(state: dict[str, np.ndarray], source: str = "checkpoint") -> di
   g_key = "denseBlocksDown.0.layers.0.conv.weight"
   if g_key not in state or first.ndim != 4 or final.ndim != 4:
     raise CheckpointError(f"{source}: missing or malformed {g_key!r}/firstconv/finalConv")
-  return {"down_blocks": down_blocks, "up_blocks": up_blocks, "bottleneck_layers": bottleneck,
-          "growth_rate": int(state[g_key].shape[0]), "first_conv_channels": int(first.shape[0]),
-          "feature_length": int(final.shape[0]), "in_channels": int(first.shape[1])}
+  return {
+    "down_blocks": down_blocks,
+    "up_blocks": up_blocks,
+    "bottleneck_layers": bottleneck,
+    "growth_rate": int(state[g_key].shape[0]),
+    "first_conv_channels": int(first.shape[0]),
+    "feature_length": int(final.shape[0]),
+    "in_channels": int(first.shape[1]),
+  }
 
 
 def _torch_name_map(config: dict[str, Any]) -> dict[tuple[str, ...], str]:
@@ -119,8 +133,10 @@ def variables_from_state_dict(state: dict[str, np.ndarray], source: str = "check
   model = model_from_config(config)
   shapes = variable_shapes(model)
   name_map = _torch_name_map(config)
-  flat = {tuple(p.key for p in path): leaf
-          for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]}
+  flat = {
+    tuple(p.key for p in path): leaf
+    for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]
+  }
   if set(flat) != set(name_map):  # internal consistency of the mapping
     raise AssertionError("internal error: torch name map does not cover the model")
   expected = set(name_map.values())
@@ -128,9 +144,11 @@ def variables_from_state_dict(state: dict[str, np.ndarray], source: str = "check
   missing = sorted(expected - set(state))
   unexpected = sorted(set(state) - expected - ignored)
   if missing or unexpected:
-    raise CheckpointError(f"{source}: state dict does not match the inferred architecture "
-                          f"{config}: missing keys {missing[:8]}{'...' if len(missing) > 8 else ''}, "
-                          f"unexpected keys {unexpected[:8]}{'...' if len(unexpected) > 8 else ''}")
+    raise CheckpointError(
+      f"{source}: state dict does not match the inferred architecture "
+      f"{config}: missing keys {missing[:8]}{'...' if len(missing) > 8 else ''}, "
+      f"unexpected keys {unexpected[:8]}{'...' if len(unexpected) > 8 else ''}"
+    )
   out: dict[str, Any] = {}
   for fpath, tkey in name_map.items():
     arr = np.asarray(state[tkey], dtype=np.float32)
@@ -140,9 +158,11 @@ def variables_from_state_dict(state: dict[str, np.ndarray], source: str = "check
       arr = arr.transpose(2, 3, 1, 0)  # OIHW -> HWIO
     want = flat[fpath].shape
     if arr.shape != tuple(want):
-      raise CheckpointError(f"{source}: {tkey} has shape {state[tkey].shape}, "
-                            f"inconsistent with the inferred architecture (expects {tuple(want)} "
-                            f"after layout conversion)")
+      raise CheckpointError(
+        f"{source}: {tkey} has shape {state[tkey].shape}, "
+        f"inconsistent with the inferred architecture (expects {tuple(want)} "
+        f"after layout conversion)"
+      )
     node = out
     for p in fpath[:-1]:
       node = node.setdefault(p, {})
@@ -169,6 +189,7 @@ def load_torch_checkpoint(path) -> tuple[FCDenseNet, dict]:
 
 # ----------------------------------------------------------------------------- Orbax I/O
 
+
 def _require_empty_dir(out_dir: Path) -> None:
   """FileExistsError unless `out_dir` is missing or an empty directory."""
   if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
@@ -182,13 +203,15 @@ def save_model(out_dir, model: FCDenseNet, variables, extra: dict | None = None)
   Refuses to overwrite an existing non-empty directory.
   """
   import orbax.checkpoint as ocp
+
   out_dir = Path(out_dir).absolute()
   _require_empty_dir(out_dir)
   out_dir.parent.mkdir(parents=True, exist_ok=True)
   tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp", dir=out_dir.parent))
   try:
-    tree = jax.tree_util.tree_map(np.asarray, {"params": variables["params"],
-                                               "batch_stats": variables.get("batch_stats", {})})
+    tree = jax.tree_util.tree_map(
+      np.asarray, {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+    )
     with ocp.StandardCheckpointer() as ckptr:
       ckptr.save(tmp / _STATE_DIR, tree)
       ckptr.wait_until_finished()
@@ -206,6 +229,7 @@ def save_model(out_dir, model: FCDenseNet, variables, extra: dict | None = None)
 def load_model(ckpt_dir) -> tuple[FCDenseNet, dict]:
   """Read a directory written by `save_model` (or `python -m ddl_jax.convert`)."""
   import orbax.checkpoint as ocp
+
   ckpt_dir = Path(ckpt_dir).absolute()
   cfg_file = ckpt_dir / CONFIG_FILE
   if not cfg_file.is_file():
@@ -214,23 +238,26 @@ def load_model(ckpt_dir) -> tuple[FCDenseNet, dict]:
   if meta.get("format_version") != FORMAT_VERSION:
     raise CheckpointError(f"{ckpt_dir}: unsupported format_version {meta.get('format_version')}")
   model = model_from_config(meta["model"])
-  target = jax.tree_util.tree_map(
-      lambda s: np.zeros(s.shape, s.dtype), variable_shapes(model))
+  target = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), variable_shapes(model))
   try:
     with ocp.StandardCheckpointer() as ckptr:
       tree = ckptr.restore(ckpt_dir / _STATE_DIR, target)
   except Exception as e:
-    raise CheckpointError(f"{ckpt_dir}: cannot restore variables for {meta['model']}: "
-                          f"{type(e).__name__}: {str(e)[:300]}") from e
+    raise CheckpointError(
+      f"{ckpt_dir}: cannot restore variables for {meta['model']}: "
+      f"{type(e).__name__}: {str(e)[:300]}"
+    ) from e
   return model, jax.tree_util.tree_map(np.asarray, dict(tree))
 
 
 def main(argv: list[str] | None = None) -> int:
   import argparse
+
   parser = argparse.ArgumentParser(
-      prog="python -m ddl_jax.convert",
-      description="Convert an original PyTorch FC-DenseNet checkpoint into a ddl_jax Orbax "
-                  "model directory (variables + model_config.json).")
+    prog="python -m ddl_jax.convert",
+    description="Convert an original PyTorch FC-DenseNet checkpoint into a ddl_jax Orbax "
+    "model directory (variables + model_config.json).",
+  )
   parser.add_argument("input", help="checkpoint .pt written by the original training script")
   parser.add_argument("output", help="output directory (must not exist or be empty)")
   args = parser.parse_args(argv)
@@ -242,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return 2
   from ddl_jax.model import count_params
+
   print(f"wrote {out} ({count_params(variables):,} parameters, config {model.config()})")
   return 0
 

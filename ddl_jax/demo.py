@@ -11,6 +11,7 @@
 
     python -m ddl_jax.demo --out demo_out
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,30 +24,54 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 TASK_FLAGS = {
-    "pck": ["--config.pck.interval=10", "--config.pck.max_pairs=60", "--config.pck.max_points=300"],
-    "flow": ["--config.flow.gaps=(1,3,6)", "--config.flow.num_sources=3", "--config.flow.step=2"],
-    "sfm": ["--config.sfm.window=4", "--config.sfm.ddl_window=3", "--config.sfm.keypoints=grid", "--config.sfm.grid_step=2",
-            "--config.sfm.bidirectional=True"],
+  "pck": ["--config.pck.interval=10", "--config.pck.max_pairs=60", "--config.pck.max_points=300"],
+  "flow": ["--config.flow.gaps=(1,3,6)", "--config.flow.num_sources=3", "--config.flow.step=2"],
+  "sfm": [
+    "--config.sfm.window=4",
+    "--config.sfm.ddl_window=3",
+    "--config.sfm.keypoints=grid",
+    "--config.sfm.grid_step=2",
+    "--config.sfm.bidirectional=True",
+  ],
 }
 
 
 def _sequence(out: Path, seed: int, frames: int, height: int, width: int) -> Path:
   from ddl_jax.data import synthetic
+
   seq = out / f"heldout_seed{seed}"
   if (seq / "meta.json").is_file():
     return seq
-  print(f"[demo] rendering held-out synthetic sequence (seed {seed}, {frames} frames, "
-        f"{height}x{width}) -> {seq}", flush=True)
-  return synthetic.generate_sequence(seq, seed=seed, frames=frames, height=height, width=width,
-                                     texture_scarcity=0.7, num_points=2000, overwrite=True,
-                                     progress=True)
+  print(
+    f"[demo] rendering held-out synthetic sequence (seed {seed}, {frames} frames, "
+    f"{height}x{width}) -> {seq}",
+    flush=True,
+  )
+  return synthetic.generate_sequence(
+    seq,
+    seed=seed,
+    frames=frames,
+    height=height,
+    width=width,
+    texture_scarcity=0.7,
+    num_points=2000,
+    overwrite=True,
+    progress=True,
+  )
 
 
 def _run_task(task: str, seq: Path, out: Path, model: str) -> dict:
   wd = out / task
-  cmd = [sys.executable, str(ROOT / "eval.py"), f"--config={ROOT / 'configs' / 'eval.py'}",
-         f"--config.task={task}", f"--config.sequences={seq}", f"--config.model={model}",
-         f"--workdir={wd}", *TASK_FLAGS[task]]
+  cmd = [
+    sys.executable,
+    str(ROOT / "eval.py"),
+    f"--config={ROOT / 'configs' / 'eval.py'}",
+    f"--config.task={task}",
+    f"--config.sequences={seq}",
+    f"--config.model={model}",
+    f"--workdir={wd}",
+    *TASK_FLAGS[task],
+  ]
   print(f"[demo] {task}: {' '.join(cmd[1:])}", flush=True)
   t0 = time.perf_counter()
   r = subprocess.run(cmd, cwd=ROOT)
@@ -69,19 +94,24 @@ def main(argv=None) -> int:
   if not (ROOT / "eval.py").is_file():
     raise SystemExit("the demo runs eval.py from a source checkout; clone the repository")
   from ddl_jax.evaluation import markdown_table
+
   h, w = (int(v) for v in args.size.lower().split("x"))
   out = args.out.absolute()
   out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
   seq = _sequence(out, args.seed, args.frames, h, w)
-  parts = [f"# ddl-jax demo\n\nHeld-out synthetic sequence `{seq.name}` ({args.frames} frames, "
-           f"{h}x{w}), model `{args.model}`.\n"]
+  parts = [
+    f"# ddl-jax demo\n\nHeld-out synthetic sequence `{seq.name}` ({args.frames} frames, "
+    f"{h}x{w}), model `{args.model}`.\n"
+  ]
   for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
     res = _run_task(task, seq, out, args.model)
     parts.append(f"\n## {task} ({res['seconds']} s)\n\n" + markdown_table(task, res["methods"]))
   total = time.perf_counter() - t0
-  parts.append(f"\nTotal time: {total:.0f} s. Figures: pck/heatmaps.png, pck/matches.png, "
-               "flow/flow.png, sfm/sfm/*/*/reprojection.png, sfm/sfm/*/*/points.ply\n")
+  parts.append(
+    f"\nTotal time: {total:.0f} s. Figures: pck/heatmaps.png, pck/matches.png, "
+    "flow/flow.png, sfm/sfm/*/*/reprojection.png, sfm/sfm/*/*/points.ply\n"
+  )
   summary = "".join(parts)
   (out / "summary.md").write_text(summary)
   print("\n" + summary)

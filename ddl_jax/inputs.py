@@ -16,6 +16,7 @@ Sources (`config.data.source`):
 Homographic photo pairs are mixed in with probability `config.data.homography_prob`
 from the photos in `config.data.homography_photos`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -28,8 +29,8 @@ from ddl_jax.train import ConfigError
 
 @dataclasses.dataclass
 class Inputs:
-  train_iter: object          # iterator of host-local batches, with get_state/set_state
-  val_pairs: object | None    # ddl_jax.data.pairs.ValidationPairs
+  train_iter: object  # iterator of host-local batches, with get_state/set_state
+  val_pairs: object | None  # ddl_jax.data.pairs.ValidationPairs
   height: int
   width: int
 
@@ -41,13 +42,16 @@ def _dirs(text: str) -> list[Path]:
 def _render(todo: list, workers: int) -> None:
   """Render `(folder, generate_sequence kwargs)` jobs, in `workers` processes if > 1."""
   from ddl_jax.data import synthetic
+
   if workers > 1 and len(todo) > 1:
     # separate (spawned) processes: rendering is numpy on the CPU, one sequence per process;
     # each sequence is written to a temporary folder and renamed, so a crash leaves none half-made
     import concurrent.futures
     import multiprocessing
+
     with concurrent.futures.ProcessPoolExecutor(
-        min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
+      min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")
+    ) as pool:
       for f in [pool.submit(synthetic.generate_sequence, d, **kw) for d, kw in todo]:
         f.result()
   else:
@@ -69,24 +73,39 @@ def synthetic_dirs(config, workdir: Path) -> tuple[list[Path], list[Path]]:
   jobs += [(int(sc.extra_seed0) + k, float(extra[k]), True) for k in range(n_extra)]
   seeds = [j[0] for j in jobs]
   if len(set(seeds)) != len(seeds):
-    raise ConfigError(f"config.data.synthetic: extra_seed0={sc.extra_seed0} makes the extra "
-                      f"training sequences overlap seeds {int(sc.seed0)}..{int(sc.seed0) + n_train + n_val - 1}")
+    raise ConfigError(
+      f"config.data.synthetic: extra_seed0={sc.extra_seed0} makes the extra "
+      f"training sequences overlap seeds {int(sc.seed0)}..{int(sc.seed0) + n_train + n_val - 1}"
+    )
   out_train, out_val, todo = [], [], []
   for seed, ts, is_train in jobs:
     d = root / f"synth_{seed:05d}"
     if not (d / "meta.json").exists():
-      todo.append((d, dict(seed=seed, frames=int(sc.frames), height=int(sc.height),
-                           width=int(sc.width), texture_scarcity=ts,
-                           num_points=int(sc.num_points), overwrite=True)))
+      todo.append(
+        (
+          d,
+          dict(
+            seed=seed,
+            frames=int(sc.frames),
+            height=int(sc.height),
+            width=int(sc.width),
+            texture_scarcity=ts,
+            num_points=int(sc.num_points),
+            overwrite=True,
+          ),
+        )
+      )
     (out_train if is_train else out_val).append(d)
   workers = int(sc.get("workers", 1) or 1)
   import jax
+
   # (is_initialized first: a single process, e.g. experiments/render_synthetic.py, then never starts
   # a JAX backend here)
   if jax.distributed.is_initialized() and jax.process_count() > 1:
     # several hosts: process 0 renders, the others wait (a shared file system then has each
     # sequence once) and render whatever they still do not see (hosts with local disks)
     from jax.experimental import multihost_utils
+
     if jax.process_index() == 0:
       _render(todo, workers)
     multihost_utils.sync_global_devices("ddl_jax.inputs.synthetic_dirs")
@@ -99,15 +118,21 @@ def synthetic_dirs(config, workdir: Path) -> tuple[list[Path], list[Path]]:
 
 def _processing(config):
   from ddl_jax.data.colmap import ProcessingConfig
+
   d = config.data
   stride = 2 ** len(config.model.down_blocks)
   target = (int(d.image_height), int(d.image_width)) if d.get("image_height") else None
-  return ProcessingConfig(downsample=int(d.downsample), stride=stride, target_size=target,
-                          inlier_percentage=d.get("inlier_percentage") or None)
+  return ProcessingConfig(
+    downsample=int(d.downsample),
+    stride=stride,
+    target_size=target,
+    inlier_percentage=d.get("inlier_percentage") or None,
+  )
 
 
 def _load(dirs, config):
   from ddl_jax.data.colmap import load_sequences
+
   if len(dirs) == 1 and not (dirs[0] / "images").is_dir():
     return load_sequences(dirs[0], _processing(config), progress=True)
   return load_sequences(dirs, _processing(config), progress=True)
@@ -119,6 +144,7 @@ def _homography_fn(config, height, width):
     return None
   from ddl_jax.data.homography import list_photos, load_photo
   from ddl_jax.data.pipeline import HomographyPairs
+
   photos = list_photos(d.homography_photos)
   if not photos:
     raise ConfigError(f"config.data.homography_photos={d.homography_photos!r}: no usable photos")
@@ -128,9 +154,11 @@ def _homography_fn(config, height, width):
 def make_inputs(config, workdir) -> Inputs:
   """Build this host's training iterator and the validation pairs from `config.data`."""
   import jax
+
   from ddl_jax.data.augment import AugmentConfig
   from ddl_jax.data.pairs import ValidationPairs
   from ddl_jax.data.pipeline import PipelineConfig, check_same_size, train_loader
+
   d = config.data
   if d.source == "synthetic":
     train_dirs, val_dirs = synthetic_dirs(config, Path(workdir))
@@ -140,6 +168,7 @@ def make_inputs(config, workdir) -> Inputs:
     val_seqs = _load(_dirs(d.val_dirs), config) if d.get("val_dirs") else []
   elif d.source == "tfds":
     from ddl_jax.data.tfds_sfm_pairs import load_tfds_sequences
+
     train_seqs = load_tfds_sequences(d.tfds_data_dir, "train", d.tfds_config_name)
     try:
       val_seqs = load_tfds_sequences(d.tfds_data_dir, "validation", d.tfds_config_name)
@@ -150,20 +179,31 @@ def make_inputs(config, workdir) -> Inputs:
   height, width = check_same_size(train_seqs + val_seqs)
   n_proc = jax.process_count()
   if int(d.batch_size) % n_proc:
-    raise ConfigError(f"config.data.batch_size={d.batch_size} is not divisible by the "
-                      f"{n_proc} processes")
-  pc = PipelineConfig(batch_size=int(d.batch_size) // n_proc, sampling_size=int(d.sampling_size),
-                      adjacent_range=tuple(int(v) for v in d.adjacent_range),
-                      augment=AugmentConfig() if d.augment else None,
-                      homography_prob=float(d.get("homography_prob", 0.0)),
-                      rim_band=float(d.get("rim_band", 0.0)), rim_weight=float(d.get("rim_weight", 1.0)),
-                      zoom_prob=float(d.get("zoom_prob", 0.0)), zoom_max=float(d.get("zoom_max", 1.0)),
-                      num_workers=int(d.num_workers))
-  loader = train_loader(train_seqs, pc, seed=int(config.seed),
-                        homography_fn=_homography_fn(config, height, width))
+    raise ConfigError(
+      f"config.data.batch_size={d.batch_size} is not divisible by the {n_proc} processes"
+    )
+  pc = PipelineConfig(
+    batch_size=int(d.batch_size) // n_proc,
+    sampling_size=int(d.sampling_size),
+    adjacent_range=tuple(int(v) for v in d.adjacent_range),
+    augment=AugmentConfig() if d.augment else None,
+    homography_prob=float(d.get("homography_prob", 0.0)),
+    rim_band=float(d.get("rim_band", 0.0)),
+    rim_weight=float(d.get("rim_weight", 1.0)),
+    zoom_prob=float(d.get("zoom_prob", 0.0)),
+    zoom_max=float(d.get("zoom_max", 1.0)),
+    num_workers=int(d.num_workers),
+  )
+  loader = train_loader(
+    train_seqs, pc, seed=int(config.seed), homography_fn=_homography_fn(config, height, width)
+  )
   val = None
   if val_seqs:
-    val = ValidationPairs.build(val_seqs, tuple(int(v) for v in d.val_adjacent_range),
-                                sampling_size=int(d.val_sampling_size), seed=0,
-                                max_pairs=int(d.val_max_pairs) or None)
+    val = ValidationPairs.build(
+      val_seqs,
+      tuple(int(v) for v in d.val_adjacent_range),
+      sampling_size=int(d.val_sampling_size),
+      seed=0,
+      max_pairs=int(d.val_max_pairs) or None,
+    )
   return Inputs(train_iter=iter(loader), val_pairs=val, height=height, width=width)

@@ -16,6 +16,7 @@ batch gives exactly the loss of the global batch.
 `LOSSES` maps the names used in configs to these functions. Training applies a loss in
 both directions and averages, as the authors did (see `symmetric_loss`).
 """
+
 from __future__ import annotations
 
 import functools
@@ -51,8 +52,10 @@ def check_points(points, height: int, width: int, name: str = "points") -> None:
   bad = (x < 0) | (x > width - 1) | (y < 0) | (y > height - 1)
   if bad.any():
     i = np.argwhere(bad)[0]
-    raise ValueError(f"{name}: {int(bad.sum())} point(s) outside the {height}x{width} image, "
-                     f"e.g. index {tuple(int(v) for v in i)} = {tuple(p[tuple(i)].tolist())}")
+    raise ValueError(
+      f"{name}: {int(bad.sum())} point(s) outside the {height}x{width} image, "
+      f"e.g. index {tuple(int(v) for v in i)} = {tuple(p[tuple(i)].tolist())}"
+    )
 
 
 def _check_maps(desc_src, desc_tgt):
@@ -143,8 +146,9 @@ def _at(flat_maps, idx):
 
 
 def _pixel_grid(h: int, w: int):
-  ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32),
-                        indexing="ij")
+  ys, xs = jnp.meshgrid(
+    jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij"
+  )
   return xs.reshape(-1), ys.reshape(-1)
 
 
@@ -155,8 +159,18 @@ def _target_xy(tgt_points, h, w):
 
 # ----------------------------------------------------------------------------- the losses
 
-def _rr(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, threshold=0.9,
-        eps=1e-10, axis_name=None):
+
+def _rr(
+  desc_src,
+  desc_tgt,
+  src_points,
+  tgt_points,
+  mask=None,
+  scale=20.0,
+  threshold=0.9,
+  eps=1e-10,
+  axis_name=None,
+):
   b, h, w, _ = desc_src.shape
   s = src_points.shape[1]
   logp = _log_softmax_maps(_heatmaps(desc_src, desc_tgt, src_points), scale)
@@ -177,8 +191,7 @@ def _softargmax_distance(desc_src, desc_tgt, src_points, tgt_points, scale):
   return jnp.sqrt(jnp.square(ex - tx) + jnp.square(ey - ty) + 1e-6)
 
 
-def _softargmax(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0,
-                axis_name=None):
+def _softargmax(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, axis_name=None):
   b, h, w, _ = desc_src.shape
   per = _softargmax_distance(desc_src, desc_tgt, src_points, tgt_points, scale)
   return _reduce(per, _weights(mask, tgt_points, b, src_points.shape[1], h, w), axis_name)
@@ -188,7 +201,7 @@ def _gaussian_targets(tgt_points, h, w, sigma):
   gx, gy = _pixel_grid(h, w)
   tx, ty, _ = _target_xy(tgt_points, h, w)
   d2 = jnp.square(gx - tx[..., None]) + jnp.square(gy - ty[..., None])
-  g = jnp.exp(-d2 / (2.0 * sigma ** 2))
+  g = jnp.exp(-d2 / (2.0 * sigma**2))
   return g / jnp.sum(g, axis=-1, keepdims=True)  # (B, S, HW), a distribution over pixels
 
 
@@ -201,26 +214,48 @@ def _softmax_bce_per(desc_src, desc_tgt, src_points, tgt_points, scale, sigma):
   return -jnp.sum(g * logp + (1.0 - g) * log1mp, axis=-1)
 
 
-def _softmax_bce(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, sigma=5.0,
-                 axis_name=None):
+def _softmax_bce(
+  desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, sigma=5.0, axis_name=None
+):
   b, h, w, _ = desc_src.shape
   per = _softmax_bce_per(desc_src, desc_tgt, src_points, tgt_points, scale, sigma)
   return _reduce(per, _weights(mask, tgt_points, b, src_points.shape[1], h, w), axis_name)
 
 
-def _softargmax_bce(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0, sigma=5.0,
-                    bce_weight=1.0, axis_name=None):
-  return (_softargmax(desc_src, desc_tgt, src_points, tgt_points, mask, scale, axis_name) +
-          bce_weight * _softmax_bce(desc_src, desc_tgt, src_points, tgt_points, mask, scale,
-                                    sigma, axis_name))
+def _softargmax_bce(
+  desc_src,
+  desc_tgt,
+  src_points,
+  tgt_points,
+  mask=None,
+  scale=20.0,
+  sigma=5.0,
+  bce_weight=1.0,
+  axis_name=None,
+):
+  return _softargmax(
+    desc_src, desc_tgt, src_points, tgt_points, mask, scale, axis_name
+  ) + bce_weight * _softmax_bce(
+    desc_src, desc_tgt, src_points, tgt_points, mask, scale, sigma, axis_name
+  )
 
 
-def _rr_softargmax(desc_src, desc_tgt, src_points, tgt_points, mask=None, scale=20.0,
-                   threshold=0.9, softargmax_weight=0.1, axis_name=None):
-  return (_rr(desc_src, desc_tgt, src_points, tgt_points, mask, scale, threshold,
-              axis_name=axis_name) +
-          softargmax_weight * _softargmax(desc_src, desc_tgt, src_points, tgt_points, mask, scale,
-                                          axis_name))
+def _rr_softargmax(
+  desc_src,
+  desc_tgt,
+  src_points,
+  tgt_points,
+  mask=None,
+  scale=20.0,
+  threshold=0.9,
+  softargmax_weight=0.1,
+  axis_name=None,
+):
+  return _rr(
+    desc_src, desc_tgt, src_points, tgt_points, mask, scale, threshold, axis_name=axis_name
+  ) + softargmax_weight * _softargmax(
+    desc_src, desc_tgt, src_points, tgt_points, mask, scale, axis_name
+  )
 
 
 def _descriptor_distance(cos):
@@ -228,8 +263,17 @@ def _descriptor_distance(cos):
   return jnp.sqrt(jnp.maximum(2.0 - 2.0 * cos, 0.0) + 1e-8)
 
 
-def _contrastive(desc_src, desc_tgt, src_points, tgt_points, mask=None, pos_margin=0.1,
-                 neg_margin=1.4, neg_radius=5.0, axis_name=None):
+def _contrastive(
+  desc_src,
+  desc_tgt,
+  src_points,
+  tgt_points,
+  mask=None,
+  pos_margin=0.1,
+  neg_margin=1.4,
+  neg_radius=5.0,
+  axis_name=None,
+):
   b, h, w, _ = desc_src.shape
   s = src_points.shape[1]
   fs = sample_descriptors(desc_src, src_points)
@@ -237,17 +281,28 @@ def _contrastive(desc_src, desc_tgt, src_points, tgt_points, mask=None, pos_marg
   d = _descriptor_distance(jnp.einsum("bic,bjc->bij", fs, ft, precision=_HI))  # (B, S, S)
   pos = jnp.square(jax.nn.relu(jnp.diagonal(d, axis1=1, axis2=2) - pos_margin))
   tx, ty, _ = _target_xy(tgt_points, h, w)
-  far = (jnp.square(tx[:, :, None] - tx[:, None, :]) +
-         jnp.square(ty[:, :, None] - ty[:, None, :])) > neg_radius ** 2
+  far = (
+    jnp.square(tx[:, :, None] - tx[:, None, :]) + jnp.square(ty[:, :, None] - ty[:, None, :])
+  ) > neg_radius**2
   m = _weights(mask, tgt_points, b, s, h, w)
   neg_w = far * m[:, None, :]  # negatives must themselves be valid correspondences
   neg = jnp.sum(neg_w * jnp.square(jax.nn.relu(neg_margin - d)), -1) / jnp.maximum(
-      jnp.sum(neg_w, -1), 1.0)
+    jnp.sum(neg_w, -1), 1.0
+  )
   return _reduce(pos + neg, m, axis_name)
 
 
-def _hardest_contrastive(desc_src, desc_tgt, src_points, tgt_points, mask=None, pos_margin=0.1,
-                         neg_margin=1.4, diameter=10.0, axis_name=None):
+def _hardest_contrastive(
+  desc_src,
+  desc_tgt,
+  src_points,
+  tgt_points,
+  mask=None,
+  pos_margin=0.1,
+  neg_margin=1.4,
+  diameter=10.0,
+  axis_name=None,
+):
   b, h, w, _ = desc_src.shape
   s = src_points.shape[1]
   heat = _heatmaps(desc_src, desc_tgt, src_points).reshape(b, s, h * w)
@@ -271,8 +326,10 @@ def _public(core: Callable, name: str, doc: str):
     check_points(src_points, h, w, "src_points")
     check_points(tgt_points, h, w, "tgt_points")
     if src_points.shape != tgt_points.shape or src_points.shape[:1] != desc_src.shape[:1]:
-      raise ValueError(f"src_points {src_points.shape} and tgt_points {tgt_points.shape} must "
-                       f"both be (B, S, 2) with B = {desc_src.shape[0]}")
+      raise ValueError(
+        f"src_points {src_points.shape} and tgt_points {tgt_points.shape} must "
+        f"both be (B, S, 2) with B = {desc_src.shape[0]}"
+      )
     return jitted(desc_src, desc_tgt, src_points, tgt_points, mask, **hyper)
 
   loss.__name__ = name
@@ -282,7 +339,10 @@ def _public(core: Callable, name: str, doc: str):
   return loss
 
 
-relative_response_loss = _public(_rr, "relative_response_loss", """Relative Response loss (paper Eq. 1), exactly as the authors implemented it.
+relative_response_loss = _public(
+  _rr,
+  "relative_response_loss",
+  """Relative Response loss (paper Eq. 1), exactly as the authors implemented it.
 
 For each correspondence the source descriptor's heatmap over the target map is turned
 into a response `exp(scale * (0.5 * cos + 0.5 - threshold))` normalised over all H*W
@@ -291,57 +351,85 @@ pixels, which equals a spatial softmax of `(scale / 2) * cos`; the loss is
 `sum(m * l) / (1 + sum(m))`. Evaluated with log-sum-exp, so it is stable for any scale.
 
 Shapes: `(B,H,W,C), (B,H,W,C), (B,S,2), (B,S,2), mask (B,S) | (B,H,W) | None -> ()`.
-""")
+""",
+)
 
-softargmax_loss = _public(_softargmax, "softargmax_loss", """Softargmax ablation (Honari et al. 2018).
+softargmax_loss = _public(
+  _softargmax,
+  "softargmax_loss",
+  """Softargmax ablation (Honari et al. 2018).
 
 Euclidean pixel distance between the soft-argmax location (expectation of the pixel grid
 under the spatial softmax of `(scale/2) * cos`) and the target; reduced like RR.
-""")
+""",
+)
 
-softmax_bce_loss = _public(_softmax_bce, "softmax_bce_loss", """Spatial softmax + BCE ablation (He et al. 2017 style).
+softmax_bce_loss = _public(
+  _softmax_bce,
+  "softmax_bce_loss",
+  """Spatial softmax + BCE ablation (He et al. 2017 style).
 
 Per-pixel binary cross-entropy between the spatial softmax of `(scale/2) * cos` and a
 Gaussian target heatmap of std `sigma` px centred at the target and normalised to sum
 to 1 over the image (so both maps are distributions and the minimum is reachable),
 summed over pixels.
-""")
+""",
+)
 
-softargmax_bce_loss = _public(_softargmax_bce, "softargmax_bce_loss", """Softargmax + BCE ablation: `softargmax_loss + bce_weight * softmax_bce_loss`.""")
+softargmax_bce_loss = _public(
+  _softargmax_bce,
+  "softargmax_bce_loss",
+  """Softargmax + BCE ablation: `softargmax_loss + bce_weight * softmax_bce_loss`.""",
+)
 
-rr_softargmax_loss = _public(_rr_softargmax, "rr_softargmax_loss", """RR + Softargmax ablation: `relative_response_loss + softargmax_weight * softargmax_loss`.""")
+rr_softargmax_loss = _public(
+  _rr_softargmax,
+  "rr_softargmax_loss",
+  """RR + Softargmax ablation: `relative_response_loss + softargmax_weight * softargmax_loss`.""",
+)
 
-contrastive_loss = _public(_contrastive, "contrastive_loss", """UCN contrastive loss (Choy et al. 2016) with margins (as in FCGF).
+contrastive_loss = _public(
+  _contrastive,
+  "contrastive_loss",
+  """UCN contrastive loss (Choy et al. 2016) with margins (as in FCGF).
 
 Positives: `relu(d(f_s, f_t) - pos_margin)^2` for each correspondence. Negatives: every other
 correspondence's target descriptor in the same pair whose location is more than
 `neg_radius` px away: `relu(neg_margin - d)^2`, averaged. `d = ||a - b|| = sqrt(2 - 2 cos)`.
-""")
+""",
+)
 
-hardest_contrastive_loss = _public(_hardest_contrastive, "hardest_contrastive_loss", """Hardest-contrastive loss (FCGF, Choy et al. 2019) on dense maps.
+hardest_contrastive_loss = _public(
+  _hardest_contrastive,
+  "hardest_contrastive_loss",
+  """Hardest-contrastive loss (FCGF, Choy et al. 2019) on dense maps.
 
 `relu(d_pos - pos_margin)^2 + relu(neg_margin - d_neg)^2`, where `d_neg` is the distance to
 the most similar target pixel outside a disc of diameter `diameter` px around the true
 target (the hardest negative over the whole map).
-""")
+""",
+)
 
 LOSSES: dict[str, Callable] = {
-    "rr": relative_response_loss,
-    "softargmax": softargmax_loss,
-    "softargmax_bce": softargmax_bce_loss,
-    "softmax_bce": softmax_bce_loss,
-    "rr_softargmax": rr_softargmax_loss,
-    "contrastive": contrastive_loss,
-    "hardest_contrastive": hardest_contrastive_loss,
+  "rr": relative_response_loss,
+  "softargmax": softargmax_loss,
+  "softargmax_bce": softargmax_bce_loss,
+  "softmax_bce": softmax_bce_loss,
+  "rr_softargmax": rr_softargmax_loss,
+  "contrastive": contrastive_loss,
+  "hardest_contrastive": hardest_contrastive_loss,
 }
 
 
-def symmetric_loss(loss_fn: Callable, desc_src, desc_tgt, src_points, tgt_points, mask=None,
-                   **hyper):
+def symmetric_loss(
+  loss_fn: Callable, desc_src, desc_tgt, src_points, tgt_points, mask=None, **hyper
+):
   """`0.5 * loss(src -> tgt) + 0.5 * loss(tgt -> src)`, as the original training script.
 
   `mask` must be per-correspondence `(B, S)` (or None) here, since the two directions
   sample an image mask at different points. Pass `loss_fn.core` inside traced code.
   """
-  return 0.5 * (loss_fn(desc_src, desc_tgt, src_points, tgt_points, mask, **hyper) +
-                loss_fn(desc_tgt, desc_src, tgt_points, src_points, mask, **hyper))
+  return 0.5 * (
+    loss_fn(desc_src, desc_tgt, src_points, tgt_points, mask, **hyper)
+    + loss_fn(desc_tgt, desc_src, tgt_points, src_points, mask, **hyper)
+  )

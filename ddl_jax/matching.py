@@ -18,6 +18,7 @@ The work is two matrix products per query plus arg-maxes, inside one jitted prog
 * a NaN anywhere in either map makes the first query's responses NaN there, so it is
   detected from one row per tile, without an extra pass over the maps.
 """
+
 from __future__ import annotations
 
 import functools
@@ -29,12 +30,12 @@ import numpy as np
 from ddl_jax.losses import check_points
 
 _HI = jax.lax.Precision.HIGHEST
-DEFAULT_MAX_CHUNK_BYTES = 96 * 2 ** 20  # per (chunk, pixel_block) response tile (upper bound)
-DEFAULT_PIXEL_BLOCK = 2048              # pixels per response tile
-DEFAULT_MAX_CHUNK = 1024                # queries per chunk
+DEFAULT_MAX_CHUNK_BYTES = 96 * 2**20  # per (chunk, pixel_block) response tile (upper bound)
+DEFAULT_PIXEL_BLOCK = 2048  # pixels per response tile
+DEFAULT_MAX_CHUNK = 1024  # queries per chunk
 _GRANULE = 16
-_POW2_LIMIT = 128                      # query buckets: powers of two up to here
-_GROUP = 32                             # pixels per group of the two-level arg-max
+_POW2_LIMIT = 128  # query buckets: powers of two up to here
+_GROUP = 32  # pixels per group of the two-level arg-max
 _TILE_ELEMENTS = DEFAULT_MAX_CHUNK * DEFAULT_PIXEL_BLOCK  # default tile: 8 MB of float32
 _MAX_AUTO_BLOCK = 4096
 
@@ -69,7 +70,9 @@ def query_bucket(n: int, chunk_size: int) -> tuple[int, int]:
   return -(-n // chunk_size) * chunk_size, chunk_size
 
 
-def pixel_block_size(num_pixels: int, pixel_block: int | None = None, chunk: int | None = None) -> int:
+def pixel_block_size(
+  num_pixels: int, pixel_block: int | None = None, chunk: int | None = None
+) -> int:
   """Pixels per response tile, a multiple of the arg-max group (32).
 
   Default: about `_TILE_ELEMENTS` responses per tile (2048 pixels for 1024-query chunks,
@@ -89,6 +92,7 @@ def pixel_block_size(num_pixels: int, pixel_block: int | None = None, chunk: int
 
 # ----------------------------------------------------------------------------- kernels
 
+
 def _tile_argmax(s, offset):
   """`(Q, P)` responses (P a multiple of `_GROUP`) -> first arg-max + offset `(Q,)`, max `(Q,)`,
   and a NaN flag `()`.
@@ -99,11 +103,11 @@ def _tile_argmax(s, offset):
   """
   q, p = s.shape
   g = s.reshape(q, p // _GROUP, _GROUP)
-  gmax = jnp.max(g, axis=-1)                                           # (Q, P / G)
-  k = jnp.argmax(gmax, axis=-1).astype(jnp.int32)                      # first group with the max
+  gmax = jnp.max(g, axis=-1)  # (Q, P / G)
+  k = jnp.argmax(gmax, axis=-1).astype(jnp.int32)  # first group with the max
   best = jnp.take_along_axis(gmax, k[:, None], axis=1)[:, 0]
-  inner = jnp.take_along_axis(g, k[:, None, None], axis=1)[:, 0]       # (Q, G)
-  j = jnp.argmax(inner, axis=-1).astype(jnp.int32)                     # first position in it
+  inner = jnp.take_along_axis(g, k[:, None, None], axis=1)[:, 0]  # (Q, G)
+  j = jnp.argmax(inner, axis=-1).astype(jnp.int32)  # first position in it
   return offset + k * _GROUP + j, best, jnp.isnan(jnp.sum(s[0]))
 
 
@@ -137,14 +141,17 @@ def _best_match(q, maps, pixel_block: int):
       block = jax.lax.dynamic_slice_in_dim(maps, off, pixel_block, axis=0)
       return _merge(carry, _tile_argmax(dot(block), off)), None
 
-    init = (jnp.zeros((nq,), jnp.int32), jnp.full((nq,), -jnp.inf, jnp.float32),
-            jnp.zeros((), bool))
+    init = (
+      jnp.zeros((nq,), jnp.int32),
+      jnp.full((nq,), -jnp.inf, jnp.float32),
+      jnp.zeros((), bool),
+    )
     offsets = jnp.arange(nb, dtype=jnp.int32) * pixel_block
     acc, _ = jax.lax.scan(body, init, offsets)
   if tail:
     # Pad the last block to a whole group with copies of the last pixel: a copy can only
     # tie with it and comes later, so the first-index rule never picks one.
-    last = maps[nb * pixel_block:]
+    last = maps[nb * pixel_block :]
     pad = (-tail) % _GROUP
     if pad:
       last = jnp.concatenate([last, jnp.broadcast_to(maps[-1:], (pad, c))], axis=0)
@@ -174,8 +181,13 @@ def _finish(idx_a, t, r, score, w: int, cycle_threshold):
   xr = jnp.stack([r % w, r // w], -1).astype(jnp.float32)
   err = jnp.sqrt(jnp.sum(jnp.square(xr - xa), -1))
   points_b = jnp.stack([t % w, t // w], -1).astype(jnp.int32)
-  return {"points_b": points_b, "valid": err < cycle_threshold, "cycle_error": err,
-          "score": score, "points_a_back": xr.astype(jnp.int32)}
+  return {
+    "points_b": points_b,
+    "valid": err < cycle_threshold,
+    "cycle_error": err,
+    "score": score,
+    "points_a_back": xr.astype(jnp.int32),
+  }
 
 
 @functools.partial(jax.jit, static_argnames=("chunk", "compute_dtype", "pixel_block"))
@@ -187,13 +199,15 @@ def _dense_match_jit(desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtyp
 
 
 @functools.partial(jax.jit, static_argnames=("chunk", "compute_dtype", "pixel_block"))
-def _dense_match_batched_jit(desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype,
-                             pixel_block):
+def _dense_match_batched_jit(
+  desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype, pixel_block
+):
   def one(da, db, ia):
     t, r, score, nan = _match_indices(da, db, ia, chunk, compute_dtype, pixel_block)
     out = _finish(ia, t, r, score, da.shape[1], cycle_threshold)
     out["has_nan"] = nan
     return out
+
   out = jax.vmap(one)(desc_a, desc_b, idx_a)
   out["has_nan"] = jnp.any(out["has_nan"])
   return out
@@ -210,7 +224,9 @@ def _prepare(desc_a, desc_b, points_a, batched: bool):
   pts = np.asarray(points_a)
   want = (desc_a.shape[0], None, 2) if batched else (None, 2)
   if pts.ndim != len(want) or pts.shape[-1] != 2 or (batched and pts.shape[0] != want[0]):
-    raise ValueError(f"points_a must be {'(P, N, 2)' if batched else '(N, 2)'} (x, y), got {pts.shape}")
+    raise ValueError(
+      f"points_a must be {'(P, N, 2)' if batched else '(N, 2)'} (x, y), got {pts.shape}"
+    )
   h, w = desc_a.shape[-3:-1]
   check_points(pts, h, w, "points_a")
   p = np.rint(pts).astype(np.int64)
@@ -218,13 +234,18 @@ def _prepare(desc_a, desc_b, points_a, batched: bool):
 
 
 def _empty(lead=()):
-  return {"points_b": np.zeros((*lead, 0, 2), np.int32), "valid": np.zeros((*lead, 0), bool),
-          "cycle_error": np.zeros((*lead, 0), np.float32), "score": np.zeros((*lead, 0), np.float32),
-          "points_a_back": np.zeros((*lead, 0, 2), np.int32)}
+  return {
+    "points_b": np.zeros((*lead, 0, 2), np.int32),
+    "valid": np.zeros((*lead, 0), bool),
+    "cycle_error": np.zeros((*lead, 0), np.float32),
+    "score": np.zeros((*lead, 0), np.float32),
+    "points_a_back": np.zeros((*lead, 0, 2), np.int32),
+  }
 
 
-def _run(jitted, desc_a, desc_b, idx, n, cycle_threshold, chunk_size, max_chunk_bytes, dtype,
-         pixel_block):
+def _run(
+  jitted, desc_a, desc_b, idx, n, cycle_threshold, chunk_size, max_chunk_bytes, dtype, pixel_block
+):
   h, w = desc_a.shape[-3:-1]
   if chunk_size is not None and int(chunk_size) < 1:
     raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
@@ -236,8 +257,15 @@ def _run(jitted, desc_a, desc_b, idx, n, cycle_threshold, chunk_size, max_chunk_
   block = pixel_block_size(h * w, pixel_block, chunk)
   pad = [(0, 0)] * (idx.ndim - 1) + [(0, padded - n)]
   idx = np.pad(idx, pad)  # padding queries point at pixel 0 and are cut off below
-  out = jitted(desc_a, desc_b, jnp.asarray(idx), jnp.float32(cycle_threshold), chunk=chunk,
-               compute_dtype=jnp.dtype(dtype), pixel_block=block)
+  out = jitted(
+    desc_a,
+    desc_b,
+    jnp.asarray(idx),
+    jnp.float32(cycle_threshold),
+    chunk=chunk,
+    compute_dtype=jnp.dtype(dtype),
+    pixel_block=block,
+  )
   if bool(out.pop("has_nan")):
     raise ValueError("dense_match: desc_a or desc_b contains NaN (check the model/variables)")
   out = jax.device_get(out)  # numpy: cutting the padding off on the host compiles nothing
@@ -246,9 +274,16 @@ def _run(jitted, desc_a, desc_b, idx, n, cycle_threshold, chunk_size, max_chunk_
   return {k: v[..., :n, :] if v.ndim == idx.ndim + 1 else v[..., :n] for k, v in out.items()}
 
 
-def dense_match(desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_size: int | None = None,
-                max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES, compute_dtype="float32",
-                pixel_block: int | None = None):
+def dense_match(
+  desc_a,
+  desc_b,
+  points_a,
+  cycle_threshold: float = 3.0,
+  chunk_size: int | None = None,
+  max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
+  compute_dtype="float32",
+  pixel_block: int | None = None,
+):
   """Cycle-consistent dense matching of query points from map A into map B.
 
   Args:
@@ -276,14 +311,30 @@ def dense_match(desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_si
   n = idx.shape[0]
   if n == 0:
     return _empty()
-  return _run(_dense_match_jit, desc_a, desc_b, idx, n, cycle_threshold, chunk_size,
-              max_chunk_bytes, compute_dtype, pixel_block)
+  return _run(
+    _dense_match_jit,
+    desc_a,
+    desc_b,
+    idx,
+    n,
+    cycle_threshold,
+    chunk_size,
+    max_chunk_bytes,
+    compute_dtype,
+    pixel_block,
+  )
 
 
-def dense_match_batched(desc_a, desc_b, points_a, cycle_threshold: float = 3.0,
-                        chunk_size: int | None = None,
-                        max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES, compute_dtype="float32",
-                        pixel_block: int | None = None):
+def dense_match_batched(
+  desc_a,
+  desc_b,
+  points_a,
+  cycle_threshold: float = 3.0,
+  chunk_size: int | None = None,
+  max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
+  compute_dtype="float32",
+  pixel_block: int | None = None,
+):
   """`dense_match` over P image pairs at once (vmapped).
 
   Shapes: `(P, H, W, C), (P, H, W, C), (P, N, 2) -> dict of (P, N, ...)`. Pad query sets
@@ -294,8 +345,18 @@ def dense_match_batched(desc_a, desc_b, points_a, cycle_threshold: float = 3.0,
   n = idx.shape[1]
   if n == 0:
     return _empty((idx.shape[0],))
-  return _run(_dense_match_batched_jit, desc_a, desc_b, idx, n, cycle_threshold,
-              chunk_size, max_chunk_bytes, compute_dtype, pixel_block)
+  return _run(
+    _dense_match_batched_jit,
+    desc_a,
+    desc_b,
+    idx,
+    n,
+    cycle_threshold,
+    chunk_size,
+    max_chunk_bytes,
+    compute_dtype,
+    pixel_block,
+  )
 
 
 def refine_subpixel(desc_a, desc_b, points_a, points_b) -> np.ndarray:
@@ -312,8 +373,10 @@ def refine_subpixel(desc_a, desc_b, points_a, points_b) -> np.ndarray:
     image border or where the three responses are not peaked).
   """
   if getattr(desc_a, "ndim", None) != 3 or getattr(desc_b, "ndim", None) != 3:
-    raise ValueError(f"desc_a, desc_b must be (H, W, C), got {getattr(desc_a, 'shape', None)}, "
-                     f"{getattr(desc_b, 'shape', None)}")
+    raise ValueError(
+      f"desc_a, desc_b must be (H, W, C), got {getattr(desc_a, 'shape', None)}, "
+      f"{getattr(desc_b, 'shape', None)}"
+    )
   pa = np.rint(np.asarray(points_a)).astype(np.int64).reshape(-1, 2)
   pb = np.rint(np.asarray(points_b)).astype(np.int64).reshape(-1, 2)
   if len(pa) != len(pb):
@@ -326,7 +389,7 @@ def refine_subpixel(desc_a, desc_b, points_a, points_b) -> np.ndarray:
     return out
   # gather on the maps' own device (jax arrays stay there: only 5 descriptors per match move)
   xp = jnp if isinstance(desc_b, jax.Array) or isinstance(desc_a, jax.Array) else np
-  q = xp.asarray(desc_a)[pa[:, 1], pa[:, 0]].astype(xp.float32)           # (N, C)
+  q = xp.asarray(desc_a)[pa[:, 1], pa[:, 0]].astype(xp.float32)  # (N, C)
   db = xp.asarray(desc_b)
 
   def resp(dx, dy):
@@ -349,5 +412,12 @@ def matching_flops(num_queries: int, height: int, width: int, channels: int) -> 
   return 2 * 2.0 * num_queries * channels * height * width
 
 
-__all__ = ["dense_match", "dense_match_batched", "refine_subpixel", "auto_chunk_size", "query_bucket",
-           "pixel_block_size", "matching_flops"]
+__all__ = [
+  "dense_match",
+  "dense_match_batched",
+  "refine_subpixel",
+  "auto_chunk_size",
+  "query_bucket",
+  "pixel_block_size",
+  "matching_flops",
+]

@@ -3,6 +3,7 @@
 Counting functions return `(sum, count)` pairs so that callers (and devices, with
 `psum`) can accumulate before dividing.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -14,7 +15,9 @@ import numpy as np
 DEFAULT_PCK_THRESHOLDS = (5.0, 10.0, 20.0)
 
 
-def pck_counts(pred_points, gt_points, valid=None, thresholds: Sequence[float] = DEFAULT_PCK_THRESHOLDS):
+def pck_counts(
+  pred_points, gt_points, valid=None, thresholds: Sequence[float] = DEFAULT_PCK_THRESHOLDS
+):
   """Correct-keypoint counts: `(..., 2), (..., 2), (...) -> (correct (T,), count ())`.
 
   A prediction is correct when its Euclidean distance to the ground truth is strictly
@@ -40,8 +43,9 @@ def pck(pred_points, gt_points, valid=None, thresholds: Sequence[float] = DEFAUL
   """PCK at each threshold as a dict `{"pck@5": ..., ...}` (NaN when nothing is valid)."""
   correct, count = pck_counts(pred_points, gt_points, valid, thresholds)
   correct, count = np.asarray(correct, np.float64), float(count)
-  return {f"pck@{t:g}": (float(c / count) if count else float("nan"))
-          for t, c in zip(thresholds, correct)}
+  return {
+    f"pck@{t:g}": (float(c / count) if count else float("nan")) for t, c in zip(thresholds, correct)
+  }
 
 
 def heatmap_argmax_points(heatmaps) -> jax.Array:
@@ -51,8 +55,9 @@ def heatmap_argmax_points(heatmaps) -> jax.Array:
   return jnp.stack([l % w, l // w], -1).astype(jnp.float32)
 
 
-def matching_accuracy(heatmaps, tgt_points, thresholds: Sequence[float] = DEFAULT_PCK_THRESHOLDS,
-                      valid=None):
+def matching_accuracy(
+  heatmaps, tgt_points, thresholds: Sequence[float] = DEFAULT_PCK_THRESHOLDS, valid=None
+):
   """The original MatchingAccuracyMetric: fraction of heatmap arg-maxes within each threshold.
 
   `(B, S, H, W), (B, S, 2) -> (T,)` ratios over all B*S samples (or the valid ones).
@@ -76,7 +81,9 @@ def flow_match_counts(pred_points, pred_valid, gt_points, gt_valid, inlier_thres
   """
   gv = np.asarray(gt_valid, bool)
   pv = np.asarray(pred_valid, bool) & gv
-  d = np.linalg.norm(np.asarray(pred_points, np.float64) - np.asarray(gt_points, np.float64), axis=-1)
+  d = np.linalg.norm(
+    np.asarray(pred_points, np.float64) - np.asarray(gt_points, np.float64), axis=-1
+  )
   inl = pv & (d <= inlier_threshold)
   return {"features": float(gv.sum()), "putative": float(pv.sum()), "inliers": float(inl.sum())}
 
@@ -85,11 +92,15 @@ def flow_metrics_from_counts(counts) -> dict[str, float]:
   """Putative match ratio, precision and matching score (Table 3 definitions)."""
   f, p, i = counts["features"], counts["putative"], counts["inliers"]
   nan = float("nan")
-  return {"putative_match_ratio": p / f if f else nan, "precision": i / p if p else nan,
-          "matching_score": i / f if f else nan}
+  return {
+    "putative_match_ratio": p / f if f else nan,
+    "precision": i / p if p else nan,
+    "matching_score": i / f if f else nan,
+  }
 
 
 def flow_metrics(pred_points, pred_valid, gt_points, gt_valid, inlier_threshold: float = 10.0):
   """`flow_metrics_from_counts(flow_match_counts(...))`."""
   return flow_metrics_from_counts(
-      flow_match_counts(pred_points, pred_valid, gt_points, gt_valid, inlier_threshold))
+    flow_match_counts(pred_points, pred_valid, gt_points, gt_valid, inlier_threshold)
+  )

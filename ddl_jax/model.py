@@ -12,6 +12,7 @@ Layout follows the authors' PyTorch implementation exactly (see
   `concat([up, skip])`.
 * Final 1x1 conv to `feature_length`, then L2 normalisation along channels.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,13 +32,15 @@ _kaiming = nn.initializers.variance_scaling(2.0, "fan_in", "normal")
 
 class Conv(nn.Module):
   """Stride-1 convolution with bias; params `kernel (k, k, Cin, Cout)`, `bias (Cout,)`."""
+
   features: int
   kernel_size: int
 
   @nn.compact
   def __call__(self, x):
-    kernel = self.param("kernel", _kaiming,
-                        (self.kernel_size, self.kernel_size, x.shape[-1], self.features))
+    kernel = self.param(
+      "kernel", _kaiming, (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
+    )
     bias = self.param("bias", nn.initializers.zeros, (self.features,))
     return ops.conv2d(x, kernel, bias, padding=self.kernel_size // 2)
 
@@ -49,6 +52,7 @@ class BatchNorm(nn.Module):
   (and over devices when `axis_name` is set) and updates the running variance with
   the *unbiased* estimate, exactly as `torch.nn.BatchNorm2d` does.
   """
+
   axis_name: str | None = None
   momentum: float = 0.1
   epsilon: float = 1e-5
@@ -83,6 +87,7 @@ class BatchNorm(nn.Module):
 
 class DenseLayer(nn.Module):
   """BN -> ReLU -> 3x3 conv: `(B, H, W, Cin) -> (B, H, W, growth_rate)`."""
+
   growth_rate: int
   axis_name: str | None = None
 
@@ -97,6 +102,7 @@ class DenseBlock(nn.Module):
 
   Returns `(B, H, W, Cin + n * g)` (all features) or, with `new_only`, `(B, H, W, n * g)`.
   """
+
   num_layers: int
   growth_rate: int
   new_only: bool
@@ -114,6 +120,7 @@ class DenseBlock(nn.Module):
 
 class TransitionDown(nn.Module):
   """BN -> ReLU -> 1x1 conv -> 2x2 max-pool: `(B, H, W, C) -> (B, H/2, W/2, C)`."""
+
   axis_name: str | None = None
 
   @nn.compact
@@ -146,6 +153,7 @@ class FCDenseNet(nn.Module):
   collection (pass `mutable=["batch_stats"]`); `axis_name` synchronises the
   statistics across devices (inside `shard_map`/`pmap`).
   """
+
   down_blocks: Sequence[int] = (3, 3, 3, 3, 3)
   up_blocks: Sequence[int] = (3, 3, 3, 3, 3)
   bottleneck_layers: int = 4
@@ -162,17 +170,23 @@ class FCDenseNet(nn.Module):
   def config(self) -> dict[str, Any]:
     """Constructor arguments as a JSON-friendly dict (without `axis_name`)."""
     return {
-        "down_blocks": list(self.down_blocks), "up_blocks": list(self.up_blocks),
-        "bottleneck_layers": self.bottleneck_layers, "growth_rate": self.growth_rate,
-        "first_conv_channels": self.first_conv_channels,
-        "feature_length": self.feature_length, "in_channels": self.in_channels}
+      "down_blocks": list(self.down_blocks),
+      "up_blocks": list(self.up_blocks),
+      "bottleneck_layers": self.bottleneck_layers,
+      "growth_rate": self.growth_rate,
+      "first_conv_channels": self.first_conv_channels,
+      "feature_length": self.feature_length,
+      "in_channels": self.in_channels,
+    }
 
   @nn.compact
   def __call__(self, images, train: bool = False):
     check_network_input(images.shape, self.stride, self.in_channels)
     if len(self.up_blocks) != len(self.down_blocks):
-      raise ValueError(f"FCDenseNet needs as many up blocks as down blocks, got "
-                       f"down_blocks={tuple(self.down_blocks)} up_blocks={tuple(self.up_blocks)}")
+      raise ValueError(
+        f"FCDenseNet needs as many up blocks as down blocks, got "
+        f"down_blocks={tuple(self.down_blocks)} up_blocks={tuple(self.up_blocks)}"
+      )
     ax = self.axis_name
     x = Conv(self.first_conv_channels, 3, name="firstconv")(images)
     skips = []
@@ -180,8 +194,9 @@ class FCDenseNet(nn.Module):
       x = DenseBlock(n, self.growth_rate, new_only=False, axis_name=ax, name=f"down{i}")(x, train)
       skips.append(x)
       x = TransitionDown(axis_name=ax, name=f"transdown{i}")(x, train)
-    x = DenseBlock(self.bottleneck_layers, self.growth_rate, new_only=True, axis_name=ax,
-                   name="bottleneck")(x, train)
+    x = DenseBlock(
+      self.bottleneck_layers, self.growth_rate, new_only=True, axis_name=ax, name="bottleneck"
+    )(x, train)
     last = len(self.up_blocks) - 1
     for i, n in enumerate(self.up_blocks):
       x = TransitionUp(name=f"transup{i}")(x, skips[-1 - i])
@@ -196,16 +211,21 @@ def check_network_input(shape: Sequence[int], stride: int, in_channels: int) -> 
     raise ValueError(f"expected images of shape (B, H, W, {in_channels}), got {tuple(shape)}")
   _, h, w, c = shape
   if c != in_channels:
-    raise ValueError(f"expected {in_channels} input channels (B, H, W, {in_channels}), "
-                     f"got {c} (shape {tuple(shape)})")
+    raise ValueError(
+      f"expected {in_channels} input channels (B, H, W, {in_channels}), "
+      f"got {c} (shape {tuple(shape)})"
+    )
   bad = [(name, v) for name, v in (("height", h), ("width", w)) if v % stride or v == 0]
   if bad:
+
     def nearest(v):
       return max(stride, int(round(v / stride)) * stride)
+
     parts = ", ".join(f"{name} {v} (nearest valid: {nearest(v)})" for name, v in bad)
     raise ValueError(
-        f"FCDenseNet needs H and W divisible by its stride {stride} (2**len(down_blocks)); "
-        f"got {parts}. Use ddl_jax.describe() to pad images of any size.")
+      f"FCDenseNet needs H and W divisible by its stride {stride} (2**len(down_blocks)); "
+      f"got {parts}. Use ddl_jax.describe() to pad images of any size."
+    )
 
 
 _LUT = ((np.arange(256, dtype=np.float64) / 255.0 - 0.5) / 0.5).astype(np.float32)
@@ -270,8 +290,14 @@ def _jitted_apply(model: FCDenseNet):
 SHIFTS = ((0, 0), (1, 0), (0, 1), (1, 1))
 
 
-def describe(model: FCDenseNet, variables, images_uint8, batch_size: int = 4,
-             pad_mode: str = "reflect", shift_average: bool = False) -> jax.Array:
+def describe(
+  model: FCDenseNet,
+  variables,
+  images_uint8,
+  batch_size: int = 4,
+  pad_mode: str = "reflect",
+  shift_average: bool = False,
+) -> jax.Array:
   """Dense descriptors for images of any size.
 
   Pads each image at the bottom/right to a multiple of the network stride
@@ -298,8 +324,10 @@ def describe(model: FCDenseNet, variables, images_uint8, batch_size: int = 4,
   """
   images = np.asarray(images_uint8)
   if images.ndim not in (3, 4) or images.shape[-1] != model.in_channels:
-    raise ValueError(f"describe expects (B, H, W, {model.in_channels}) or (H, W, {model.in_channels}) "
-                     f"uint8 images, got shape {images.shape}")
+    raise ValueError(
+      f"describe expects (B, H, W, {model.in_channels}) or (H, W, {model.in_channels}) "
+      f"uint8 images, got shape {images.shape}"
+    )
   single = images.ndim == 3
   if single:
     images = images[None]
@@ -320,7 +348,9 @@ def _shift_averaged(model, variables, images, batch_size, pad_mode) -> jax.Array
   padded = np.pad(images, ((0, 0), (0, 1), (0, 1), (0, 0)), mode="edge")
   total = 0.0
   for dx, dy in SHIFTS:
-    d = _describe_batches(model, variables, padded[:, dy:dy + h, dx:dx + w], batch_size, pad_mode)
+    d = _describe_batches(
+      model, variables, padded[:, dy : dy + h, dx : dx + w], batch_size, pad_mode
+    )
     # d[y, x] describes pixel (x + dx, y + dy) of the input
     total = total + jnp.pad(d, ((0, 0), (dy, 0), (dx, 0), (0, 0)), mode="edge")[:, :h, :w]
   return total / jnp.maximum(jnp.linalg.norm(total, axis=-1, keepdims=True), 1e-12)
@@ -338,7 +368,7 @@ def _describe_batches(model, variables, images, batch_size, pad_mode) -> jax.Arr
   bs = min(batch_size, b)
   outs = []
   for start in range(0, b, bs):
-    chunk = images[start:start + bs]
+    chunk = images[start : start + bs]
     n = chunk.shape[0]
     if n < bs:
       chunk = np.concatenate([chunk, np.repeat(chunk[-1:], bs - n, axis=0)])

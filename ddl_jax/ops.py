@@ -21,6 +21,7 @@ Convolution implementations (`set_conv_impl`, `conv_impl`, env `DDL_JAX_CONV_IMP
 The choice is read when a function is traced: switch it before `jax.jit` traces (or
 retraces) the code that calls `conv2d`.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -69,10 +70,16 @@ def conv_impl(impl: str):
 
 # ----------------------------------------------------------------------------- convolution
 
+
 def _conv_xla(x, kernel, padding):
   return jax.lax.conv_general_dilated(
-      x, kernel, window_strides=(1, 1), padding=((padding, padding), (padding, padding)),
-      dimension_numbers=_DN, precision=_HI)
+    x,
+    kernel,
+    window_strides=(1, 1),
+    padding=((padding, padding), (padding, padding)),
+    dimension_numbers=_DN,
+    precision=_HI,
+  )
 
 
 def _matmul_1x1(x, kernel):
@@ -87,8 +94,9 @@ def _pad_hw(x, padding):
 
 
 def _conv_valid(xp, kernel):
-  return jax.lax.conv_general_dilated(xp, kernel, (1, 1), "VALID", dimension_numbers=_DN,
-                                      precision=_HI)
+  return jax.lax.conv_general_dilated(
+    xp, kernel, (1, 1), "VALID", dimension_numbers=_DN, precision=_HI
+  )
 
 
 def _is_1x1(kernel, padding):
@@ -103,8 +111,13 @@ def _input_grad(g, kernel, padding, x_shape):
   k_t = jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2)
   ph, pw = kh - 1 - padding, kw - 1 - padding
   dx = jax.lax.conv_general_dilated(
-      g, k_t, window_strides=(1, 1), padding=((ph, ph), (pw, pw)), dimension_numbers=_DN,
-      precision=_HI)
+    g,
+    k_t,
+    window_strides=(1, 1),
+    padding=((ph, ph), (pw, pw)),
+    dimension_numbers=_DN,
+    precision=_HI,
+  )
   assert dx.shape == tuple(x_shape), (dx.shape, x_shape)
   return dx
 
@@ -134,8 +147,8 @@ def _kernel_grad_shifted(xp, g, kernel_shape):
   offs = [i * wp + j for i in range(kh) for j in range(kw)]
   m = max(offs)
   gp = jnp.pad(gf, ((m, 0), (0, 0)))
-  shifted = jnp.concatenate([gp[m - o:m - o + n] for o in offs], axis=1)  # (n, kh*kw*Cout)
-  dw = jnp.dot(xf.T, shifted, precision=_HI)                              # (Cin, kh*kw*Cout)
+  shifted = jnp.concatenate([gp[m - o : m - o + n] for o in offs], axis=1)  # (n, kh*kw*Cout)
+  dw = jnp.dot(xf.T, shifted, precision=_HI)  # (Cin, kh*kw*Cout)
   return dw.reshape(cin, kh, kw, cout).transpose(1, 2, 0, 3)
 
 
@@ -189,11 +202,12 @@ def _match_vma(kernel, x):
   varying first makes its cotangent flow back through the cast, whose transpose sums it
   over devices, exactly as XLA's own convolution gradient does.
   """
+
   def varying(a):
     t = jax.typeof(a)
     if hasattr(t, "manual_axis_type"):  # jax >= 0.10
       return set(t.manual_axis_type.varying)
-    return set(getattr(t, "vma", ()))    # older releases
+    return set(getattr(t, "vma", ()))  # older releases
 
   missing = tuple(sorted(varying(x) - varying(kernel)))
   return jax.lax.pcast(kernel, missing, to="varying") if missing else kernel
@@ -209,8 +223,9 @@ def resolve_conv_impl(impl: str | None = None) -> str:
   return impl
 
 
-def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, padding: int,
-           impl: str | None = None) -> jax.Array:
+def conv2d(
+  x: jax.Array, kernel: jax.Array, bias: jax.Array | None, padding: int, impl: str | None = None
+) -> jax.Array:
   """Stride-1 2D convolution, NHWC.
 
   Args:
@@ -235,6 +250,7 @@ def conv2d(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, padding: int
 
 # ----------------------------------------------------------------------------- the rest
 
+
 def max_pool_2x2(x: jax.Array) -> jax.Array:
   """2x2 max-pool with stride 2: `(B, H, W, C) -> (B, H // 2, W // 2, C)`."""
   b, h, w, c = x.shape
@@ -251,7 +267,7 @@ def center_crop(x: jax.Array, height: int, width: int) -> jax.Array:
   """Centre crop `(B, H, W, C)` to `(B, height, width, C)` (offsets `(H - height) // 2`)."""
   dy = (x.shape[1] - height) // 2
   dx = (x.shape[2] - width) // 2
-  return x[:, dy:dy + height, dx:dx + width]
+  return x[:, dy : dy + height, dx : dx + width]
 
 
 def l2_normalize(x: jax.Array, axis: int = -1) -> jax.Array:

@@ -14,6 +14,7 @@ storage rebuild functions, numpy scalars and arrays), like `torch.load(weights_o
 a file that names any other global is refused, so reading never runs code from it.
 Tensors become C-contiguous numpy arrays of the storage's dtype (bfloat16 via ml_dtypes).
 """
+
 from __future__ import annotations
 
 import collections
@@ -36,14 +37,22 @@ class TorchFileError(ValueError):
 
 def _bfloat16():
   import ml_dtypes  # a jax dependency
+
   return np.dtype(ml_dtypes.bfloat16)
 
 
 _STORAGE_DTYPES = {
-    "DoubleStorage": np.float64, "FloatStorage": np.float32, "HalfStorage": np.float16,
-    "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16,
-    "CharStorage": np.int8, "ByteStorage": np.uint8, "BoolStorage": np.bool_,
-    "BFloat16Storage": _bfloat16, "UntypedStorage": np.uint8,
+  "DoubleStorage": np.float64,
+  "FloatStorage": np.float32,
+  "HalfStorage": np.float16,
+  "LongStorage": np.int64,
+  "IntStorage": np.int32,
+  "ShortStorage": np.int16,
+  "CharStorage": np.int8,
+  "ByteStorage": np.uint8,
+  "BoolStorage": np.bool_,
+  "BFloat16Storage": _bfloat16,
+  "UntypedStorage": np.uint8,
 }
 
 
@@ -58,11 +67,14 @@ def _rebuild_tensor(storage: np.ndarray, offset, size, stride, *unused) -> np.nd
     return np.zeros(size, storage.dtype)
   last = offset + sum((n - 1) * s for n, s in zip(size, stride))
   if offset < 0 or last >= storage.size:
-    raise TorchFileError(f"tensor (offset {offset}, size {size}, stride {stride}) reaches "
-                         f"past its storage of {storage.size} elements")
+    raise TorchFileError(
+      f"tensor (offset {offset}, size {size}, stride {stride}) reaches "
+      f"past its storage of {storage.size} elements"
+    )
   item = storage.itemsize
-  view = np.lib.stride_tricks.as_strided(storage[offset:], shape=size,
-                                         strides=tuple(s * item for s in stride))
+  view = np.lib.stride_tricks.as_strided(
+    storage[offset:], shape=size, strides=tuple(s * item for s in stride)
+  )
   return np.array(view, order="C")
 
 
@@ -79,19 +91,24 @@ class _TensorType:
 
 
 _ALLOWED = {
-    ("collections", "OrderedDict"): collections.OrderedDict,
-    ("torch._utils", "_rebuild_tensor"): _rebuild_tensor,
-    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor,
-    ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
-    ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
-    ("torch._tensor", "_rebuild_from_type_v2"): _rebuild_from_type_v2,
-    ("torch", "Tensor"): _TensorType,
-    ("torch.nn.parameter", "Parameter"): _TensorType,
-    ("torch", "Size"): tuple,
-    ("builtins", "set"): set, ("builtins", "frozenset"): frozenset,
-    ("builtins", "tuple"): tuple, ("builtins", "list"): list, ("builtins", "dict"): dict,
-    ("builtins", "complex"): complex, ("builtins", "slice"): slice,
-    ("numpy", "dtype"): np.dtype, ("numpy", "ndarray"): np.ndarray,
+  ("collections", "OrderedDict"): collections.OrderedDict,
+  ("torch._utils", "_rebuild_tensor"): _rebuild_tensor,
+  ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor,
+  ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
+  ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
+  ("torch._tensor", "_rebuild_from_type_v2"): _rebuild_from_type_v2,
+  ("torch", "Tensor"): _TensorType,
+  ("torch.nn.parameter", "Parameter"): _TensorType,
+  ("torch", "Size"): tuple,
+  ("builtins", "set"): set,
+  ("builtins", "frozenset"): frozenset,
+  ("builtins", "tuple"): tuple,
+  ("builtins", "list"): list,
+  ("builtins", "dict"): dict,
+  ("builtins", "complex"): complex,
+  ("builtins", "slice"): slice,
+  ("numpy", "dtype"): np.dtype,
+  ("numpy", "ndarray"): np.ndarray,
 }
 try:  # numpy >= 2
   from numpy._core import multiarray as _multiarray
@@ -113,8 +130,10 @@ class _Unpickler(pickle.Unpickler):
   def find_class(self, module, name):
     found = _ALLOWED.get((module, name))
     if found is None:
-      raise TorchFileError(f"{self._source}: refuses to load the global {module}.{name} "
-                           f"(only tensors, containers and numbers are read)")
+      raise TorchFileError(
+        f"{self._source}: refuses to load the global {module}.{name} "
+        f"(only tensors, containers and numbers are read)"
+      )
     return found
 
   def persistent_load(self, pid):
@@ -138,9 +157,11 @@ def _read_zip(path: Path, z: zipfile.ZipFile) -> Any:
   names = z.namelist()
   pkls = [n for n in names if n.endswith("data.pkl") and n.count("/") == 1]
   if len(pkls) != 1:
-    raise TorchFileError(f"{path}: a zip file but not a PyTorch checkpoint (no single "
-                         f"PREFIX/data.pkl among {len(names)} entries)")
-  prefix = pkls[0][:-len("data.pkl")]
+    raise TorchFileError(
+      f"{path}: a zip file but not a PyTorch checkpoint (no single "
+      f"PREFIX/data.pkl among {len(names)} entries)"
+    )
+  prefix = pkls[0][: -len("data.pkl")]
   order = "little"
   if prefix + "byteorder" in names:
     order = z.read(prefix + "byteorder").decode("ascii").strip()
@@ -155,8 +176,9 @@ def _read_zip(path: Path, z: zipfile.ZipFile) -> Any:
       except KeyError:
         raise TorchFileError(f"{path}: storage {key} is missing from the archive") from None
       if len(raw) % dtype.itemsize:
-        raise TorchFileError(f"{path}: storage {key} has {len(raw)} bytes, not a multiple "
-                             f"of its {dtype} element size")
+        raise TorchFileError(
+          f"{path}: storage {key} has {len(raw)} bytes, not a multiple of its {dtype} element size"
+        )
       stored = dtype.newbyteorder("<" if order == "little" else ">")
       cache[key] = np.frombuffer(raw, stored).astype(dtype)
     return cache[key]
@@ -169,8 +191,8 @@ def _read_legacy(path: Path, f) -> Any:
     try:
       return pickle.load(f)
     except Exception as e:
-      raise TorchFileError(f"{path}: not a PyTorch file (no {what}: "
-                           f"{type(e).__name__})") from None
+      raise TorchFileError(f"{path}: not a PyTorch file (no {what}: {type(e).__name__})") from None
+
   if header("magic number") != _LEGACY_MAGIC:
     raise TorchFileError(f"{path}: not a PyTorch file (wrong magic number)")
   if header("protocol version") != _LEGACY_PROTOCOL:
@@ -185,7 +207,7 @@ def _read_legacy(path: Path, f) -> Any:
     if view_metadata is None:
       return root
     _, offset, size = view_metadata
-    return root[int(offset):int(offset) + int(size)]
+    return root[int(offset) : int(offset) + int(size)]
 
   # Tensors are rebuilt while unpickling, but the storages' bytes follow the pickle: unpickle
   # once with zero-filled storages of the right sizes (to learn them and reach the bytes),
@@ -197,16 +219,18 @@ def _read_legacy(path: Path, f) -> Any:
   except TorchFileError:
     raise
   except Exception as e:
-    raise TorchFileError(f"{path}: corrupt legacy PyTorch file ({type(e).__name__}: "
-                         f"{str(e)[:200]})") from None
+    raise TorchFileError(
+      f"{path}: corrupt legacy PyTorch file ({type(e).__name__}: {str(e)[:200]})"
+    ) from None
   for key in keys:
     placeholder = storages.get(str(key))
     if placeholder is None:
       raise TorchFileError(f"{path}: storage {key} is listed but never used")
     (n,) = struct.unpack("<q" if little else ">q", _read_exact(f, 8, path))
     if n != placeholder.size:
-      raise TorchFileError(f"{path}: storage {key} has {n} elements, its tensors expect "
-                           f"{placeholder.size}")
+      raise TorchFileError(
+        f"{path}: storage {key} has {n} elements, its tensors expect {placeholder.size}"
+      )
     raw = _read_exact(f, n * placeholder.itemsize, path)
     dtype = placeholder.dtype
     stored = dtype.newbyteorder("<" if little else ">")
@@ -244,5 +268,6 @@ def load(path) -> Any:
       raise
     raise TorchFileError(f"{path}: {e}") from None  # e.g. a tensor's own checks
   except Exception as e:  # bad zip members, truncated pickles, malformed rebuild arguments
-    raise TorchFileError(f"{path}: corrupt PyTorch file ({type(e).__name__}: "
-                         f"{str(e)[:200]})") from None
+    raise TorchFileError(
+      f"{path}: corrupt PyTorch file ({type(e).__name__}: {str(e)[:200]})"
+    ) from None

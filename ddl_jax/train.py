@@ -17,6 +17,7 @@ denominator `psum`-ed). On a single device the same function runs under plain `j
 already summed over devices, so no `pmean(grads)` is applied (that would scale it
 by the number of devices).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -32,7 +33,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from ddl_jax import losses as losses_lib
 from ddl_jax import metrics as metrics_lib
@@ -46,6 +48,7 @@ class ConfigError(ValueError):
 
 
 # ----------------------------------------------------------------------------- state
+
 
 @flax.struct.dataclass
 class TrainState:
@@ -61,10 +64,12 @@ class TrainState:
 
 def cyclic_lr(lr_min: float, lr_max: float, half_cycle_steps: int):
   """Triangular cyclical learning rate (Smith 2017): min -> max -> min every 2 half cycles."""
+
   def schedule(step):
     cycle_pos = jnp.mod(step.astype(jnp.float32) / half_cycle_steps, 2.0)
     frac = 1.0 - jnp.abs(cycle_pos - 1.0)  # 0 at the cycle ends, 1 in the middle
     return lr_min + (lr_max - lr_min) * frac
+
   return schedule
 
 
@@ -92,9 +97,13 @@ def create_train_state(config, model: FCDenseNet | None = None) -> TrainState:
   tx = make_optimizer(config.optim)
   params = jax.tree_util.tree_map(jnp.asarray, variables["params"])
   # one jitted call instead of an eager (separately compiled) op per optimizer-state leaf
-  return TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                    batch_stats=jax.tree_util.tree_map(jnp.asarray, variables["batch_stats"]),
-                    opt_state=jax.jit(tx.init)(params), nan_skips=jnp.zeros((), jnp.int32))
+  return TrainState(
+    step=jnp.zeros((), jnp.int32),
+    params=params,
+    batch_stats=jax.tree_util.tree_map(jnp.asarray, variables["batch_stats"]),
+    opt_state=jax.jit(tx.init)(params),
+    nan_skips=jnp.zeros((), jnp.int32),
+  )
 
 
 def init_from_model(state: TrainState, spec: str) -> TrainState:
@@ -106,26 +115,35 @@ def init_from_model(state: TrainState, spec: str) -> TrainState:
   ConfigError naming `spec` when its variables do not fit `config.model`.
   """
   from ddl_jax.evaluation import load_any_model
+
   _, variables = load_any_model(spec)
   new = {}
   for group in ("params", "batch_stats"):
     ours = jax.tree_util.tree_flatten_with_path(getattr(state, group))
-    theirs = {jax.tree_util.keystr(k): v
-              for k, v in jax.tree_util.tree_flatten_with_path(variables.get(group, {}))[0]}
+    theirs = {
+      jax.tree_util.keystr(k): v
+      for k, v in jax.tree_util.tree_flatten_with_path(variables.get(group, {}))[0]
+    }
     names = [jax.tree_util.keystr(k) for k, _ in ours[0]]
-    bad = [n for n, (_, v) in zip(names, ours[0])
-           if n not in theirs or np.shape(theirs[n]) != np.shape(v)]
+    bad = [
+      n
+      for n, (_, v) in zip(names, ours[0])
+      if n not in theirs or np.shape(theirs[n]) != np.shape(v)
+    ]
     extra = sorted(set(theirs) - set(names))
     if bad or extra:
-      raise ConfigError(f"config.init_from: the {group} of {spec!r} do not fit config.model: "
-                        f"{len(bad)} missing or differently shaped (e.g. {group}{(bad or extra)[0]}), "
-                        f"{len(extra)} unexpected")
+      raise ConfigError(
+        f"config.init_from: the {group} of {spec!r} do not fit config.model: "
+        f"{len(bad)} missing or differently shaped (e.g. {group}{(bad or extra)[0]}), "
+        f"{len(extra)} unexpected"
+      )
     leaves = [jnp.asarray(theirs[n], v.dtype) for n, (_, v) in zip(names, ours[0])]
     new[group] = jax.tree_util.tree_unflatten(ours[1], leaves)
   return state.replace(params=new["params"], batch_stats=new["batch_stats"])
 
 
 # ----------------------------------------------------------------------------- steps
+
 
 def make_mesh(devices=None) -> Mesh:
   """1-D mesh over all devices (all hosts) with axis name `data`."""
@@ -138,8 +156,10 @@ def _tree_select(ok, new, old):
 
 
 def _step_key(config, mesh: Mesh, kind: str):
-  sub = {k: config[k].to_dict() if hasattr(config[k], "to_dict") else config[k]
-         for k in ("model", "loss", "optim")}
+  sub = {
+    k: config[k].to_dict() if hasattr(config[k], "to_dict") else config[k]
+    for k in ("model", "loss", "optim")
+  }
   return kind, json.dumps(sub, sort_keys=True, default=str), tuple(d.id for d in mesh.devices.flat)
 
 
@@ -173,11 +193,17 @@ def make_train_step(config, mesh: Mesh):
     valid = batch["valid"].astype(jnp.float32)
 
     def loss_fn(params):
-      desc, new_vars = model.apply({"params": params, "batch_stats": state.batch_stats}, images,
-                                   train=True, mutable=["batch_stats"])
+      desc, new_vars = model.apply(
+        {"params": params, "batch_stats": state.batch_stats},
+        images,
+        train=True,
+        mutable=["batch_stats"],
+      )
       ds, dt = desc[:b], desc[b:]
-      loss = 0.5 * (loss_core(ds, dt, ps, pt, valid, axis_name=axis, **hyper) +
-                    loss_core(dt, ds, pt, ps, valid, axis_name=axis, **hyper))
+      loss = 0.5 * (
+        loss_core(ds, dt, ps, pt, valid, axis_name=axis, **hyper)
+        + loss_core(dt, ds, pt, ps, valid, axis_name=axis, **hyper)
+      )
       return loss, new_vars["batch_stats"]
 
     (loss, new_bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -186,22 +212,31 @@ def make_train_step(config, mesh: Mesh):
     updates, new_opt = tx.update(grads, state.opt_state, state.params)
     new_params = optax.apply_updates(state.params, updates)
     new_state = TrainState(
-        step=state.step + 1,
-        params=_tree_select(ok, new_params, state.params),
-        batch_stats=_tree_select(ok, new_bs, state.batch_stats),
-        opt_state=_tree_select(ok, new_opt, state.opt_state),
-        nan_skips=state.nan_skips + (1 - ok.astype(jnp.int32)))
+      step=state.step + 1,
+      params=_tree_select(ok, new_params, state.params),
+      batch_stats=_tree_select(ok, new_bs, state.batch_stats),
+      opt_state=_tree_select(ok, new_opt, state.opt_state),
+      nan_skips=state.nan_skips + (1 - ok.astype(jnp.int32)),
+    )
     n_valid, n_total = jnp.sum(valid), jnp.asarray(valid.size, jnp.float32)
     if axis is not None:
       n_valid, n_total = jax.lax.psum((n_valid, n_total), axis)
-    metrics = {"loss": loss, "grad_norm": grad_norm, "lr": schedule(state.step),
-               "skipped": 1 - ok.astype(jnp.int32), "valid_fraction": n_valid / n_total}
+    metrics = {
+      "loss": loss,
+      "grad_norm": grad_norm,
+      "lr": schedule(state.step),
+      "skipped": 1 - ok.astype(jnp.int32),
+      "valid_fraction": n_valid / n_total,
+    }
     return new_state, metrics
 
   key = _step_key(config, mesh, "train")
   if key not in _STEP_CACHE:
-    fn = per_shard if single else jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), P(AXIS)),
-                                                out_specs=(P(), P()))
+    fn = (
+      per_shard
+      if single
+      else jax.shard_map(per_shard, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=(P(), P()))
+    )
     _STEP_CACHE[key] = jax.jit(fn, donate_argnums=(0,))
   return _STEP_CACHE[key]
 
@@ -247,8 +282,9 @@ def shard_batch(batch: dict, mesh: Mesh) -> dict:
   sharding = NamedSharding(mesh, P(AXIS))
   if jax.process_count() == 1:
     return {k: jax.device_put(np.asarray(v), sharding) for k, v in batch.items()}
-  return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
-          for k, v in batch.items()}
+  return {
+    k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in batch.items()
+  }
 
 
 def evaluate(eval_step, state, val_batches, mesh, thresholds=metrics_lib.DEFAULT_PCK_THRESHOLDS):
@@ -263,69 +299,120 @@ def evaluate(eval_step, state, val_batches, mesh, thresholds=metrics_lib.DEFAULT
   for batch in val_batches:
     if n_proc > 1:
       rows = len(next(iter(batch.values()))) // n_proc
-      batch = {k: np.asarray(v)[pid * rows:(pid + 1) * rows] for k, v in batch.items()}
+      batch = {k: np.asarray(v)[pid * rows : (pid + 1) * rows] for k, v in batch.items()}
     c, n = eval_step(state, shard_batch(batch, mesh))
     total += np.asarray(c)
     count += float(n)
-  return {f"pck@{t:g}": float(total[k] / count) if count else float("nan")
-          for k, t in enumerate(thresholds)}
+  return {
+    f"pck@{t:g}": float(total[k] / count) if count else float("nan")
+    for k, t in enumerate(thresholds)
+  }
 
 
 # ----------------------------------------------------------------------------- config checks
 
+
 def validate_config(config, workdir=None) -> None:
   """Fail fast (before any compile or data loading) with a message naming the bad key."""
+
   def need(cond, key, msg):
     if not cond:
       raise ConfigError(f"config.{key}: {msg}")
-  need(config.loss.name in losses_lib.LOSSES, "loss.name",
-       f"unknown loss {config.loss.name!r}; choose one of {sorted(losses_lib.LOSSES)}")
+
+  need(
+    config.loss.name in losses_lib.LOSSES,
+    "loss.name",
+    f"unknown loss {config.loss.name!r}; choose one of {sorted(losses_lib.LOSSES)}",
+  )
   m = config.model
-  need(len(m.down_blocks) == len(m.up_blocks) and len(m.down_blocks) > 0, "model.up_blocks",
-       f"needs as many up blocks as down blocks, got {tuple(m.down_blocks)} / {tuple(m.up_blocks)}")
+  need(
+    len(m.down_blocks) == len(m.up_blocks) and len(m.down_blocks) > 0,
+    "model.up_blocks",
+    f"needs as many up blocks as down blocks, got {tuple(m.down_blocks)} / {tuple(m.up_blocks)}",
+  )
   stride = 2 ** len(m.down_blocks)
   d = config.data
   for key in ("image_height", "image_width"):
     v = d.get(key)
     if v:
-      need(int(v) % stride == 0, f"data.{key}",
-           f"{v} is not divisible by the network stride {stride} (2**len(model.down_blocks)); "
-           f"nearest valid: {max(stride, round(int(v) / stride) * stride)}")
+      need(
+        int(v) % stride == 0,
+        f"data.{key}",
+        f"{v} is not divisible by the network stride {stride} (2**len(model.down_blocks)); "
+        f"nearest valid: {max(stride, round(int(v) / stride) * stride)}",
+      )
   if d.source == "synthetic":
     for key in ("height", "width"):
       v = int(d.synthetic[key])
-      need(v % stride == 0, f"data.synthetic.{key}",
-           f"{v} is not divisible by the network stride {stride}")
-  need(d.source in ("synthetic", "sequences", "tfds"), "data.source",
-       f"unknown source {d.source!r}; choose synthetic, sequences or tfds")
+      need(
+        v % stride == 0,
+        f"data.synthetic.{key}",
+        f"{v} is not divisible by the network stride {stride}",
+      )
+  need(
+    d.source in ("synthetic", "sequences", "tfds"),
+    "data.source",
+    f"unknown source {d.source!r}; choose synthetic, sequences or tfds",
+  )
   if d.source == "sequences":
     dirs = [t.strip() for t in str(d.get("train_dirs", "")).split(",") if t.strip()]
     need(dirs, "data.train_dirs", "no training sequence folder given")
     for t in dirs + [t.strip() for t in str(d.get("val_dirs", "")).split(",") if t.strip()]:
       need(Path(t).expanduser().is_dir(), "data.train_dirs/val_dirs", f"{t}: no such directory")
   if d.source == "tfds":
-    need(d.get("tfds_data_dir") and Path(d.tfds_data_dir).is_dir(), "data.tfds_data_dir",
-         f"{d.get('tfds_data_dir')!r}: no such directory")
+    need(
+      d.get("tfds_data_dir") and Path(d.tfds_data_dir).is_dir(),
+      "data.tfds_data_dir",
+      f"{d.get('tfds_data_dir')!r}: no such directory",
+    )
   if d.get("homography_prob"):
-    need(Path(str(d.get("homography_photos", ""))).is_dir(), "data.homography_photos",
-         f"{d.get('homography_photos')!r}: no such directory")
+    need(
+      Path(str(d.get("homography_photos", ""))).is_dir(),
+      "data.homography_photos",
+      f"{d.get('homography_photos')!r}: no such directory",
+    )
   n_dev = jax.device_count()
-  need(int(d.batch_size) >= 1 and int(d.batch_size) % n_dev == 0, "data.batch_size",
-       f"{d.batch_size} must be a positive multiple of the {n_dev} devices")
-  need(int(d.val_batch_size) % n_dev == 0, "data.val_batch_size",
-       f"{d.val_batch_size} must be a multiple of the {n_dev} devices")
+  need(
+    int(d.batch_size) >= 1 and int(d.batch_size) % n_dev == 0,
+    "data.batch_size",
+    f"{d.batch_size} must be a positive multiple of the {n_dev} devices",
+  )
+  need(
+    int(d.val_batch_size) % n_dev == 0,
+    "data.val_batch_size",
+    f"{d.val_batch_size} must be a multiple of the {n_dev} devices",
+  )
   need(int(d.sampling_size) >= 1, "data.sampling_size", "must be >= 1")
-  need(float(d.get("rim_band", 0.0)) >= 0, "data.rim_band", f"must be >= 0 (px), got {d.get('rim_band')}")
-  need(float(d.get("rim_weight", 1.0)) > 0, "data.rim_weight", f"must be > 0, got {d.get('rim_weight')}")
-  need(0 <= float(d.get("zoom_prob", 0.0)) <= 1, "data.zoom_prob", f"must be in [0, 1], got {d.get('zoom_prob')}")
-  need(float(d.get("zoom_max", 1.0)) >= 1, "data.zoom_max", f"must be >= 1, got {d.get('zoom_max')}")
+  need(
+    float(d.get("rim_band", 0.0)) >= 0,
+    "data.rim_band",
+    f"must be >= 0 (px), got {d.get('rim_band')}",
+  )
+  need(
+    float(d.get("rim_weight", 1.0)) > 0,
+    "data.rim_weight",
+    f"must be > 0, got {d.get('rim_weight')}",
+  )
+  need(
+    0 <= float(d.get("zoom_prob", 0.0)) <= 1,
+    "data.zoom_prob",
+    f"must be in [0, 1], got {d.get('zoom_prob')}",
+  )
+  need(
+    float(d.get("zoom_max", 1.0)) >= 1, "data.zoom_max", f"must be >= 1, got {d.get('zoom_max')}"
+  )
   o = config.optim
-  need(0 < o.lr_min <= o.lr_max, "optim.lr_min", f"need 0 < lr_min <= lr_max, got {o.lr_min}, {o.lr_max}")
+  need(
+    0 < o.lr_min <= o.lr_max,
+    "optim.lr_min",
+    f"need 0 < lr_min <= lr_max, got {o.lr_min}, {o.lr_max}",
+  )
   need(int(o.half_cycle_steps) >= 1, "optim.half_cycle_steps", "must be >= 1")
   need(int(config.num_steps) >= 1, "num_steps", "must be >= 1")
 
 
 # ----------------------------------------------------------------------------- logging
+
 
 def _summary_writer_class():
   """tensorboardX's SummaryWriter, imported without PyTorch.
@@ -335,8 +422,10 @@ def _summary_writer_class():
   torch is already loaded, its import is blocked while tensorboardX loads, then unblocked.
   """
   import sys
+
   if "tensorboardX" in sys.modules or "torch" in sys.modules:
     from tensorboardX import SummaryWriter
+
     return SummaryWriter
   sys.modules["torch"] = None  # `import torch` raises ImportError meanwhile
   try:
@@ -357,8 +446,11 @@ class Writer:
     if not self.active:
       return
     if self.jsonl.exists():  # drop lines from after the checkpoint we resume from
-      keep = [l for l in self.jsonl.read_text().splitlines()
-              if l.strip() and json.loads(l).get("step", 0) <= resume_step]
+      keep = [
+        l
+        for l in self.jsonl.read_text().splitlines()
+        if l.strip() and json.loads(l).get("step", 0) <= resume_step
+      ]
       self.jsonl.write_text("".join(k + "\n" for k in keep))
     self.tb = _summary_writer_class()(str(workdir / "tensorboard"), purge_step=resume_step + 1)
 
@@ -366,7 +458,9 @@ class Writer:
     if not self.active:
       return
     with self.jsonl.open("a") as f:
-      f.write(json.dumps({"step": int(step), **{prefix + k: float(v) for k, v in values.items()}}) + "\n")
+      f.write(
+        json.dumps({"step": int(step), **{prefix + k: float(v) for k, v in values.items()}}) + "\n"
+      )
     for k, v in values.items():
       self.tb.add_scalar(prefix + k, float(v), int(step))
 
@@ -382,33 +476,54 @@ class Writer:
 def heatmap_figure(config, state, batch, rows: int = 2) -> np.ndarray:
   """Paper Fig. 3 style panel (source, target, heatmap) for the first valid correspondences."""
   from ddl_jax import viz
+
   model = make_model(config)
   b = min(rows, batch["image_src"].shape[0])
   imgs = np.concatenate([batch["image_src"][:b], batch["image_tgt"][:b]])
   desc = jax.jit(lambda v, x: model.apply(v, x, train=False))(
-      jax.device_get(state.variables()), preprocess(imgs))
+    jax.device_get(state.variables()), preprocess(imgs)
+  )
   out = []
   for r in range(b):
     s = int(np.argmax(batch["valid"][r])) if batch["valid"][r].any() else 0
     ps, pt = batch["points_src"][r, s], batch["points_tgt"][r, s]
-    heat = np.asarray(losses_lib._heatmaps(desc[r:r + 1], desc[b + r:b + r + 1],
-                                           jnp.asarray(ps[None, None], jnp.float32)))[0, 0]
-    out.append(viz.heatmap_panel(batch["image_src"][r], batch["image_tgt"][r], ps, pt, heat,
-                                 scale=float(config.loss.get("hparams", {}).get("scale", 20.0))))
+    heat = np.asarray(
+      losses_lib._heatmaps(
+        desc[r : r + 1], desc[b + r : b + r + 1], jnp.asarray(ps[None, None], jnp.float32)
+      )
+    )[0, 0]
+    out.append(
+      viz.heatmap_panel(
+        batch["image_src"][r],
+        batch["image_tgt"][r],
+        ps,
+        pt,
+        heat,
+        scale=float(config.loss.get("hparams", {}).get("scale", 20.0)),
+      )
+    )
   return np.concatenate(out, axis=0)
 
 
 # ----------------------------------------------------------------------------- checkpoints
 
+
 def _managers(workdir: Path, config):
   import orbax.checkpoint as ocp
+
   # two managers save at the same steps: on several hosts their barriers need distinct names
   opts = ocp.CheckpointManagerOptions(
-      max_to_keep=int(config.keep_checkpoints), create=True,
-      multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="latest"))
+    max_to_keep=int(config.keep_checkpoints),
+    create=True,
+    multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="latest"),
+  )
   best_opts = ocp.CheckpointManagerOptions(
-      max_to_keep=1, best_fn=lambda m: m["pck@5"], best_mode="max", create=True,
-      multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="best"))
+    max_to_keep=1,
+    best_fn=lambda m: m["pck@5"],
+    best_mode="max",
+    create=True,
+    multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="best"),
+  )
   latest = ocp.CheckpointManager(workdir / "checkpoints", options=opts)
   best = ocp.CheckpointManager(workdir / "checkpoints_best", options=best_opts)
   return latest, best
@@ -416,15 +531,22 @@ def _managers(workdir: Path, config):
 
 def _save(manager, step, state, data_state, metrics=None):
   import orbax.checkpoint as ocp
-  args = ocp.args.Composite(state=ocp.args.StandardSave(jax.device_get(state)),
-                            data=ocp.args.JsonSave(data_state))
+
+  args = ocp.args.Composite(
+    state=ocp.args.StandardSave(jax.device_get(state)), data=ocp.args.JsonSave(data_state)
+  )
   manager.save(int(step), args=args, metrics=metrics, force=True)
 
 
 def _restore(manager, step, abstract_state):
   import orbax.checkpoint as ocp
-  out = manager.restore(int(step), args=ocp.args.Composite(
-      state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()))
+
+  out = manager.restore(
+    int(step),
+    args=ocp.args.Composite(
+      state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()
+    ),
+  )
   return out["state"], out["data"]
 
 
@@ -437,8 +559,13 @@ def _set_data_state(it, st):
   it.set_state(bytes(st["bytes"]) if set(st) == {"bytes"} else st)
 
 
-_CLUSTER_ENV = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS", "SLURM_JOB_NUM_NODES",
-                "OMPI_COMM_WORLD_SIZE", "TPU_WORKER_HOSTNAMES")
+_CLUSTER_ENV = (
+  "JAX_COORDINATOR_ADDRESS",
+  "COORDINATOR_ADDRESS",
+  "SLURM_JOB_NUM_NODES",
+  "OMPI_COMM_WORLD_SIZE",
+  "TPU_WORKER_HOSTNAMES",
+)
 
 
 def maybe_initialize_distributed(config) -> bool:
@@ -472,13 +599,15 @@ def maybe_initialize_distributed(config) -> bool:
     jax.distributed.initialize(coordinator_address=addr, num_processes=nproc, process_id=pid)
   except (ValueError, TypeError) as e:
     raise ConfigError(
-        f"config.distributed={want}: jax.distributed.initialize() could not work out the cluster "
-        f"({e}); where JAX does not detect it (SLURM, Open MPI, TPU pods), set "
-        "config.coordinator_address=HOST:PORT, config.num_processes and config.process_id") from e
+      f"config.distributed={want}: jax.distributed.initialize() could not work out the cluster "
+      f"({e}); where JAX does not detect it (SLURM, Open MPI, TPU pods), set "
+      "config.coordinator_address=HOST:PORT, config.num_processes and config.process_id"
+    ) from e
   return True
 
 
 # ----------------------------------------------------------------------------- the loop
+
 
 def train_and_evaluate(config, workdir) -> dict:
   """Train `config.num_steps` steps in `workdir`, resuming from its latest checkpoint.
@@ -488,7 +617,9 @@ def train_and_evaluate(config, workdir) -> dict:
   final metrics dict (last training metrics, last validation PCK, nan_skips, params).
   """
   from tqdm import tqdm
+
   from ddl_jax.inputs import make_inputs
+
   maybe_initialize_distributed(config)
   validate_config(config, workdir)
   workdir = Path(workdir).absolute()
@@ -513,8 +644,13 @@ def train_and_evaluate(config, workdir) -> dict:
     writer = Writer(workdir, start)
     state = replicate(state, mesh)
     val_pck, last = {}, {}
-    bar = tqdm(total=int(config.num_steps), initial=start, desc="train", unit="step",
-               disable=jax.process_index() != 0 or not config.get("progress", True))
+    bar = tqdm(
+      total=int(config.num_steps),
+      initial=start,
+      desc="train",
+      unit="step",
+      disable=jax.process_index() != 0 or not config.get("progress", True),
+    )
     t0, n0 = time.perf_counter(), start
     for step in range(start + 1, int(config.num_steps) + 1):
       batch = next(inputs.train_iter)
@@ -528,19 +664,25 @@ def train_and_evaluate(config, workdir) -> dict:
         writer.scalars(step, last, "train/")
         bar.set_postfix(loss=f"{last['loss']:.4f}", lr=f"{last['lr']:.2e}", sps=f"{rate:.2f}")
         if last["skipped"] and jax.process_index() == 0:
-          bar.write(f"step {step}: non-finite loss/gradients, update skipped "
-                    f"({int(last['nan_skips'])} so far)")
+          bar.write(
+            f"step {step}: non-finite loss/gradients, update skipped "
+            f"({int(last['nan_skips'])} so far)"
+          )
       bar.update(1)
       if config.image_every and step % int(config.image_every) == 0 and jax.process_index() == 0:
         writer.image(step, "heatmaps", heatmap_figure(config, state, batch))
       do_eval = inputs.val_pairs is not None and (
-          step % int(config.eval_every) == 0 or step == int(config.num_steps))
+        step % int(config.eval_every) == 0 or step == int(config.num_steps)
+      )
       if do_eval:
-        val_pck = evaluate(eval_step, state,
-                           inputs.val_pairs.batches(int(config.data.val_batch_size)), mesh)
+        val_pck = evaluate(
+          eval_step, state, inputs.val_pairs.batches(int(config.data.val_batch_size)), mesh
+        )
         writer.scalars(step, val_pck, "val/")
         if jax.process_index() == 0:
-          bar.write(f"step {step}: validation " + ", ".join(f"{k}={v:.3f}" for k, v in val_pck.items()))
+          bar.write(
+            f"step {step}: validation " + ", ".join(f"{k}={v:.3f}" for k, v in val_pck.items())
+          )
       if step % int(config.checkpoint_every) == 0 or step == int(config.num_steps):
         _save(latest, step, state, _data_state(inputs.train_iter))
       if do_eval and np.isfinite(val_pck.get("pck@5", np.nan)):
@@ -552,9 +694,13 @@ def train_and_evaluate(config, workdir) -> dict:
     best.wait_until_finished()
     latest.close()
     best.close()
-  return {"train": last, "val": val_pck, "nan_skips": int(state.nan_skips),
-          "step": int(state.step), "state": jax.device_get(state)}
-
+  return {
+    "train": last,
+    "val": val_pck,
+    "nan_skips": int(state.nan_skips),
+    "step": int(state.step),
+    "state": jax.device_get(state),
+  }
 
 
 def load_checkpoint_variables(path, step: int | None = None, best: bool = False):
@@ -563,14 +709,18 @@ def load_checkpoint_variables(path, step: int | None = None, best: bool = False)
   `path` may be the workdir (with `config.json`) or its `checkpoints*/` folder.
   """
   import orbax.checkpoint as ocp
+
   path = Path(path).absolute()
   workdir = path if (path / "config.json").is_file() else path.parent
   cfg_file = workdir / "config.json"
   if not cfg_file.is_file():
     raise ConfigError(f"{path}: not a training workdir (no config.json)")
   cfg = ml_collections.ConfigDict(json.loads(cfg_file.read_text()))
-  ckdir = path if path.name.startswith("checkpoints") else workdir / (
-      "checkpoints_best" if best else "checkpoints")
+  ckdir = (
+    path
+    if path.name.startswith("checkpoints")
+    else workdir / ("checkpoints_best" if best else "checkpoints")
+  )
   with ocp.CheckpointManager(ckdir, options=ocp.CheckpointManagerOptions(read_only=True)) as mgr:
     step = mgr.latest_step() if step is None else step
     if step is None:

@@ -1,4 +1,5 @@
 """Pictures: heatmap panels (paper Fig. 3), match lines, flow maps (Fig. 4)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -30,8 +31,9 @@ def colorize(values01: np.ndarray) -> np.ndarray:
   return cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
 
 
-def heatmap_panel(image_src, image_tgt, point_src, point_tgt, heatmap, predicted=None,
-                  scale: float = 20.0) -> np.ndarray:
+def heatmap_panel(
+  image_src, image_tgt, point_src, point_tgt, heatmap, predicted=None, scale: float = 20.0
+) -> np.ndarray:
   """One row of the paper's Fig. 3: source, target, heatmap over the target.
 
   Args:
@@ -57,13 +59,22 @@ def heatmap_panel(image_src, image_tgt, point_src, point_tgt, heatmap, predicted
   _cross(hm, point_tgt, green)
   _cross(hm, predicted, red)
   err = float(np.hypot(predicted[0] - point_tgt[0], predicted[1] - point_tgt[1]))
-  cv2.putText(hm, f"{err:.1f}px", (3, max(12, h // 12)), cv2.FONT_HERSHEY_SIMPLEX,
-              max(0.3, h / 640), (255, 255, 255), 1, cv2.LINE_AA)
+  cv2.putText(
+    hm,
+    f"{err:.1f}px",
+    (3, max(12, h // 12)),
+    cv2.FONT_HERSHEY_SIMPLEX,
+    max(0.3, h / 640),
+    (255, 255, 255),
+    1,
+    cv2.LINE_AA,
+  )
   return np.concatenate([src, tgt, hm], axis=1)
 
 
-def match_image(image_a, image_b, points_a, points_b, max_lines: int = 200, seed: int = 0,
-                colors=None) -> np.ndarray:
+def match_image(
+  image_a, image_b, points_a, points_b, max_lines: int = 200, seed: int = 0, colors=None
+) -> np.ndarray:
   """Side-by-side `(H, 2W, 3)` picture with lines between `(N, 2)` matched points."""
   a = np.ascontiguousarray(image_a).copy()
   b = np.ascontiguousarray(image_b).copy()
@@ -72,9 +83,16 @@ def match_image(image_a, image_b, points_a, points_b, max_lines: int = 200, seed
   n = len(points_a)
   idx = np.random.default_rng(seed).permutation(n)[:max_lines]
   for k in idx:
-    color = (tuple(int(c) for c in colors[k]) if colors is not None else
-             tuple(int(c) for c in cv2.cvtColor(np.uint8([[[int(180 * k / max(n, 1)), 255, 255]]]),
-                                                cv2.COLOR_HSV2RGB)[0, 0]))
+    color = (
+      tuple(int(c) for c in colors[k])
+      if colors is not None
+      else tuple(
+        int(c)
+        for c in cv2.cvtColor(
+          np.uint8([[[int(180 * k / max(n, 1)), 255, 255]]]), cv2.COLOR_HSV2RGB
+        )[0, 0]
+      )
+    )
     pa = (int(points_a[k][0]), int(points_a[k][1]))
     pb = (int(points_b[k][0]) + w, int(points_b[k][1]))
     cv2.line(canvas, pa, pb, color, 1, cv2.LINE_AA)
@@ -83,7 +101,9 @@ def match_image(image_a, image_b, points_a, points_b, max_lines: int = 200, seed
   return canvas
 
 
-def flow_image(flow: np.ndarray, valid: np.ndarray, max_magnitude: float | None = None) -> np.ndarray:
+def flow_image(
+  flow: np.ndarray, valid: np.ndarray, max_magnitude: float | None = None
+) -> np.ndarray:
   """`(H, W, 2)` flow and `(H, W)` validity -> `(H, W, 3)` uint8 RGB (hue = direction,
   value = magnitude; invalid pixels black), as in the paper's Fig. 4."""
   fx, fy = flow[..., 0].astype(np.float32), flow[..., 1].astype(np.float32)

@@ -9,6 +9,7 @@ retry (no model at the first seed) is marked.
 
   python experiments/acceptance_table.py /work/scratch/s20/fresh --seeds 7000,7001,7002,7003,7004
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,7 +24,9 @@ def load(out: Path, seed: int) -> dict:
   for task in ("pck", "flow", "sfm"):
     f = out / f"seed{seed}" / task / "results.json"
     if not f.is_file():
-      raise SystemExit(f"error: {f} is missing (run `python -m ddl_jax.demo --seed {seed} --out {f.parents[1]}`)")
+      raise SystemExit(
+        f"error: {f} is missing (run `python -m ddl_jax.demo --seed {seed} --out {f.parents[1]}`)"
+      )
     res[task] = json.loads(f.read_text())["methods"]
   return res
 
@@ -37,30 +40,60 @@ def criteria(r: dict) -> list[tuple[str, str, bool]]:
   p, f, s = r["pck"], r["flow"], r["sfm"]
   ddl, sift, col = s["ddl"], s["sift"], s["colmap_sift"]
   pr = p["ddl"]["pck@5"] / max(p["sift"]["pck@5"], 1e-12)
-  rows = [("PCK@5 >= 1.5x DoG+SIFT+MNN on the same pairs",
-           f"{100 * p['ddl']['pck@5']:.1f} vs {100 * p['sift']['pck@5']:.1f} % ({pr:.1f}x)", pr >= 1.5),
-          ("matching score (flow) above dense SIFT",
-           f"{100 * f['ddl']['matching_score']:.1f} vs {100 * f['dense_sift']['matching_score']:.1f} %",
-           f["ddl"]["matching_score"] > f["dense_sift"]["matching_score"]),
-          ("registers >= as many views as COLMAP SIFT", f"{ddl['registered']} vs {col['registered']}",
-           ddl["registered"] >= col["registered"])]
+  rows = [
+    (
+      "PCK@5 >= 1.5x DoG+SIFT+MNN on the same pairs",
+      f"{100 * p['ddl']['pck@5']:.1f} vs {100 * p['sift']['pck@5']:.1f} % ({pr:.1f}x)",
+      pr >= 1.5,
+    ),
+    (
+      "matching score (flow) above dense SIFT",
+      f"{100 * f['ddl']['matching_score']:.1f} vs {100 * f['dense_sift']['matching_score']:.1f} %",
+      f["ddl"]["matching_score"] > f["dense_sift"]["matching_score"],
+    ),
+    (
+      "registers >= as many views as COLMAP SIFT",
+      f"{ddl['registered']} vs {col['registered']}",
+      ddl["registered"] >= col["registered"],
+    ),
+  ]
   pts = ddl["points"] / max(col["points"], 1)
-  rows.append((">= 5x COLMAP SIFT's sparse points", f"{ddl['points']} vs {col['points']} ({pts:.0f}x)",
-               ddl["points"] >= 5 * col["points"]))
+  rows.append(
+    (
+      ">= 5x COLMAP SIFT's sparse points",
+      f"{ddl['points']} vs {col['points']} ({pts:.0f}x)",
+      ddl["points"] >= 5 * col["points"],
+    )
+  )
   rd, rs, rc = _rot(ddl), _rot(sift), _rot(col)
   cell = ("no model" if rd is None else f"{rd:.2f}") + " vs " + ("-" if rs is None else f"{rs:.2f}")
-  cell += f" (COLMAP SIFT {rc:.2f} on {col['registered']} views)" if rc is not None else \
-      f" (COLMAP SIFT: {col['registered']} views)"
-  rows.append(("rotation error no worse than SIFT's (deg)", cell, rd is not None and rs is not None and rd <= rs))
+  cell += (
+    f" (COLMAP SIFT {rc:.2f} on {col['registered']} views)"
+    if rc is not None
+    else f" (COLMAP SIFT: {col['registered']} views)"
+  )
+  rows.append(
+    (
+      "rotation error no worse than SIFT's (deg)",
+      cell,
+      rd is not None and rs is not None and rd <= rs,
+    )
+  )
   return rows
 
 
 def table(out: Path, seeds: list[int]) -> str:
   runs = {s: load(out, s) for s in seeds}
   per = {s: criteria(r) for s, r in runs.items()}
-  head = [f"seed {s}" + (" (mapper retried)" if runs[s]["sfm"]["ddl"].get("mapping_attempts", 1) > 1 else "")
-          for s in seeds]
-  lines = ["| criterion | " + " | ".join(head) + " | met |", "| --- |" + " --- |" * (len(seeds) + 1)]
+  head = [
+    f"seed {s}"
+    + (" (mapper retried)" if runs[s]["sfm"]["ddl"].get("mapping_attempts", 1) > 1 else "")
+    for s in seeds
+  ]
+  lines = [
+    "| criterion | " + " | ".join(head) + " | met |",
+    "| --- |" + " --- |" * (len(seeds) + 1),
+  ]
   for i, (name, _, _) in enumerate(per[seeds[0]]):
     met = sum(per[s][i][2] for s in seeds)
     cells = [per[s][i][1] + ("" if per[s][i][2] else " **x**") for s in seeds]

@@ -13,6 +13,7 @@ circular mask.png (so keypoint grids, rim distances and the ground truth stay th
 difference between the two in `match_lag.py` is the effect of the context beyond the rim alone.
 Existing folders are kept.
 """
+
 import argparse
 import shutil
 from pathlib import Path
@@ -26,7 +27,7 @@ def _vignette_without_rim(height: int, width: int) -> np.ndarray:
   rim, continued beyond it (floored at 0.05), so that the scene stays visible outside the usual view."""
   y, x = np.mgrid[0:height, 0:width].astype(np.float64)
   r = np.hypot(x - (width - 1) / 2.0, y - (height - 1) / 2.0) / (0.525 * np.sqrt(height * width))
-  return np.clip(1.0 - 0.55 * r ** 2, 0.05, 1.0).astype(np.float32)
+  return np.clip(1.0 - 0.55 * r**2, 0.05, 1.0).astype(np.float32)
 
 
 def make_pair_of_folders(full: Path, out: Path, seed: int, mask: np.ndarray) -> tuple[Path, Path]:
@@ -57,6 +58,7 @@ def main(argv=None):
   p.add_argument("--size", default="128x160")
   args = p.parse_args(argv)
   from ddl_jax.data.synthetic import camera, sequence
+
   height, width = (int(v) for v in args.size.lower().split("x"))
   seeds = [int(s) for s in args.seeds.split(",")]
   if any(5000 <= s <= 5002 for s in seeds):
@@ -67,11 +69,19 @@ def main(argv=None):
     full = args.out / f"fullfov_seed{seed}"
     if not (full / "meta.json").is_file():
       keep = sequence.fov_mask, sequence.vignette
-      sequence.fov_mask = lambda h, w: np.full((h, w), 255, np.uint8)   # the whole frame in view
+      sequence.fov_mask = lambda h, w: np.full((h, w), 255, np.uint8)  # the whole frame in view
       sequence.vignette = _vignette_without_rim
-      try:   # the demo's rendering arguments (ddl_jax.demo._sequence)
-        sequence.generate_sequence(full, seed=seed, frames=args.frames, height=height, width=width,
-                                   texture_scarcity=0.7, num_points=2000, overwrite=True)
+      try:  # the demo's rendering arguments (ddl_jax.demo._sequence)
+        sequence.generate_sequence(
+          full,
+          seed=seed,
+          frames=args.frames,
+          height=height,
+          width=width,
+          texture_scarcity=0.7,
+          num_points=2000,
+          overwrite=True,
+        )
       finally:
         sequence.fov_mask, sequence.vignette = keep
     context, cut = make_pair_of_folders(full, args.out, seed, usual)

@@ -7,15 +7,20 @@ SFM_OUT: a `run_sfm` output folder (its stats.json gives the mapper settings). E
 into a temporary folder (SFM_OUT is not modified); the differences between runs are COLMAP's
 multi-threaded run-to-run variation, not that of the matches.
 """
+
 import argparse
 import json
 import shutil
 import tempfile
 from pathlib import Path
 
-
-DATABASE_FILES = ("database.db", "database.db-wal", "database.db-shm", "database.db.verified",
-                  "database.db.verified.meta.json")
+DATABASE_FILES = (
+  "database.db",
+  "database.db-wal",
+  "database.db-shm",
+  "database.db.verified",
+  "database.db.verified.meta.json",
+)
 
 
 def copy_verified_database(src: Path, dst: Path) -> Path:
@@ -29,7 +34,9 @@ def copy_verified_database(src: Path, dst: Path) -> Path:
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
   """--seqs / --runs: comma-separated sequence folders and their run_sfm output folders."""
   parser.add_argument("--seqs", required=True, help="comma-separated sequence folders")
-  parser.add_argument("--runs", required=True, help="comma-separated run_sfm output folders, one per sequence")
+  parser.add_argument(
+    "--runs", required=True, help="comma-separated run_sfm output folders, one per sequence"
+  )
 
 
 def sequence_runs(args) -> list[tuple[Path, Path]]:
@@ -45,7 +52,9 @@ def run_stats(run: Path) -> dict:
   """A finished run_sfm folder's stats.json (its result and, under "params", its settings); exits if absent."""
   stats_file = run / "stats.json"
   if not stats_file.is_file():
-    raise SystemExit(f"{stats_file}: no stats.json; run run_sfm (or experiments/sfm_options.py) first")
+    raise SystemExit(
+      f"{stats_file}: no stats.json; run run_sfm (or experiments/sfm_options.py) first"
+    )
   return json.loads(stats_file.read_text())
 
 
@@ -58,6 +67,7 @@ def main(argv=None):
   from ddl_jax.sfm.common import list_images, load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
   from ddl_jax.sfm.mapping import load_model, run_mapping
+
   params = run_stats(args.sfm_out)["params"]
   n = len(list_images(args.seq))
   gt = load_ground_truth(args.seq)
@@ -65,12 +75,21 @@ def main(argv=None):
   for k in range(args.runs):
     with tempfile.TemporaryDirectory() as tmp:
       tmp = Path(tmp)
-      sparse = run_mapping(copy_verified_database(args.sfm_out, tmp), args.seq / "images", tmp, seed=params["seed"],
-                           num_threads=params["num_threads"], fix_intrinsics=params["intrinsics_fixed"],
-                           options=params.get("mapper_options") or {})
+      sparse = run_mapping(
+        copy_verified_database(args.sfm_out, tmp),
+        args.seq / "images",
+        tmp,
+        seed=params["seed"],
+        num_threads=params["num_threads"],
+        fix_intrinsics=params["intrinsics_fixed"],
+        options=params.get("mapper_options") or {},
+      )
       st = reconstruction_stats(load_model(sparse), n, gt)
-      print(f"| {k + 1} | {st['registered']}/{n} | {st['points']} | "
-            f"{st.get('rotation_error_deg_rotation_aligned', float('nan')):.2f} |", flush=True)
+      print(
+        f"| {k + 1} | {st['registered']}/{n} | {st['points']} | "
+        f"{st.get('rotation_error_deg_rotation_aligned', float('nan')):.2f} |",
+        flush=True,
+      )
 
 
 if __name__ == "__main__":

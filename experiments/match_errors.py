@@ -13,6 +13,7 @@ of the SIFT matches, so neighbour distances are equal); the last one refines the
 matches to sub-pixel precision (`ddl_jax.matching.refine_subpixel`), which shows whether the
 integer-pixel targets are what neighbours share.
 """
+
 import argparse
 import sys
 from pathlib import Path
@@ -43,13 +44,19 @@ def main(argv=None):
   from ddl_jax.evaluation import describe_fns
   from ddl_jax.matching import refine_subpixel
   from ddl_jax.sfm.common import list_images, load_image
-  from ddl_jax.sfm.keypoints import opencv_sift, DOG_PARAMS
+  from ddl_jax.sfm.keypoints import DOG_PARAMS, opencv_sift
+
   names = list_images(args.seq)
   describe = describe_fns(["ddl"], args.model)["ddl"]
   sift = opencv_sift(**DOG_PARAMS)
-  gray = lambda k: cv2.cvtColor(load_image(args.seq, names[k]), cv2.COLOR_RGB2GRAY)
-  print("| pair | dense matches | dense median error (px) | dense neighbour corr. | "
-        "SIFT matches | SIFT median error (px) | SIFT neighbour corr. | same points: dense / SIFT corr. | dense sub-pixel: median error / corr. |")
+
+  def gray(k):
+    return cv2.cvtColor(load_image(args.seq, names[k]), cv2.COLOR_RGB2GRAY)
+
+  print(
+    "| pair | dense matches | dense median error (px) | dense neighbour corr. | "
+    "SIFT matches | SIFT median error (px) | SIFT neighbour corr. | same points: dense / SIFT corr. | dense sub-pixel: median error / corr. |"
+  )
   print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
   for pair in args.pairs.split(","):
     i, j = (int(v) for v in pair.split(":"))
@@ -62,7 +69,9 @@ def main(argv=None):
     out = ddl_jax.dense_match(da, db, src, cycle_threshold=3.0)
     e = np.asarray(out["points_b"], np.float64) - gt[src[:, 1], src[:, 0]]
     s = np.asarray(out["valid"]) & (np.linalg.norm(e, axis=1) < 3)
-    ef = (refine_subpixel(da, db, src, out["points_b"]).astype(np.float64) - gt[src[:, 1], src[:, 0]])[s]
+    ef = (
+      refine_subpixel(da, db, src, out["points_b"]).astype(np.float64) - gt[src[:, 1], src[:, 0]]
+    )[s]
     k2, d2 = sift.detectAndCompute(gray(j), None)
     mm = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(d1, d2)
     p1 = np.array([kps[m.queryIdx].pt for m in mm])
@@ -75,10 +84,12 @@ def main(argv=None):
     e2 = np.asarray(o2["points_b"], np.float64) - gt[r[:, 1], r[:, 0]]
     both = ss & np.asarray(o2["valid"]) & (np.linalg.norm(e2, axis=1) < 3)
     same = f"{neighbour_correlation(p1[both], e2[both]):.2f} / {neighbour_correlation(p1[both], es[both]):.2f}"
-    print(f"| {i}->{j} | {s.sum()} | {np.median(np.linalg.norm(e[s], axis=1)):.2f} | "
-          f"{neighbour_correlation(src[s].astype(float), e[s]):.2f} | {ss.sum()} | "
-          f"{np.median(np.linalg.norm(es[ss], axis=1)):.2f} | {neighbour_correlation(p1[ss], es[ss]):.2f} | {same} | "
-          f"{np.median(np.linalg.norm(ef, axis=1)):.2f} / {neighbour_correlation(src[s].astype(float), ef):.2f} |")
+    print(
+      f"| {i}->{j} | {s.sum()} | {np.median(np.linalg.norm(e[s], axis=1)):.2f} | "
+      f"{neighbour_correlation(src[s].astype(float), e[s]):.2f} | {ss.sum()} | "
+      f"{np.median(np.linalg.norm(es[ss], axis=1)):.2f} | {neighbour_correlation(p1[ss], es[ss]):.2f} | {same} | "
+      f"{np.median(np.linalg.norm(ef, axis=1)):.2f} / {neighbour_correlation(src[s].astype(float), ef):.2f} |"
+    )
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ known intrinsics), median and worst over the pairs: the two-view geometry that C
 verification starts from. This is why the demo gives ddl a 3-frame window and SIFT a 4-frame
 one (docs/acceptance.md, "ddl's pair window").
 """
+
 import argparse
 import sys
 from pathlib import Path
@@ -24,6 +25,7 @@ import numpy as np
 def pair_rotation_error(p0, p1, K, R_gt) -> float:
   """Rotation error (deg) of the relative pose from an essential matrix fitted to p0 -> p1."""
   from ddl_jax.sfm import evaluate as ev
+
   if len(p0) < 8:
     return float("nan")
   cv2.setRNGSeed(0)
@@ -47,13 +49,14 @@ def main(argv=None):
   from ddl_jax.evaluation import describe_fns
   from ddl_jax.sfm.common import list_images, load_image, load_mask
   from ddl_jax.sfm.keypoints import DOG_PARAMS, grid_keypoints, opencv_sift
+
   seeds = [int(s) for s in args.seeds.split(",")]
   if any(5000 <= s <= 5002 for s in seeds):
     raise SystemExit("seeds 5000-5002 are the evaluation sequences: choose others")
   gaps = [int(g) for g in args.gaps.split(",")]
   describe = describe_fns(["ddl"], args.model)["ddl"]
   sift = opencv_sift(**DOG_PARAMS)
-  stats = {}   # (method, gap) -> [n, n > 3 px, n > 1.5 px, inlier errors, pair rotation errors]
+  stats = {}  # (method, gap) -> [n, n > 3 px, n > 1.5 px, inlier errors, pair rotation errors]
   for seed in seeds:
     seq = demo._sequence(args.dir, seed, 20, 128, 160)
     names = list_images(seq)
@@ -73,7 +76,9 @@ def main(argv=None):
         v = np.asarray(out["valid"])
         p0, p1 = src[v].astype(np.float64), np.asarray(out["points_b"])[v].astype(np.float64)
         (k0, d0), (k1, d1) = feats[i], feats[j]
-        mm = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(d0, d1) if len(k0) and len(k1) else []
+        mm = (
+          cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(d0, d1) if len(k0) and len(k1) else []
+        )
         s0 = np.array([k0[m.queryIdx].pt for m in mm]).reshape(-1, 2)
         s1 = np.array([k1[m.trainIdx].pt for m in mm]).reshape(-1, 2)
         R_gt = R[j] @ R[i].T
@@ -88,13 +93,17 @@ def main(argv=None):
           s[3] += list(err[err <= 3])
           s[4].append(pair_rotation_error(a, b, K, R_gt))
     print(f"seed {seed} done", file=sys.stderr, flush=True)
-  print("| method | gap | matches (with ground truth) | > 3 px | > 1.5 px | median error of the rest (px) "
-        "| two-view rotation error, median / worst (deg) |")
+  print(
+    "| method | gap | matches (with ground truth) | > 3 px | > 1.5 px | median error of the rest (px) "
+    "| two-view rotation error, median / worst (deg) |"
+  )
   print("|---|---:|---:|---:|---:|---:|---:|")
   for (method, g), (n, o3, o15, e, rot) in sorted(stats.items()):
     rot = np.asarray(rot)
-    print(f"| {method} | {g} | {n} | {100 * o3 / max(n, 1):.0f} % | {100 * o15 / max(n, 1):.0f} % | "
-          f"{np.median(e):.2f} | {np.nanmedian(rot):.1f} / {np.nanmax(rot):.1f} |")
+    print(
+      f"| {method} | {g} | {n} | {100 * o3 / max(n, 1):.0f} % | {100 * o15 / max(n, 1):.0f} % | "
+      f"{np.median(e):.2f} | {np.nanmedian(rot):.1f} / {np.nanmax(rot):.1f} |"
+    )
 
 
 if __name__ == "__main__":

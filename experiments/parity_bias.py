@@ -11,6 +11,7 @@ ground-truth correspondence (mean over pairs, with its standard error). A descri
 not depend on the pixel parity gives the same mean for every offset. `--shift-average` uses
 `ddl_jax.describe(..., shift_average=True)`. Use development sequences, never the evaluation seeds.
 """
+
 import argparse
 from pathlib import Path
 
@@ -30,6 +31,7 @@ def main(argv=None):
   from ddl_jax.evaluation import describe_fns
   from ddl_jax.sfm.common import list_images, load_image, load_mask
   from ddl_jax.sfm.keypoints import grid_keypoints
+
   describe = describe_fns(["ddl"], args.model, shift_average=args.shift_average)["ddl"]
   means = {off: [] for off in OFFSETS}
   for seq in (Path(s) for s in args.seqs.split(",")):
@@ -37,7 +39,9 @@ def main(argv=None):
     mask = load_mask(seq, load_image(seq, names[0]).shape[:2], margin=3)
     grid = np.rint(grid_keypoints(mask, 2)).astype(np.int32)
     for i in range(0, len(names) - 1, 2):
-      desc = np.asarray(describe(np.stack([load_image(seq, names[i]), load_image(seq, names[i + 1])])))
+      desc = np.asarray(
+        describe(np.stack([load_image(seq, names[i]), load_image(seq, names[i + 1])]))
+      )
       target, has_truth = synthetic.dense_correspondences(seq, i, i + 1)
       for off in OFFSETS:
         src = grid + np.array(off, np.int32)
@@ -49,11 +53,15 @@ def main(argv=None):
         err = p1[known] - target[p0[known, 1], p0[known, 0]]
         err = err[np.linalg.norm(err, axis=1) < 3.0]
         means[off].append(err.mean(0))
-  print(f"| source grid offset (x, y) | mean error x (px) | mean error y (px) | pairs |\n|---|---:|---:|---:|")
+  print(
+    "| source grid offset (x, y) | mean error x (px) | mean error y (px) | pairs |\n|---|---:|---:|---:|"
+  )
   for off, m in means.items():
     m = np.asarray(m)
     se = m.std(0, ddof=1) / np.sqrt(len(m))
-    print(f"| {off} | {m[:, 0].mean():+.3f} ± {se[0]:.3f} | {m[:, 1].mean():+.3f} ± {se[1]:.3f} | {len(m)} |")
+    print(
+      f"| {off} | {m[:, 0].mean():+.3f} ± {se[0]:.3f} | {m[:, 1].mean():+.3f} ± {se[1]:.3f} | {len(m)} |"
+    )
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ reference's error against the baseline's, one dot per sequence, with the diagona
 the reference is worse); right, every run per sequence, the sequences sorted by the
 reference's error. Prints the table it drew. A missing run is left out (and said so).
 """
+
 import argparse
 import json
 from pathlib import Path
@@ -20,9 +21,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-COLORS = [(0, 0, 0), (200, 60, 30), (30, 120, 220), (40, 160, 60), (150, 60, 170), (230, 150, 0),
-          (120, 120, 120)]   # RGB: reference first, then baseline and variants
-LO, HI = 0.1, 20.0           # degrees, the log axes' range
+COLORS = [
+  (0, 0, 0),
+  (200, 60, 30),
+  (30, 120, 220),
+  (40, 160, 60),
+  (150, 60, 170),
+  (230, 150, 0),
+  (120, 120, 120),
+]  # RGB: reference first, then baseline and variants
+LO, HI = 0.1, 20.0  # degrees, the log axes' range
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -78,7 +86,9 @@ def _log_axis(img, x0, x1, y0, y1, vertical: bool):
       _text(img, f"{t:g}", (x - 8, y1 + 18), 0.4)
 
 
-def draw(runs: dict[str, dict[int, float]], seeds: list[int], width: int = 1100, height: int = 480) -> np.ndarray:
+def draw(
+  runs: dict[str, dict[int, float]], seeds: list[int], width: int = 1100, height: int = 480
+) -> np.ndarray:
   """(height, width, 3) uint8 RGB figure; runs: label -> {seed: error}, reference first, baseline second."""
   img = np.full((height, width, 3), 255, np.uint8)
   labels = list(runs)
@@ -93,10 +103,17 @@ def draw(runs: dict[str, dict[int, float]], seeds: list[int], width: int = 1100,
   both = [s for s in seeds if s in ref and s in base]
   above = sum(ref[s] > base[s] for s in both)
   for s in both:
-    p = (int(log_position(base[s], LO, HI, lx0, lx1)), int(log_position(ref[s], LO, HI, bottom, top)))
+    p = (
+      int(log_position(base[s], LO, HI, lx0, lx1)),
+      int(log_position(ref[s], LO, HI, bottom, top)),
+    )
     cv2.circle(img, p, 4, COLORS[0], -1, cv2.LINE_AA)
-  _text(img, f"{labels[0]} (y) vs {labels[1]} (x), deg: above the diagonal on {above} of {len(both)}",
-        (lx0 - 40, top - 14), 0.45)
+  _text(
+    img,
+    f"{labels[0]} (y) vs {labels[1]} (x), deg: above the diagonal on {above} of {len(both)}",
+    (lx0 - 40, top - 14),
+    0.45,
+  )
   _text(img, f"{labels[1]} rotation error (deg)", (lx0 + 60, bottom + 40), 0.45)
   # right panel: every run per sequence, sorted by the reference's error
   rx0, rx1 = lx1 + 90, width - 20
@@ -109,7 +126,7 @@ def draw(runs: dict[str, dict[int, float]], seeds: list[int], width: int = 1100,
     vals = [(i, r[s]) for i, r in enumerate(runs.values()) if s in r]
     ys = [int(log_position(v, LO, HI, bottom, top)) for _, v in vals]
     cv2.line(img, (x, min(ys)), (x, max(ys)), (200, 200, 200), 1)
-    for (i, _), y in sorted(zip(vals, ys), key=lambda t: -t[0][0]):   # reference drawn last (on top)
+    for (i, _), y in sorted(zip(vals, ys), key=lambda t: -t[0][0]):  # reference drawn last (on top)
       if i == 0:
         cv2.circle(img, (x, y), 5, COLORS[0], -1, cv2.LINE_AA)
       elif i == 1:
@@ -119,7 +136,7 @@ def draw(runs: dict[str, dict[int, float]], seeds: list[int], width: int = 1100,
     if k % 2 == 0:
       _text(img, str(s), (x - 14, bottom + 16), 0.33)
   _text(img, f"per sequence, sorted by {labels[0]}'s error (deg)", (rx0, top - 14), 0.45)
-  lx, ly = 20, height - 12   # legend: one row under both panels
+  lx, ly = 20, height - 12  # legend: one row under both panels
   for i, label in enumerate(labels):
     c = COLORS[i % len(COLORS)]
     if i == 1:
@@ -136,7 +153,9 @@ def main(argv=None):
   p.add_argument("--seeds", default="6000-6023")
   p.add_argument("--reference", required=True, help="LABEL=PATTERN (the dots of the left panel, y)")
   p.add_argument("--baseline", required=True, help="LABEL=PATTERN (the left panel's x)")
-  p.add_argument("--variant", action="append", default=[], help="LABEL=PATTERN, repeatable (right panel)")
+  p.add_argument(
+    "--variant", action="append", default=[], help="LABEL=PATTERN, repeatable (right panel)"
+  )
   p.add_argument("--out", type=Path, required=True, help="PNG to write")
   args = p.parse_args(argv)
   seeds = parse_seeds(args.seeds)
@@ -153,6 +172,7 @@ def main(argv=None):
   for s in seeds:
     print(f"| {s} | " + " | ".join(f"{r[s]:.2f}" if s in r else "-" for r in runs.values()) + " |")
   from ddl_jax.viz import write_png
+
   args.out.parent.mkdir(parents=True, exist_ok=True)
   write_png(args.out, draw(runs, seeds))
   print(f"wrote {args.out}")

@@ -10,6 +10,7 @@ true angle, deg; negative = the reconstruction turns less than the camera did), 
 pair, its sum over the sequence and the mean of its absolute value. Errors of either sign
 partly cancel along a sequence; a consistent shortfall adds up.
 """
+
 import sys
 
 import numpy as np
@@ -51,11 +52,15 @@ def main(argv):
   for sparse in argv[1:]:
     names, errs, short = consecutive_rotations(argv[0], sparse)
     worst = int(np.argmax(errs))
-    print(f"{sparse}: median {np.median(errs):.2f} deg, worst {errs[worst]:.2f} deg "
-          f"({names[worst]} -> {names[worst + 1]}); all: {' '.join(f'{e:.1f}' for e in errs)}")
+    print(
+      f"{sparse}: median {np.median(errs):.2f} deg, worst {errs[worst]:.2f} deg "
+      f"({names[worst]} -> {names[worst + 1]}); all: {' '.join(f'{e:.1f}' for e in errs)}"
+    )
     s = np.asarray(short)
-    print(f"  angle shortfall (estimated - true): mean {s.mean():+.3f} deg per pair, sum {s.sum():+.2f} deg, "
-          f"mean |.| {np.abs(s).mean():.3f} deg; all: {' '.join(f'{v:+.2f}' for v in s)}")
+    print(
+      f"  angle shortfall (estimated - true): mean {s.mean():+.3f} deg per pair, sum {s.sum():+.2f} deg, "
+      f"mean |.| {np.abs(s).mean():.3f} deg; all: {' '.join(f'{v:+.2f}' for v in s)}"
+    )
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Takes train.py's flags (the others are ignored here), so that `train.py` with th
 finds every sequence on disk: the folder is data.synthetic.out_dir (default WORKDIR/synthetic_data),
 the processes data.synthetic.workers. Existing sequences are kept.
 """
+
 import time
 
 from absl import app, flags
@@ -20,13 +21,16 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
   del argv
   from ddl_jax import inputs
+
   c = flags.FLAGS.config
   if c.data.source != "synthetic":
     raise app.UsageError(f"config.data.source is {c.data.source!r}; nothing to render")
   t = time.time()
   train, val = inputs.synthetic_dirs(c, flags.FLAGS.workdir)
-  print(f"{len(train)} training, {len(val)} validation sequences in {train[0].parent}, "
-        f"{time.time() - t:.0f} s ({c.data.synthetic.workers} processes)")
+  print(
+    f"{len(train)} training, {len(val)} validation sequences in {train[0].parent}, "
+    f"{time.time() - t:.0f} s ({c.data.synthetic.workers} processes)"
+  )
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ orders are the same pair), bins the smaller of the source's and the target's dis
 rim (`ddl_jax.data.pairs.rim_distance` of the mask, as `data.rim_band` measures it) and
 prints each bin's share of the correspondences beside its share of the field of view.
 """
+
 import argparse
 
 import numpy as np
@@ -19,6 +20,7 @@ def rim_shares(seqs, adjacent_range, edges):
   ``seqs``: loaded sequences; ``edges``: K lower edges (px), the last bin open.
   """
   from ddl_jax.data.pairs import build_pair_list, common_points, rim_distance, rim_distance_at
+
   corr, area = [], []
   for seq in seqs:
     dist = rim_distance(seq.mask)
@@ -28,7 +30,10 @@ def rim_shares(seqs, adjacent_range, edges):
       corr.append(np.minimum(rim_distance_at(dist, a), rim_distance_at(dist, b)))
   corr, area = np.concatenate(corr), np.concatenate(area)
   hi = list(edges[1:]) + [np.inf]
-  share = lambda v: np.array([np.mean((v >= a) & (v < b)) for a, b in zip(edges, hi)])
+
+  def share(v):
+    return np.array([np.mean((v >= a) & (v < b)) for a, b in zip(edges, hi)])
+
   return share(corr), share(area), corr.size
 
 
@@ -39,11 +44,14 @@ def main(argv=None):
   p.add_argument("--edges", default="0,6,12,20,30,45", help="lower bin edges (px)")
   args = p.parse_args(argv)
   from ddl_jax.data.colmap import load_sequences
+
   lo, hi = (int(v) for v in args.range.split(","))
   edges = [float(e) for e in args.edges.split(",")]
   corr, area, n = rim_shares(load_sequences(args.seqs.split(",")), (lo, hi), edges)
   print(f"{n} correspondences, pairs {lo}..{hi} frames apart\n")
-  print("| distance to the rim (px) | share of the correspondences | share of the field of view |\n|---|---:|---:|")
+  print(
+    "| distance to the rim (px) | share of the correspondences | share of the field of view |\n|---|---:|---:|"
+  )
   for k, a in enumerate(edges):
     label = f"{a:g}-{edges[k + 1]:g}" if k + 1 < len(edges) else f">= {a:g}"
     print(f"| {label} | {100 * corr[k]:.1f} % | {100 * area[k]:.1f} % |")

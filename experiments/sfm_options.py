@@ -21,6 +21,7 @@ by -RADIAL times its offset from the centre, then rounded to the pixel, so that 
 grid as usual (run folders end in `_lagfixLAG_RADIAL`). Each row also gives the consecutive pairs' rotation-angle
 shortfall (`experiments/relative_rotations.py`: estimated minus true angle, mean per pair).
 """
+
 import argparse
 import sys
 from pathlib import Path
@@ -31,50 +32,71 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from relative_rotations import consecutive_rotations  # noqa: E402
 
 VARIANTS = {  # name -> run_sfm keyword arguments
-    "colmap": dict(threshold_scale="colmap"),          # COLMAP's pixel thresholds
-    "auto": dict(threshold_scale="auto"),              # scaled to the image size (default)
-    "auto_subpixel": dict(threshold_scale="auto", subpixel=True),
-    "auto_window30": dict(threshold_scale="auto", window=30),
-    "auto_bidirectional": dict(threshold_scale="auto", bidirectional=True),
-    "auto_window4": dict(threshold_scale="auto", window=4),
-    "auto_window4_kp800": dict(threshold_scale="auto", window=4, max_keypoints=800),
-    "auto_window4_grid2": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=2),
-    "auto_window4_grid2_subpixel": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=2,
-                                        subpixel=True),
-    "auto_grid2": dict(threshold_scale="auto", keypoints="grid", grid_step=2),   # window 8
-    "auto_window4_grid3": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=3),
-    "auto_window4_grid1": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=1),
-    "auto_window4_kp400": dict(threshold_scale="auto", window=4, max_keypoints=400),
-    "auto_window2_grid2": dict(threshold_scale="auto", window=2, keypoints="grid", grid_step=2),
-    "auto_window3_grid2": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2),
-    "auto_window3": dict(threshold_scale="auto", window=3),
-    "auto_window6_grid2": dict(threshold_scale="auto", window=6, keypoints="grid", grid_step=2),
-    # for --size 256x320: a 4-px grid gives as many source points as the 2-px grid at 128x160
-    "auto_window3_grid4": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=4),
-    # COLMAP drops points triangulated under 3 deg (default 1.5)
-    "auto_window3_grid2_tri3": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
-                                    mapper_options={"triangulation.min_angle": 3.0,
-                                                    "mapper.filter_min_tri_angle": 3.0}),
-    "auto_window4_grid2_cycle1": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=2,
-                                      cycle_threshold=1.0),
-    "auto_window2_grid2_cycle1": dict(threshold_scale="auto", window=2, keypoints="grid", grid_step=2,
-                                      cycle_threshold=1.0),
-    # no source or target within 12 / 20 px of the field-of-view rim (decision_log, session 15)
-    "auto_window3_grid2_rim12": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
-                                     mask_margin=12, target_mask_margin=12),
-    "auto_window3_grid2_rim20": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
-                                     mask_margin=20, target_mask_margin=20),
-    # the demo's ddl settings, also matching each pair backward (decision_log, session 18)
-    "auto_window3_grid2_bidirectional": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2,
-                                             bidirectional=True),
-    # half the scaled thresholds (RANSAC 0.5 px at 128x160)
-    "half_window4_grid2": dict(threshold_scale=0.125, window=4, keypoints="grid", grid_step=2),
+  "colmap": dict(threshold_scale="colmap"),  # COLMAP's pixel thresholds
+  "auto": dict(threshold_scale="auto"),  # scaled to the image size (default)
+  "auto_subpixel": dict(threshold_scale="auto", subpixel=True),
+  "auto_window30": dict(threshold_scale="auto", window=30),
+  "auto_bidirectional": dict(threshold_scale="auto", bidirectional=True),
+  "auto_window4": dict(threshold_scale="auto", window=4),
+  "auto_window4_kp800": dict(threshold_scale="auto", window=4, max_keypoints=800),
+  "auto_window4_grid2": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=2),
+  "auto_window4_grid2_subpixel": dict(
+    threshold_scale="auto", window=4, keypoints="grid", grid_step=2, subpixel=True
+  ),
+  "auto_grid2": dict(threshold_scale="auto", keypoints="grid", grid_step=2),  # window 8
+  "auto_window4_grid3": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=3),
+  "auto_window4_grid1": dict(threshold_scale="auto", window=4, keypoints="grid", grid_step=1),
+  "auto_window4_kp400": dict(threshold_scale="auto", window=4, max_keypoints=400),
+  "auto_window2_grid2": dict(threshold_scale="auto", window=2, keypoints="grid", grid_step=2),
+  "auto_window3_grid2": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=2),
+  "auto_window3": dict(threshold_scale="auto", window=3),
+  "auto_window6_grid2": dict(threshold_scale="auto", window=6, keypoints="grid", grid_step=2),
+  # for --size 256x320: a 4-px grid gives as many source points as the 2-px grid at 128x160
+  "auto_window3_grid4": dict(threshold_scale="auto", window=3, keypoints="grid", grid_step=4),
+  # COLMAP drops points triangulated under 3 deg (default 1.5)
+  "auto_window3_grid2_tri3": dict(
+    threshold_scale="auto",
+    window=3,
+    keypoints="grid",
+    grid_step=2,
+    mapper_options={"triangulation.min_angle": 3.0, "mapper.filter_min_tri_angle": 3.0},
+  ),
+  "auto_window4_grid2_cycle1": dict(
+    threshold_scale="auto", window=4, keypoints="grid", grid_step=2, cycle_threshold=1.0
+  ),
+  "auto_window2_grid2_cycle1": dict(
+    threshold_scale="auto", window=2, keypoints="grid", grid_step=2, cycle_threshold=1.0
+  ),
+  # no source or target within 12 / 20 px of the field-of-view rim (decision_log, session 15)
+  "auto_window3_grid2_rim12": dict(
+    threshold_scale="auto",
+    window=3,
+    keypoints="grid",
+    grid_step=2,
+    mask_margin=12,
+    target_mask_margin=12,
+  ),
+  "auto_window3_grid2_rim20": dict(
+    threshold_scale="auto",
+    window=3,
+    keypoints="grid",
+    grid_step=2,
+    mask_margin=20,
+    target_mask_margin=20,
+  ),
+  # the demo's ddl settings, also matching each pair backward (decision_log, session 18)
+  "auto_window3_grid2_bidirectional": dict(
+    threshold_scale="auto", window=3, keypoints="grid", grid_step=2, bidirectional=True
+  ),
+  # half the scaled thresholds (RANSAC 0.5 px at 128x160)
+  "half_window4_grid2": dict(threshold_scale=0.125, window=4, keypoints="grid", grid_step=2),
 }
 
 
 def lag_corrected_refine(refine, lag: float, radial: float):
   """`refine_subpixel` -> targets (N, 2) moved by -lag along (target - source) and by -radial * (target -
   centre), rounded to the pixel and clipped to the image (see the module docstring)."""
+
   def corrected(desc_a, desc_b, points_a, points_b):
     sub = np.asarray(refine(desc_a, desc_b, points_a, points_b), np.float64)
     h, w = desc_b.shape[:2]
@@ -82,6 +104,7 @@ def lag_corrected_refine(refine, lag: float, radial: float):
     unit = flow / np.maximum(np.linalg.norm(flow, axis=1, keepdims=True), 1e-9)
     out = np.rint(sub - lag * unit - radial * (sub - np.array([w / 2.0, h / 2.0])))
     return np.clip(out, 0, [w - 1, h - 1]).astype(np.float32)
+
   return corrected
 
 
@@ -90,51 +113,77 @@ def main(argv=None):
   p.add_argument("--seeds", default="6000,6001,6002,6003")
   p.add_argument("--methods", default="dense,sift")
   p.add_argument("--variants", default="colmap,auto")
-  p.add_argument("--model", default="pretrained",
-                 help="model spec (ddl_jax.evaluation.load_any_model); 'A+B' for an ensemble of models "
-                      "(ddl_jax.evaluation.describe_fns)")
-  p.add_argument("--shift-average", action="store_true",
-                 help="ddl descriptors averaged over 1-px input shifts (ddl_jax.describe(..., shift_average=True))")
+  p.add_argument(
+    "--model",
+    default="pretrained",
+    help="model spec (ddl_jax.evaluation.load_any_model); 'A+B' for an ensemble of models "
+    "(ddl_jax.evaluation.describe_fns)",
+  )
+  p.add_argument(
+    "--shift-average",
+    action="store_true",
+    help="ddl descriptors averaged over 1-px input shifts (ddl_jax.describe(..., shift_average=True))",
+  )
   p.add_argument("--out", type=Path, default=Path("dev_sfm"))
-  p.add_argument("--size", default="128x160",
-                 help="HxW of the rendered sequences (the demo's 128x160); use a separate --out per size")
-  p.add_argument("--lag-correction", default="", metavar="LAG,RADIAL",
-                 help="move dense targets against a measured lag (match_lag.py's fit), e.g. --lag-correction=-0.15,-0.0025 (with =)")
+  p.add_argument(
+    "--size",
+    default="128x160",
+    help="HxW of the rendered sequences (the demo's 128x160); use a separate --out per size",
+  )
+  p.add_argument(
+    "--lag-correction",
+    default="",
+    metavar="LAG,RADIAL",
+    help="move dense targets against a measured lag (match_lag.py's fit), e.g. --lag-correction=-0.15,-0.0025 (with =)",
+  )
   args = p.parse_args(argv)
   from ddl_jax import demo, matching
   from ddl_jax.evaluation import describe_fns
   from ddl_jax.sfm.pipeline import run_sfm
+
   seeds = [int(s) for s in args.seeds.split(",")]
   height, width = (int(v) for v in args.size.lower().split("x"))
   if any(5000 <= s <= 5002 for s in seeds):
     raise SystemExit("seeds 5000-5002 are the evaluation sequences: choose others")
   methods, variants = args.methods.split(","), args.variants.split(",")
   lagfix = tuple(float(v) for v in args.lag_correction.split(",")) if args.lag_correction else None
-  lagtag = ""   # names the run folders and the descriptor (so corrected matches never reuse plain ones)
+  lagtag = (
+    ""  # names the run folders and the descriptor (so corrected matches never reuse plain ones)
+  )
   if lagfix is not None:
     if len(lagfix) != 2:
       raise SystemExit(f"--lag-correction: LAG,RADIAL, got {args.lag_correction}")
     matching.refine_subpixel = lag_corrected_refine(matching.refine_subpixel, *lagfix)
     lagtag = f"_lagfix{lagfix[0]:g}_{lagfix[1]:g}"
-  fns = describe_fns(["ddl"], args.model, shift_average=args.shift_average) if "dense" in methods else {}
-  rows = ["| seed | method | variant | registered | points | rotation error | rel. median | rel. worst | "
-          "angle shortfall per pair |", "|---:|---|---|---:|---:|---:|---:|---:|---:|"]
-  errors = {}   # (method, variant) -> rotation errors over the seeds
+  fns = (
+    describe_fns(["ddl"], args.model, shift_average=args.shift_average)
+    if "dense" in methods
+    else {}
+  )
+  rows = [
+    "| seed | method | variant | registered | points | rotation error | rel. median | rel. worst | "
+    "angle shortfall per pair |",
+    "|---:|---|---|---:|---:|---:|---:|---:|---:|",
+  ]
+  errors = {}  # (method, variant) -> rotation errors over the seeds
   for seed in seeds:
     seq = demo._sequence(args.out, seed, 20, height, width)
     for m in methods:
       for v in variants:
         kw = {"window": 8, "seed": 0, "num_threads": 2, **VARIANTS[v]}
-        tag = "".join(f"_{k}{val}" for k, val in sorted(kw.items())
-                      if k in ("subpixel", "window", "bidirectional", "max_keypoints", "keypoints", "grid_step")
-                      and val not in (False, 8, "dog"))
+        tag = "".join(
+          f"_{k}{val}"
+          for k, val in sorted(kw.items())
+          if k in ("subpixel", "window", "bidirectional", "max_keypoints", "keypoints", "grid_step")
+          and val not in (False, 8, "dog")
+        )
         for k, val in sorted((kw.get("mapper_options") or {}).items()):
           tag += f"_{k.split('.')[-1]}{val:g}"
         if kw.get("mask_margin", 3) != 3 or kw.get("target_mask_margin", 0):
           tag += f"_rim{kw.get('mask_margin', 3)}-{kw.get('target_mask_margin', 0)}"
         if kw.get("cycle_threshold", 3.0) != 3.0:
           tag += f"_cycle{kw['cycle_threshold']:g}"
-        if not isinstance(kw.get("threshold_scale"), str):   # a number: its own folder
+        if not isinstance(kw.get("threshold_scale"), str):  # a number: its own folder
           tag += f"_thr{kw['threshold_scale']}"
         if m == "dense" and args.shift_average:
           tag += "_shiftavg"
@@ -145,8 +194,14 @@ def main(argv=None):
           kw["subpixel"] = True
         out = args.out / f"sfm{seed}" / (m + tag)
         if m == "dense":
-          st = run_sfm(seq, out, method="dense", describe_fn=fns["ddl"],
-                       descriptor_tag=fns["ddl"].descriptor_tag + lagtag, **kw)
+          st = run_sfm(
+            seq,
+            out,
+            method="dense",
+            describe_fn=fns["ddl"],
+            descriptor_tag=fns["ddl"].descriptor_tag + lagtag,
+            **kw,
+          )
         else:
           kw.pop("subpixel", None)
           kw.pop("bidirectional", None)
@@ -159,16 +214,20 @@ def main(argv=None):
         except (OSError, ValueError):
           rel = "- | - | -"
         rot = st.get("rotation_error_deg_rotation_aligned")
-        rot = float("nan") if rot is None else rot   # None: no model to align
-        row = (f"| {seed} | {m} | {v} | {st['registered']}/{st['total']} | {st['points']} | "
-               f"{rot:.2f} | {rel} |")
+        rot = float("nan") if rot is None else rot  # None: no model to align
+        row = (
+          f"| {seed} | {m} | {v} | {st['registered']}/{st['total']} | {st['points']} | "
+          f"{rot:.2f} | {rel} |"
+        )
         rows.append(row)
         errors.setdefault((m, v), []).append(rot)
         print(row, flush=True)
   print("\n".join(rows))
-  print("\n| method | variant | sequences | rotation error, mean | median | worst |\n|---|---|---:|---:|---:|---:|")
+  print(
+    "\n| method | variant | sequences | rotation error, mean | median | worst |\n|---|---|---:|---:|---:|---:|"
+  )
   for (m, v), e in errors.items():
-    e = np.asarray(e, np.float64)   # NaN where a reconstruction could not be aligned
+    e = np.asarray(e, np.float64)  # NaN where a reconstruction could not be aligned
     print(f"| {m} | {v} | {len(e)} | {np.mean(e):.2f} | {np.median(e):.2f} | {np.max(e):.2f} |")
 
 

@@ -1,7 +1,8 @@
 """Copy a trained checkpoint into the package as the shipped model (ddl_jax/pretrained/NAME.*).
 
-  python experiments/ship_model.py RUNS/rr --name default [--step N | --best] [--out_dir DIR]
+python experiments/ship_model.py RUNS/rr --name default [--step N | --best] [--out_dir DIR]
 """
+
 import argparse
 import json
 import platform
@@ -20,16 +21,24 @@ def main():
   p.add_argument("--best", action="store_true")
   p.add_argument("--note", default="")
   p.add_argument("--machine", default="", help="what trained it (default: this CPU, 2 cores)")
-  p.add_argument("--out_dir", default=None, help="write NAME.msgpack/.json here, not into the package")
+  p.add_argument(
+    "--out_dir", default=None, help="write NAME.msgpack/.json here, not into the package"
+  )
   a = p.parse_args()
   model, variables = load_checkpoint_variables(a.workdir, step=a.step, best=a.best)
-  lines = [json.loads(l) for l in (a.workdir / "metrics.jsonl").read_text().splitlines() if l.strip()]
+  lines = [
+    json.loads(l) for l in (a.workdir / "metrics.jsonl").read_text().splitlines() if l.strip()
+  ]
   val = [l for l in lines if "val/pck@5" in l]
-  cpu = subprocess.run(["bash", "-c", "lscpu | grep 'Model name' | sed 's/.*: *//'"],
-                       capture_output=True, text=True).stdout.strip()
-  meta = {"training_config": json.loads((a.workdir / "config.json").read_text()),
-          "validation": val, "machine": a.machine or f"{cpu}, {platform.machine()}, 2 cores (CPU only)",
-          "note": a.note}
+  cpu = subprocess.run(
+    ["bash", "-c", "lscpu | grep 'Model name' | sed 's/.*: *//'"], capture_output=True, text=True
+  ).stdout.strip()
+  meta = {
+    "training_config": json.loads((a.workdir / "config.json").read_text()),
+    "validation": val,
+    "machine": a.machine or f"{cpu}, {platform.machine()}, 2 cores (CPU only)",
+    "note": a.note,
+  }
   print(save_pretrained(model, variables, a.name, meta, directory=a.out_dir))
 
 

@@ -17,6 +17,7 @@ an accurate reconstruction and the mapper settled in a different local minimum o
 cost. Intrinsics are held constant, as in the runs. Use development sequences, never the
 evaluation seeds.
 """
+
 import argparse
 import sys
 import tempfile
@@ -30,25 +31,31 @@ from mapping_repeats import add_run_arguments, copy_verified_database, run_stats
 
 def rotation_error(rec, gt) -> float:
   from ddl_jax.sfm import evaluate as ev
+
   return ev.pose_errors(ev.camera_poses(rec), gt["names"], gt["cam_from_world"])[
-      "rotation_error_deg_rotation_aligned"]
+    "rotation_error_deg_rotation_aligned"
+  ]
 
 
 def triangulate_and_adjust(run: Path, seq: Path, poses: dict, options, rounds: int = 3):
   """The run's reconstruction with `poses` ({name: (3, 4) cam_from_world}), its verified matches
   triangulated again and bundle-adjusted `rounds` times (constant intrinsics)."""
   import pycolmap
+
   rec = pycolmap.Reconstruction(str(run / "sparse"))
   for image_id in rec.reg_image_ids():
     image = rec.image(image_id)
     p = np.asarray(poses[image.name], np.float64)
-    rec.frame(image.frame_id).rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(p[:, :3]), p[:, 3])
+    rec.frame(image.frame_id).rig_from_world = pycolmap.Rigid3d(
+      pycolmap.Rotation3d(p[:, :3]), p[:, 3]
+    )
   with tempfile.TemporaryDirectory() as tmp:
     tmp = Path(tmp)
     out = tmp / "triangulated"
     out.mkdir()
-    rec = pycolmap.triangulate_points(rec, copy_verified_database(run, tmp), seq / "images", out,
-                                      True, options, False)
+    rec = pycolmap.triangulate_points(
+      rec, copy_verified_database(run, tmp), seq / "images", out, True, options, False
+    )
   ba = pycolmap.BundleAdjustmentOptions()
   ba.print_summary = False
   ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
@@ -62,9 +69,11 @@ def main(argv=None):
   add_run_arguments(p)
   args = p.parse_args(argv)
   import pycolmap
+
   from ddl_jax.sfm import evaluate as ev
   from ddl_jax.sfm.common import image_size, list_images, load_ground_truth
   from ddl_jax.sfm.mapping import mapper_options, pixel_thresholds
+
   pairs = sequence_runs(args)
   print("| sequence | run | mapper | mapper, re-triangulated | true poses |\n|---|---|---|---|---|")
   errs = {"mapper": [], "true": []}
@@ -81,19 +90,25 @@ def main(argv=None):
     own = pycolmap.Reconstruction(str(run / "sparse"))
     true = {str(n): pose for n, pose in zip(gt["names"], gt["cam_from_world"])}
     cells = []
-    for key, rec in (("mapper", own),
-                     ("retriangulated", triangulate_and_adjust(run, seq, ev.camera_poses(own), options)),
-                     ("true", triangulate_and_adjust(run, seq, true, options))):
+    for key, rec in (
+      ("mapper", own),
+      ("retriangulated", triangulate_and_adjust(run, seq, ev.camera_poses(own), options)),
+      ("true", triangulate_and_adjust(run, seq, true, options)),
+    ):
       rot = rotation_error(rec, gt)
       if key in errs:
         errs[key].append(rot)
-      cells.append(f"{rot:.2f} deg, {rec.num_points3D()} pts, {rec.compute_num_observations()} obs, "
-                   f"{rec.compute_mean_reprojection_error():.3f} px")
+      cells.append(
+        f"{rot:.2f} deg, {rec.num_points3D()} pts, {rec.compute_num_observations()} obs, "
+        f"{rec.compute_mean_reprojection_error():.3f} px"
+      )
     print(f"| {seq.name} | {run.name} | {' | '.join(cells)} |", flush=True)
   m, t = (np.asarray(errs[k], np.float64) for k in ("mapper", "true"))
-  print(f"mapper: rotation error mean {np.mean(m):.2f}, median {np.median(m):.2f} deg; "
-        f"from the true poses: mean {np.mean(t):.2f}, median {np.median(t):.2f}, worst {np.max(t):.2f} "
-        f"over {len(m)} runs")
+  print(
+    f"mapper: rotation error mean {np.mean(m):.2f}, median {np.median(m):.2f} deg; "
+    f"from the true poses: mean {np.mean(t):.2f}, median {np.median(t):.2f}, worst {np.max(t):.2f} "
+    f"over {len(m)} runs"
+  )
 
 
 if __name__ == "__main__":

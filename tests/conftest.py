@@ -6,20 +6,27 @@ import pytest
 
 # One persistent XLA compilation cache for the whole run (pytest-xdist workers and the
 # subprocesses tests start share it), so identical programs compile once.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
-                      str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax_cache"))
+os.environ.setdefault(
+  "JAX_COMPILATION_CACHE_DIR",
+  str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax_cache"),
+)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # XLA's CPU backend without LLVM's optimisation passes, in the workers and in the subprocesses the
 # tests start: the tests' programs are small, so compiling them is most of the suite's time. A
 # fresh clone's suite took 6 min 47 s with it and 8 min 47 s without, back to back on the 2-core
 # Intel Xeon VM (session 17); both passed. DDL_TEST_XLA_OPT=1 runs the suite at XLA's default.
-if os.environ.get("DDL_TEST_XLA_OPT") != "1" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+if os.environ.get(
+  "DDL_TEST_XLA_OPT"
+) != "1" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+  ).strip()
 
 # Reference vectors of the original PyTorch implementation (copied from shared/testdata;
 # see tests/data/original_parity/README.md). DDL_PARITY_DIR overrides the location.
-PARITY = Path(os.environ.get("DDL_PARITY_DIR",
-                             Path(__file__).resolve().parent / "data" / "original_parity"))
+PARITY = Path(
+  os.environ.get("DDL_PARITY_DIR", Path(__file__).resolve().parent / "data" / "original_parity")
+)
 
 
 @pytest.fixture(scope="session")
@@ -40,13 +47,20 @@ def to_2d(l, width):
   return np.stack([l % width, l // width], -1).astype(np.float32)
 
 
-TINY = dict(down_blocks=(1, 1), up_blocks=(1, 1), bottleneck_layers=1, growth_rate=4,
-            first_conv_channels=8, feature_length=16)
+TINY = dict(
+  down_blocks=(1, 1),
+  up_blocks=(1, 1),
+  bottleneck_layers=1,
+  growth_rate=4,
+  first_conv_channels=8,
+  feature_length=16,
+)
 
 
 @pytest.fixture(scope="session")
 def tiny_model():
   """A tiny FCDenseNet (stride 4, 16-d descriptors) and its variables, shared by tests."""
   import ddl_jax
+
   model = ddl_jax.FCDenseNet(**TINY)
   return model, ddl_jax.init_variables(model, seed=1)

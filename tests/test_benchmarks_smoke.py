@@ -1,4 +1,5 @@
 """Each benchmark script runs end to end with --tiny and writes the JSON it promises."""
+
 import json
 import os
 import subprocess
@@ -9,23 +10,28 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = {
-    "matching": ("results", "torch"),
-    "describe": ("results",),
-    "train_step": ("results",),
-    "matching_options": ("results",),
-    "pair_batching": ("results",),
+  "matching": ("results", "torch"),
+  "describe": ("results",),
+  "train_step": ("results",),
+  "matching_options": ("results",),
+  "pair_batching": ("results",),
 }
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
 def test_benchmark_tiny_run_writes_json(name, tmp_path):
   out = tmp_path / f"{name}.json"
-  scratch = tmp_path / "tmpdir"   # the script's TMPDIR: whatever it puts there it must remove
+  scratch = tmp_path / "tmpdir"  # the script's TMPDIR: whatever it puts there it must remove
   scratch.mkdir()
   env = {**os.environ, "TMPDIR": str(scratch)}
-  p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--tiny",
-                      "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT,
-                     env=env)
+  p = subprocess.run(
+    [sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--tiny", "--out", str(out)],
+    capture_output=True,
+    text=True,
+    timeout=300,
+    cwd=ROOT,
+    env=env,
+  )
   assert p.returncode == 0, p.stderr[-3000:]
   # (torch.compile's own cache, torchinductor_<user>, is shared by design and not the script's)
   left = [q.name for q in scratch.iterdir() if not q.name.startswith("torchinductor_")]
@@ -48,7 +54,7 @@ def test_benchmark_tiny_run_writes_json(name, tmp_path):
   if name == "matching_options":
     methods = {r["method"] for r in data["results"]}
     assert {"dense float32", "dense bfloat16", "coarse-to-fine float32"} <= methods
-  if name == "pair_batching":   # 6 frames, window 2, both ways: 2, 3, 4, 4, 3, 2 targets per frame
+  if name == "pair_batching":  # 6 frames, window 2, both ways: 2, 3, 4, 4, 3, 2 targets per frame
     fixed, bucketed = data["results"]
     assert fixed["pairs"] == bucketed["pairs"] == 18
     assert fixed["computed_pairs"] == 6 * 4 and bucketed["computed_pairs"] == 2 + 4 + 4 + 4 + 4 + 2

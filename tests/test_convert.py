@@ -1,26 +1,31 @@
 """Original PyTorch checkpoint import, Orbax round trip, CLI and bad checkpoints."""
+
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 import torch
+from conftest import nchw_to_nhwc
 
 import ddl_jax
 from ddl_jax.convert import CheckpointError, _torch_name_map
-from conftest import TINY, nchw_to_nhwc
-
 
 # `python -m ddl_jax.convert IN OUT` in an interpreter where torch cannot be imported
-NO_TORCH_CLI = ("import runpy, sys; sys.modules['torch'] = None; sys.argv[0] = 'convert'; "
-                "runpy.run_module('ddl_jax.convert', run_name='__main__')")
+NO_TORCH_CLI = (
+  "import runpy, sys; sys.modules['torch'] = None; sys.argv[0] = 'convert'; "
+  "runpy.run_module('ddl_jax.convert', run_name='__main__')"
+)
 
 
 def test_cli_convert_then_describe_reproduces_reference(parity_dir, tmp_path):
   out = tmp_path / "model"
-  r = subprocess.run([sys.executable, "-c", NO_TORCH_CLI,
-                      str(parity_dir / "fcdensenet_checkpoint.pt"), str(out)],
-                     capture_output=True, text=True, timeout=300)
+  r = subprocess.run(
+    [sys.executable, "-c", NO_TORCH_CLI, str(parity_dir / "fcdensenet_checkpoint.pt"), str(out)],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert r.returncode == 0, r.stderr  # torch is not needed
   assert "531,438 parameters" in r.stdout
   model, variables = ddl_jax.load_model(out)
@@ -28,9 +33,18 @@ def test_cli_convert_then_describe_reproduces_reference(parity_dir, tmp_path):
   desc = ddl_jax.describe(model, variables, io["input_uint8_nhwc"], batch_size=2)
   np.testing.assert_allclose(np.asarray(desc), nchw_to_nhwc(io["output_eval"]), atol=1e-5)
   # refuses to overwrite
-  r2 = subprocess.run([sys.executable, "-m", "ddl_jax.convert",
-                       str(parity_dir / "fcdensenet_checkpoint.pt"), str(out)],
-                      capture_output=True, text=True, timeout=300)
+  r2 = subprocess.run(
+    [
+      sys.executable,
+      "-m",
+      "ddl_jax.convert",
+      str(parity_dir / "fcdensenet_checkpoint.pt"),
+      str(out),
+    ],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert r2.returncode == 2 and "not an empty directory" in r2.stderr
 
 
@@ -50,15 +64,26 @@ def _to_torch_state(model, variables, prefix="module."):
 
 @pytest.mark.parametrize("prefix", ["module.", ""])
 def test_infers_any_architecture(tmp_path, prefix):
-  cfg = dict(down_blocks=(2, 1, 3), up_blocks=(1, 2, 2), bottleneck_layers=2, growth_rate=5,
-             first_conv_channels=6, feature_length=12)
+  cfg = dict(
+    down_blocks=(2, 1, 3),
+    up_blocks=(1, 2, 2),
+    bottleneck_layers=2,
+    growth_rate=5,
+    first_conv_channels=6,
+    feature_length=12,
+  )
   model = ddl_jax.FCDenseNet(**cfg)
   variables = ddl_jax.init_variables(model, seed=3)
   rng = np.random.default_rng(0)
-  variables = {"params": variables["params"],
-               "batch_stats": {k: {kk: v for kk, v in d.items()} for k, d in variables["batch_stats"].items()}}
+  variables = {
+    "params": variables["params"],
+    "batch_stats": {k: {kk: v for kk, v in d.items()} for k, d in variables["batch_stats"].items()},
+  }
   import jax
-  variables = jax.tree_util.tree_map(lambda a: a + rng.normal(0, 0.1, a.shape).astype(np.float32), variables)
+
+  variables = jax.tree_util.tree_map(
+    lambda a: a + rng.normal(0, 0.1, a.shape).astype(np.float32), variables
+  )
   path = tmp_path / "ck.pt"
   torch.save({"model": _to_torch_state(model, variables, prefix), "epoch": 1}, path)
   model2, v2 = ddl_jax.load_torch_checkpoint(path)
@@ -88,7 +113,9 @@ def test_bad_checkpoints(tmp_path, parity_dir):
   del missing["module.denseBlocksUp.2.layers.1.norm.running_var"]
   p = tmp_path / "missing_key.pt"
   torch.save({"model": missing}, p)
-  with pytest.raises(CheckpointError, match=r"missing keys \['denseBlocksUp.2.layers.1.norm.running_var'\]"):
+  with pytest.raises(
+    CheckpointError, match=r"missing keys \['denseBlocksUp.2.layers.1.norm.running_var'\]"
+  ):
     ddl_jax.load_torch_checkpoint(p)
   extra = dict(state, **{"module.extra.weight": torch.zeros(1)})
   torch.save({"model": extra}, p)
@@ -112,12 +139,14 @@ def test_save_load_round_trip(tmp_path, tiny_model):
   model2, v2 = ddl_jax.load_model(out)
   assert model2.config() == model.config()
   import jax
+
   for a, b in zip(jax.tree_util.tree_leaves(variables), jax.tree_util.tree_leaves(v2)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_shipped_model_loads_and_describes():
   from ddl_jax import pretrained
+
   assert "default" in pretrained.available()
   model, variables = ddl_jax.load_pretrained()
   assert model.config()["feature_length"] == 256 and ddl_jax.count_params(variables) == 531_438

@@ -1,4 +1,5 @@
 """Evaluation tasks end to end on a tiny synthetic sequence, with an oracle descriptor."""
+
 import json
 import subprocess
 import sys
@@ -16,13 +17,21 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def seq(tmp_path_factory):
-  return synthetic.generate_sequence(tmp_path_factory.mktemp("eval") / "s", seed=7, frames=6,
-                                     height=64, width=80, texture_scarcity=0.5, num_points=400)
+  return synthetic.generate_sequence(
+    tmp_path_factory.mktemp("eval") / "s",
+    seed=7,
+    frames=6,
+    height=64,
+    width=80,
+    texture_scarcity=0.5,
+    num_points=400,
+  )
 
 
 def test_pck_of_an_oracle_is_one(seq, tmp_path):
-  res = E.pck_task([seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
-                   interval=3)
+  res = E.pck_task(
+    [seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path, interval=3
+  )
   assert res["ddl"]["correspondences"] > 100
   assert res["ddl"]["pck@5"] == 1.0 and res["ddl"]["pck@20"] == 1.0
   assert (tmp_path / "heatmaps.png").is_file()
@@ -37,12 +46,22 @@ def test_pck_of_random_descriptors_is_low_and_sift_runs(seq, tmp_path):
 
   res = E.pck_task([seq], methods=["ddl", "sift"], model_spec=noise, workdir=None, interval=3)
   assert res["ddl"]["pck@5"] < 0.2
-  assert 0.0 <= res["sift"]["pck@5"] <= 1.0 and res["sift"]["correspondences"] == res["ddl"]["correspondences"]
+  assert (
+    0.0 <= res["sift"]["pck@5"] <= 1.0
+    and res["sift"]["correspondences"] == res["ddl"]["correspondences"]
+  )
 
 
 def test_flow_task_with_oracle(seq, tmp_path):
-  res = E.flow_task([seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
-                    gaps=(1, 2), num_sources=2, step=2)
+  res = E.flow_task(
+    [seq],
+    methods=["ddl"],
+    model_spec=oracle_describe_fn(seq),
+    workdir=tmp_path,
+    gaps=(1, 2),
+    num_sources=2,
+    step=2,
+  )
   m = res["ddl"]
   assert m["features"] > 500
   assert m["precision"] > 0.98 and m["putative_match_ratio"] > 0.8
@@ -51,8 +70,9 @@ def test_flow_task_with_oracle(seq, tmp_path):
 
 
 def test_sfm_task_registers_all_frames_with_oracle(seq, tmp_path):
-  res = E.sfm_task([seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
-                   window=5)
+  res = E.sfm_task(
+    [seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path, window=5
+  )
   r = res["ddl"]
   assert r["registered"] == r["total"] == 6
   assert r["points"] > 50 and r["distinct_images_per_track"] > 2
@@ -60,20 +80,47 @@ def test_sfm_task_registers_all_frames_with_oracle(seq, tmp_path):
   path = E.write_results(tmp_path, "sfm", res)
   payload = json.loads(path.read_text())
   assert payload["task"] == "sfm" and set(payload["methods"]["ddl"]) >= {
-      "registered", "total", "points", "track_length", "distinct_images_per_track", "rotation_error_deg"}
+    "registered",
+    "total",
+    "points",
+    "track_length",
+    "distinct_images_per_track",
+    "rotation_error_deg",
+  }
   assert "Registered views" in (tmp_path / "results.md").read_text()
 
 
 def test_eval_cli_bad_input_is_a_clear_error(tmp_path):
-  r = subprocess.run([sys.executable, str(ROOT / "eval.py"), f"--config={ROOT / 'configs' / 'eval.py'}",
-                      "--config.task=pck", f"--config.sequences={tmp_path / 'missing'}",
-                      "--config.methods=sift", f"--workdir={tmp_path / 'out'}"],
-                     capture_output=True, text=True, timeout=300)
+  r = subprocess.run(
+    [
+      sys.executable,
+      str(ROOT / "eval.py"),
+      f"--config={ROOT / 'configs' / 'eval.py'}",
+      "--config.task=pck",
+      f"--config.sequences={tmp_path / 'missing'}",
+      "--config.methods=sift",
+      f"--workdir={tmp_path / 'out'}",
+    ],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert r.returncode == 2 and "missing" in r.stderr and "error:" in r.stderr
   assert not (tmp_path / "out" / "results.json").exists()
-  r = subprocess.run([sys.executable, str(ROOT / "eval.py"), f"--config={ROOT / 'configs' / 'eval.py'}",
-                      "--config.task=flow", "--config.methods=sift", f"--config.sequences={tmp_path}",
-                      f"--workdir={tmp_path / 'out'}"], capture_output=True, text=True, timeout=300)
+  r = subprocess.run(
+    [
+      sys.executable,
+      str(ROOT / "eval.py"),
+      f"--config={ROOT / 'configs' / 'eval.py'}",
+      "--config.task=flow",
+      "--config.methods=sift",
+      f"--config.sequences={tmp_path}",
+      f"--workdir={tmp_path / 'out'}",
+    ],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert r.returncode == 2 and "do not apply to task 'flow'" in r.stderr
 
 
@@ -84,9 +131,11 @@ def test_unknown_model_spec(tmp_path):
 
 def test_model_spec_msgpack_written_by_save_pretrained(tmp_path):
   import jax
-  import ddl_jax
   from conftest import TINY
+
+  import ddl_jax
   from ddl_jax.pretrained import save_pretrained
+
   model = ddl_jax.FCDenseNet(**TINY)
   v = ddl_jax.init_variables(model, seed=4)
   f = save_pretrained(model, v, "run7", {"note": "test"}, directory=tmp_path)
@@ -104,14 +153,17 @@ def test_model_spec_msgpack_written_by_save_pretrained(tmp_path):
 def test_descriptor_tag_follows_the_weights_behind_a_name(tmp_path):
   """Re-running SfM after the weights behind a model name changed must not reuse old matches:
   the stage stamps name the model by spec + a digest of its variables."""
-  import ddl_jax
   from conftest import TINY
+
+  import ddl_jax
+
   model = ddl_jax.FCDenseNet(**TINY)
   v1, v2 = ddl_jax.init_variables(model, seed=1), ddl_jax.init_variables(model, seed=2)
   assert E.weights_digest(v1) == E.weights_digest(ddl_jax.init_variables(model, seed=1))
   assert E.weights_digest(v1) != E.weights_digest(v2)
   tags = []
   import shutil
+
   for v in (v1, v2, v1):
     shutil.rmtree(tmp_path / "m", ignore_errors=True)
     ddl_jax.save_model(tmp_path / "m", model, v)  # the same path, other weights
@@ -124,8 +176,10 @@ def test_descriptor_tag_follows_the_weights_behind_a_name(tmp_path):
 def test_shift_average_describe_fn_is_tagged_and_averaged(tmp_path):
   """shift_average=True: ddl_jax.describe's shift average, its own descriptor tag (so SfM stages
   rerun), and a clear error for a describe_fn callable, which it cannot wrap."""
-  import ddl_jax
   from conftest import TINY
+
+  import ddl_jax
+
   model = ddl_jax.FCDenseNet(**TINY)
   variables = ddl_jax.init_variables(model, seed=1)
   ddl_jax.save_model(tmp_path / "m", model, variables)
@@ -133,44 +187,65 @@ def test_shift_average_describe_fn_is_tagged_and_averaged(tmp_path):
   avg = E.describe_fns(["ddl"], str(tmp_path / "m"), shift_average=True)["ddl"]
   assert avg.descriptor_tag == plain.descriptor_tag + "+shift_average"
   img = np.random.default_rng(0).integers(0, 256, size=(1, 12, 16, 3), dtype=np.uint8)
-  np.testing.assert_allclose(np.asarray(avg(img)),
-                             np.asarray(ddl_jax.describe(model, variables, img, shift_average=True)), atol=1e-6)
+  np.testing.assert_allclose(
+    np.asarray(avg(img)),
+    np.asarray(ddl_jax.describe(model, variables, img, shift_average=True)),
+    atol=1e-6,
+  )
   with pytest.raises(E.EvalError, match="shift_average"):
     E.describe_fns(["ddl"], plain, shift_average=True)
 
 
 def test_sfm_task_ddl_window_is_ddl_only(seq, tmp_path):
   """ddl_window and bidirectional apply to the learned descriptor; the others keep `window`."""
-  E.sfm_task([seq], methods=["ddl", "sift"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
-             window=2, ddl_window=3, bidirectional=True)
-  params = {m: json.loads((tmp_path / "sfm" / Path(seq).name / m / "stats.json").read_text())["params"]
-            for m in ("ddl", "sift")}
+  E.sfm_task(
+    [seq],
+    methods=["ddl", "sift"],
+    model_spec=oracle_describe_fn(seq),
+    workdir=tmp_path,
+    window=2,
+    ddl_window=3,
+    bidirectional=True,
+  )
+  params = {
+    m: json.loads((tmp_path / "sfm" / Path(seq).name / m / "stats.json").read_text())["params"]
+    for m in ("ddl", "sift")
+  }
   assert params["ddl"]["window"] == 3 and params["sift"]["window"] == 2
   pairs = (tmp_path / "sfm" / Path(seq).name / "ddl" / "pairs.txt").read_text().splitlines()
-  n_fwd = sum(min(3, 5 - i) for i in range(5))   # 6 frames, every pair <= 3 apart
-  assert len(pairs) == 2 * n_fwd                  # bidirectional: each pair both ways (ddl only)
-  assert len((tmp_path / "sfm" / Path(seq).name / "sift" / "pairs.txt").read_text().splitlines()) == \
-      sum(min(2, 5 - i) for i in range(5))
+  n_fwd = sum(min(3, 5 - i) for i in range(5))  # 6 frames, every pair <= 3 apart
+  assert len(pairs) == 2 * n_fwd  # bidirectional: each pair both ways (ddl only)
+  assert len(
+    (tmp_path / "sfm" / Path(seq).name / "sift" / "pairs.txt").read_text().splitlines()
+  ) == sum(min(2, 5 - i) for i in range(5))
   with pytest.raises(E.EvalError, match="ddl_window"):
-    E.sfm_task([seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path,
-               ddl_window=-1)
+    E.sfm_task(
+      [seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path, ddl_window=-1
+    )
 
 
 def test_sfm_task_runs_colmap_sift_as_colmap_does(seq, tmp_path):
   """COLMAP's own baseline keeps COLMAP's pixel thresholds and at least its sequential overlap."""
   res = E.sfm_task([seq], methods=["colmap_sift", "sift"], workdir=tmp_path, window=3)
   from ddl_jax.sfm import mapping_info
-  for m in ("colmap_sift", "sift"):   # mapper runs as recorded (> 1: no model at seed 0, retried)
+
+  for m in ("colmap_sift", "sift"):  # mapper runs as recorded (> 1: no model at seed 0, retried)
     info = mapping_info(tmp_path / "sfm" / Path(seq).name / m)
     assert res[m]["mapping_attempts"] == info["attempts"] == info["seed_used"] + 1 <= 3
   assert "Mapper runs" in E.markdown_table("sfm", res)
-  p_colmap = json.loads((tmp_path / "sfm" / Path(seq).name / "colmap_sift" / "stats.json").read_text())["params"]
-  p_sift = json.loads((tmp_path / "sfm" / Path(seq).name / "sift" / "stats.json").read_text())["params"]
+  p_colmap = json.loads(
+    (tmp_path / "sfm" / Path(seq).name / "colmap_sift" / "stats.json").read_text()
+  )["params"]
+  p_sift = json.loads((tmp_path / "sfm" / Path(seq).name / "sift" / "stats.json").read_text())[
+    "params"
+  ]
   assert p_colmap["window"] == E.COLMAP_SEQUENTIAL_OVERLAP == 10
   assert p_colmap["threshold_scale"] == "colmap" and p_colmap["verification_options"] is None
   assert p_sift["window"] == 3 and p_sift["threshold_scale"] == "auto"
   assert p_sift["verification_options"]["ransac.max_error"] == pytest.approx(4.0 * 80 / 640)
-  assert p_colmap["mapping_retries"] == p_sift["mapping_retries"] == 2   # retried alike when no model
+  assert (
+    p_colmap["mapping_retries"] == p_sift["mapping_retries"] == 2
+  )  # retried alike when no model
   with pytest.raises(E.EvalError, match="mapping_retries"):
     E.sfm_task([seq], methods=["sift"], workdir=tmp_path, mapping_retries=-1)
 
@@ -178,8 +253,10 @@ def test_sfm_task_runs_colmap_sift_as_colmap_does(seq, tmp_path):
 def test_ensemble_describe_fn_concatenates_scaled_unit_descriptors(tmp_path):
   """'A+B': the two models' descriptors side by side / sqrt(2), so a response (dot product) is the
   mean of the two models' responses; tagged with both models; empty parts are an error."""
-  import ddl_jax
   from conftest import TINY
+
+  import ddl_jax
+
   model = ddl_jax.FCDenseNet(**TINY)
   va, vb = ddl_jax.init_variables(model, seed=1), ddl_jax.init_variables(model, seed=2)
   ddl_jax.save_model(tmp_path / "a", model, va)
@@ -193,7 +270,10 @@ def test_ensemble_describe_fn_concatenates_scaled_unit_descriptors(tmp_path):
   de = np.asarray(ens(img), np.float64)
   assert de.shape == da.shape[:-1] + (da.shape[-1] + db.shape[-1],)
   np.testing.assert_allclose(np.linalg.norm(de, axis=-1), 1.0, atol=1e-5)
-  resp = lambda d: np.einsum("hwc,c->hw", d[1], d[0, 5, 7])   # frame 1's responses to one pixel of frame 0
+
+  def resp(d):  # frame 1's responses to one pixel of frame 0
+    return np.einsum("hwc,c->hw", d[1], d[0, 5, 7])
+
   np.testing.assert_allclose(resp(de), 0.5 * (resp(da) + resp(db)), atol=1e-5)
   with pytest.raises(E.EvalError, match="empty part"):
     E.describe_fns(["ddl"], f"{tmp_path / 'a'}+")

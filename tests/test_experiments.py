@@ -1,15 +1,16 @@
 """Numerical helpers of the experiment scripts (experiments/ is not a package)."""
+
 import sys
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-from match_lag import _rim_accumulate, fit_bias  # noqa: E402
-import plot_dev_rotation as pdr  # noqa: E402
-from rim_share import rim_shares  # noqa: E402
-import full_fov  # noqa: E402
 import acceptance_table  # noqa: E402
+import full_fov  # noqa: E402
+import plot_dev_rotation as pdr  # noqa: E402
+from match_lag import _rim_accumulate, fit_bias  # noqa: E402
+from rim_share import rim_shares  # noqa: E402
 
 
 def test_fit_bias_recovers_a_lag_a_radial_pull_and_an_offset():
@@ -18,11 +19,16 @@ def test_fit_bias_recovers_a_lag_a_radial_pull_and_an_offset():
   pts = rng.uniform([0, 0], [w, h], size=(4000, 2))
   flow = rng.normal(size=(4000, 2)) * 6.0
   unit = flow / np.linalg.norm(flow, axis=1, keepdims=True)
-  err = -0.2 * unit - 0.003 * (pts - [w / 2, h / 2]) + [0.05, -0.04] + rng.normal(size=(4000, 2)) * 0.5
+  err = (
+    -0.2 * unit - 0.003 * (pts - [w / 2, h / 2]) + [0.05, -0.04] + rng.normal(size=(4000, 2)) * 0.5
+  )
   f = fit_bias(err, flow, pts, (h, w))
   assert f["n"] == 4000
-  np.testing.assert_allclose([f["lag"], f["radial"], f["cx"], f["cy"]], [-0.2, -0.003, 0.05, -0.04],
-                             atol=4 * max(f["lag_se"], 0.01))
+  np.testing.assert_allclose(
+    [f["lag"], f["radial"], f["cx"], f["cy"]],
+    [-0.2, -0.003, 0.05, -0.04],
+    atol=4 * max(f["lag_se"], 0.01),
+  )
   assert 4 * f["lag_se"] < 0.1 and f["radial_se"] < 0.001
   # independent errors: no lag, no pull
   g = fit_bias(rng.normal(size=(4000, 2)) * 0.5, flow, pts, (h, w))
@@ -37,9 +43,9 @@ def test_rim_bins_sum_each_match_into_one_bin():
   acc = {}
   edges = [0.0, 6.0, 20.0]
   _rim_accumulate(acc, edges, dist, along, ok)
-  _rim_accumulate(acc, edges, dist[:100], along[:100], ok[:100])   # a second pair adds to the sums
+  _rim_accumulate(acc, edges, dist[:100], along[:100], ok[:100])  # a second pair adds to the sums
   d2, a2, ok2 = np.r_[dist, dist[:100]], np.r_[along, along[:100]], np.r_[ok, ok[:100]]
-  for lo, hi in [(0, 6), (6, 20), (20, np.inf)]:   # the last bin is open
+  for lo, hi in [(0, 6), (6, 20), (20, np.inf)]:  # the last bin is open
     inb = (d2 >= lo) & (d2 < hi)
     n, s1, s2, n_all, n_bad = acc[float(lo)]
     assert (n, n_all, n_bad) == ((inb & ok2).sum(), inb.sum(), (inb & ~ok2).sum())
@@ -49,6 +55,7 @@ def test_rim_bins_sum_each_match_into_one_bin():
 
 def test_plot_dev_rotation_reads_runs_and_places_dots_on_log_axes(tmp_path):
   import json
+
   assert pdr.parse_seeds("6000-6002,6010") == [6000, 6001, 6002, 6010]
   # two roots for one run: the first pattern with a stats.json wins; a None error is skipped
   for root, seed, err in [("a", 1, 2.0), ("b", 1, 9.0), ("b", 2, 0.5), ("a", 3, None)]:
@@ -58,8 +65,9 @@ def test_plot_dev_rotation_reads_runs_and_places_dots_on_log_axes(tmp_path):
   pats = [str(tmp_path / r / "sfm{seed}" / "run") for r in ("a", "b")]
   assert pdr.read_errors(pats, [1, 2, 3, 4]) == {1: 2.0, 2: 0.5}
   # log axis: ends at lo / hi, a decade per equal distance, clipped outside
-  np.testing.assert_array_equal(pdr.log_position([0.1, 1.0, 10.0, 100.0, 0.01], 0.1, 10.0, 0, 200),
-                                [0, 100, 200, 200, 0])
+  np.testing.assert_array_equal(
+    pdr.log_position([0.1, 1.0, 10.0, 100.0, 0.01], 0.1, 10.0, 0, 200), [0, 100, 200, 200, 0]
+  )
   # off-tick values, so that no grid line passes through the checked pixels
   img = pdr.draw({"ref": {1: 3.0, 2: 0.7}, "base": {1: 1.5, 2: 1.5}}, [1, 2])
   h, w = img.shape[:2]
@@ -67,10 +75,10 @@ def test_plot_dev_rotation_reads_runs_and_places_dots_on_log_axes(tmp_path):
   lx1 = lx0 + (bottom - top)
   x = pdr.log_position(1.5, pdr.LO, pdr.HI, lx0, lx1)
   y = pdr.log_position(3.0, pdr.LO, pdr.HI, bottom, top)
-  assert (img[y, x] == 0).all()              # the reference's dot for seed 1, black
-  assert (img[y, x + 12] == 255).all()       # and nothing next to it
+  assert (img[y, x] == 0).all()  # the reference's dot for seed 1, black
+  assert (img[y, x + 12] == 255).all()  # and nothing next to it
   y2 = pdr.log_position(0.7, pdr.LO, pdr.HI, bottom, top)
-  assert (img[y2, x] == 0).all()             # seed 2's dot, below the diagonal
+  assert (img[y2, x] == 0).all()  # seed 2's dot, below the diagonal
   assert (img[y2, x - 12] == 255).all()
 
 
@@ -82,46 +90,66 @@ def test_device_train_script_quick_run_exports_a_loadable_model(tmp_path):
   import json
   import os
   import subprocess
+
   root = Path(__file__).resolve().parents[1]
   out = tmp_path / "out"
-  base = dict(os.environ, QUICK="1", OUT=str(out), RUN=str(tmp_path / "run"), PY=sys.executable,
-              WHEELS="")
+  base = dict(
+    os.environ, QUICK="1", OUT=str(out), RUN=str(tmp_path / "run"), PY=sys.executable, WHEELS=""
+  )
   script = ["bash", str(root / "experiments" / "device_train.sh")]
-  r = subprocess.run(script, env=dict(base, QUICK_BUDGET="300", EXTRA="--config.eval_every=100000"),
-                     capture_output=True, text=True, timeout=400)
+  r = subprocess.run(
+    script,
+    env=dict(base, QUICK_BUDGET="300", EXTRA="--config.eval_every=100000"),
+    capture_output=True,
+    text=True,
+    timeout=400,
+  )
   assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
   assert "train rc=0" in (out / "device.txt").read_text()
   assert "2 training, 1 validation sequences" in (out / "render.log").read_text()
   from ddl_jax.evaluation import load_any_model
   from ddl_jax.train import load_checkpoint_variables
+
   model, v = load_any_model(str(out / "device_quick.msgpack"))
   _, ref = load_checkpoint_variables(tmp_path / "run" / "w", step=8)
-  np.testing.assert_array_equal(np.asarray(v["params"]["finalconv"]["kernel"]),
-                                np.asarray(ref["params"]["finalconv"]["kernel"]))
+  np.testing.assert_array_equal(
+    np.asarray(v["params"]["finalconv"]["kernel"]), np.asarray(ref["params"]["finalconv"]["kernel"])
+  )
   meta = json.loads((out / "device_quick.json").read_text())
   assert "device_train.sh" in meta["machine"] and meta["training_config"]["data"]["batch_size"] == 2
   (out / "device_quick.msgpack").unlink()
   # resuming towards 100000 steps: always stopped by the 5 s budget, the step-8 checkpoint exported
-  r = subprocess.run(script, env=dict(base, QUICK_BUDGET="5", EXTRA="--config.num_steps=100000"),
-                     capture_output=True, text=True, timeout=400)
+  r = subprocess.run(
+    script,
+    env=dict(base, QUICK_BUDGET="5", EXTRA="--config.num_steps=100000"),
+    capture_output=True,
+    text=True,
+    timeout=400,
+  )
   assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
   assert "train rc=124" in (out / "device.txt").read_text()
   _, v2 = load_any_model(str(out / "device_quick.msgpack"))
-  np.testing.assert_array_equal(np.asarray(v2["params"]["finalconv"]["kernel"]),
-                                np.asarray(ref["params"]["finalconv"]["kernel"]))
+  np.testing.assert_array_equal(
+    np.asarray(v2["params"]["finalconv"]["kernel"]),
+    np.asarray(ref["params"]["finalconv"]["kernel"]),
+  )
 
 
 def test_rim_shares_against_brute_force_distances(tmp_path):
   from data_helpers import make_sequence
+
   from ddl_jax.data.colmap import load_sequence
   from ddl_jax.data.pairs import common_points
+
   gt = make_sequence(tmp_path, n_frames=5, n_points=60, seed=3)
   seq = load_sequence(gt["dir"])
   edges = [0.0, 5.0, 12.0]
   corr, area, n = rim_shares([seq], (1, 2), edges)
   out = np.argwhere(seq.mask == 0)
+
   def exact(yx):  # distance to the nearest outside pixel, from the definition
     return np.sqrt(((yx[:, None, :] - out[None, :, :]) ** 2).sum(-1)).min(1)
+
   inside = np.argwhere(seq.mask > 0)
   d_area = exact(inside)
   d_corr = []
@@ -141,7 +169,9 @@ def test_rim_shares_against_brute_force_distances(tmp_path):
 
 def test_full_fov_folders_differ_only_outside_the_usual_view(tmp_path):
   import cv2
+
   from ddl_jax.data.synthetic import camera, render
+
   h, w = 32, 40
   full = tmp_path / "fullfov_seed1"
   (full / "images").mkdir(parents=True)
@@ -195,13 +225,17 @@ def test_lag_corrected_refine_moves_targets_along_the_motion_and_rounds():
 
   sub = np.array([[10.3, 20.0], [50.0, 40.4], [0.2, 0.1]], np.float32)
   src = np.array([[5, 20], [50, 45], [3, 4]])
-  corrected = lag_corrected_refine(lambda *a: sub, lag=-0.6, radial=0.0)(None, np.zeros((64, 80, 1)), src, None)
+  corrected = lag_corrected_refine(lambda *a: sub, lag=-0.6, radial=0.0)(
+    None, np.zeros((64, 80, 1)), src, None
+  )
   # +0.6 px along (sub - source): (10.9, 20) -> (11, 20); (50, 39.8) -> (50, 40); the third is clipped at 0
   np.testing.assert_array_equal(corrected, [[11, 20], [50, 40], [0, 0]])
   assert corrected.dtype == np.float32
   # a radial term only, radial = -0.02: + 0.02 * (sub - centre (40, 32)):
   # (10.3, 20) -> (9.706, 19.76) -> (10, 20); (50, 40.4) -> (50.2, 40.568) -> (50, 41)
-  radial = lag_corrected_refine(lambda *a: sub, lag=0.0, radial=-0.02)(None, np.zeros((64, 80, 1)), src, None)
+  radial = lag_corrected_refine(lambda *a: sub, lag=0.0, radial=-0.02)(
+    None, np.zeros((64, 80, 1)), src, None
+  )
   np.testing.assert_array_equal(radial[:2], [[10, 20], [50, 41]])
 
 
@@ -213,18 +247,28 @@ def test_acceptance_table_judges_each_criterion_per_seed(tmp_path):
 
   def write(seed, pck, ms, views, pts, rot, attempts=1):
     d = tmp_path / f"seed{seed}"
-    res = {"pck": {"ddl": {"pck@5": pck[0]}, "sift": {"pck@5": pck[1]}, "dense_sift": {"pck@5": 0.3}},
-           "flow": {"ddl": {"matching_score": ms[0]}, "dense_sift": {"matching_score": ms[1]}},
-           "sfm": {"ddl": {"registered": views[0], "points": pts[0], "rotation_error_deg": rot[0],
-                           "mapping_attempts": attempts},
-                   "sift": {"registered": 20, "points": 2000, "rotation_error_deg": rot[1]},
-                   "colmap_sift": {"registered": views[1], "points": pts[1]}}}
+    res = {
+      "pck": {"ddl": {"pck@5": pck[0]}, "sift": {"pck@5": pck[1]}, "dense_sift": {"pck@5": 0.3}},
+      "flow": {"ddl": {"matching_score": ms[0]}, "dense_sift": {"matching_score": ms[1]}},
+      "sfm": {
+        "ddl": {
+          "registered": views[0],
+          "points": pts[0],
+          "rotation_error_deg": rot[0],
+          "mapping_attempts": attempts,
+        },
+        "sift": {"registered": 20, "points": 2000, "rotation_error_deg": rot[1]},
+        "colmap_sift": {"registered": views[1], "points": pts[1]},
+      },
+    }
     for task, methods in res.items():
       (d / task).mkdir(parents=True)
       (d / task / "results.json").write_text(json.dumps({"task": task, "methods": methods}))
 
-  write(1, (0.45, 0.30), (0.7, 0.6), (20, 14), (1000, 200), (0.5, 1.0), attempts=2)   # met, but PCK exactly 1.5x
-  write(2, (0.40, 0.30), (0.6, 0.7), (0, 14), (0, 300), (None, 1.0))                   # no model
+  write(
+    1, (0.45, 0.30), (0.7, 0.6), (20, 14), (1000, 200), (0.5, 1.0), attempts=2
+  )  # met, but PCK exactly 1.5x
+  write(2, (0.40, 0.30), (0.6, 0.7), (0, 14), (0, 300), (None, 1.0))  # no model
   t = acceptance_table.table(tmp_path, [1, 2])
   rows = {r.split(" | ")[0].lstrip("| "): r for r in t.splitlines()[2:]}
   assert "seed 1 (mapper retried)" in t.splitlines()[0] and "seed 2 |" in t.splitlines()[0]
@@ -232,8 +276,12 @@ def test_acceptance_table_judges_each_criterion_per_seed(tmp_path):
   assert "45.0 vs 30.0 % (1.5x) |" in t and "40.0 vs 30.0 % (1.3x) **x**" in t
   assert rows["matching score (flow) above dense SIFT"].endswith("| 1 of 2 |")
   assert rows["registers >= as many views as COLMAP SIFT"].endswith("| 1 of 2 |")
-  assert rows[">= 5x COLMAP SIFT's sparse points"].endswith("| 1 of 2 |")    # 1000 = 5 x 200: met
+  assert rows[">= 5x COLMAP SIFT's sparse points"].endswith("| 1 of 2 |")  # 1000 = 5 x 200: met
   rot = rows["rotation error no worse than SIFT's (deg)"]
-  assert "0.50 vs 1.00 (COLMAP SIFT: 14 views)" in rot and "no model vs 1.00" in rot and rot.endswith("| 1 of 2 |")
+  assert (
+    "0.50 vs 1.00 (COLMAP SIFT: 14 views)" in rot
+    and "no model vs 1.00" in rot
+    and rot.endswith("| 1 of 2 |")
+  )
   with pytest.raises(SystemExit, match="seed3"):
     acceptance_table.table(tmp_path, [1, 3])

@@ -1,12 +1,13 @@
 """RR loss parity with the original, float64 re-derivations and properties of every loss."""
-import numpy as np
-import pytest
+
 import jax
 import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import nchw_to_nhwc, to_2d
 
 import ddl_jax
 from ddl_jax import losses as L
-from conftest import nchw_to_nhwc, to_2d
 
 
 @pytest.fixture(scope="module")
@@ -15,8 +16,14 @@ def rr_ref(parity_dir):
   src = nchw_to_nhwc(r["src_map"])
   tgt = nchw_to_nhwc(r["tgt_map"])
   w = src.shape[2]
-  return dict(r=r, src=src, tgt=tgt, ps=to_2d(r["src_1d_locations"], w),
-              pt=to_2d(r["tgt_1d_locations"], w), mask=r["boundaries"][:, 0])
+  return dict(
+    r=r,
+    src=src,
+    tgt=tgt,
+    ps=to_2d(r["src_1d_locations"], w),
+    pt=to_2d(r["tgt_1d_locations"], w),
+    mask=r["boundaries"][:, 0],
+  )
 
 
 def test_response_map_parity(rr_ref):
@@ -32,15 +39,22 @@ def test_rr_loss_and_gradient_parity(rr_ref):
   loss = ddl_jax.relative_response_loss(rr_ref["src"], rr_ref["tgt"], *args)
   np.testing.assert_allclose(float(loss), float(r["loss"]), rtol=1e-5)
   g_src, g_tgt = jax.grad(lambda a, b: L.relative_response_loss.core(a, b, *args), argnums=(0, 1))(
-      jnp.asarray(rr_ref["src"]), jnp.asarray(rr_ref["tgt"]))
+    jnp.asarray(rr_ref["src"]), jnp.asarray(rr_ref["tgt"])
+  )
   np.testing.assert_allclose(np.asarray(g_src), nchw_to_nhwc(r["grad_src_map"]), atol=1e-5)
   np.testing.assert_allclose(np.asarray(g_tgt), nchw_to_nhwc(r["grad_tgt_map"]), atol=1e-5)
   # the image mask sampled at targets equals passing the per-sample weights directly
-  m = rr_ref["mask"][np.arange(2)[:, None], rr_ref["pt"][..., 1].astype(int), rr_ref["pt"][..., 0].astype(int)]
+  m = rr_ref["mask"][
+    np.arange(2)[:, None], rr_ref["pt"][..., 1].astype(int), rr_ref["pt"][..., 0].astype(int)
+  ]
   assert m.sum() == 15
-  np.testing.assert_allclose(float(ddl_jax.relative_response_loss(rr_ref["src"], rr_ref["tgt"],
-                                                                   rr_ref["ps"], rr_ref["pt"], m)),
-                             float(loss), rtol=1e-6)
+  np.testing.assert_allclose(
+    float(
+      ddl_jax.relative_response_loss(rr_ref["src"], rr_ref["tgt"], rr_ref["ps"], rr_ref["pt"], m)
+    ),
+    float(loss),
+    rtol=1e-6,
+  )
 
 
 def test_matching_accuracy_parity(rr_ref):
@@ -51,13 +65,16 @@ def test_matching_accuracy_parity(rr_ref):
 
 # ------------------------------------------------------------------ float64 re-derivations
 
+
 def _random_pair(seed=0, b=2, h=12, w=16, c=8, s=6):
   rng = np.random.default_rng(seed)
   src = rng.standard_normal((b, h, w, c))
   src /= np.linalg.norm(src, axis=-1, keepdims=True)
   tgt = np.roll(src, (1, 2), axis=(1, 2)) + 0.3 * rng.standard_normal((b, h, w, c))
   tgt /= np.linalg.norm(tgt, axis=-1, keepdims=True)
-  ps = np.stack([rng.integers(0, w - 2, (b, s)), rng.integers(0, h - 1, (b, s))], -1).astype(np.float32)
+  ps = np.stack([rng.integers(0, w - 2, (b, s)), rng.integers(0, h - 1, (b, s))], -1).astype(
+    np.float32
+  )
   pt = ps + np.array([2, 1], np.float32)
   mask = (rng.random((b, s)) > 0.3).astype(np.float32)
   return src.astype(np.float32), tgt.astype(np.float32), ps, pt, mask
@@ -101,7 +118,7 @@ def _np_softmax_bce(src, tgt, ps, pt, scale=20.0, sigma=5.0):
   p /= p.sum(-1, keepdims=True)
   ys, xs = np.mgrid[0:h, 0:w]
   d2 = (xs.reshape(-1) - pt[..., :1]) ** 2 + (ys.reshape(-1) - pt[..., 1:]) ** 2
-  g = np.exp(-d2 / (2 * sigma ** 2))
+  g = np.exp(-d2 / (2 * sigma**2))
   g /= g.sum(-1, keepdims=True)
   return -(g * np.log(p) + (1 - g) * np.log1p(-p)).sum(-1)
 
@@ -110,7 +127,10 @@ def _np_hardest(src, tgt, ps, pt, pos_margin=0.1, neg_margin=1.4, diameter=10.0)
   h, w = src.shape[1:3]
   heat = _np_heat(src, tgt, ps)
   idx = (pt[..., 0] + pt[..., 1] * w).astype(int)
-  dist = lambda c: np.sqrt(np.maximum(2 - 2 * c, 0) + 1e-8)
+
+  def dist(c):
+    return np.sqrt(np.maximum(2 - 2 * c, 0) + 1e-8)
+
   d_pos = dist(np.take_along_axis(heat, idx[..., None], -1)[..., 0])
   ys, xs = np.mgrid[0:h, 0:w]
   d2 = (xs.reshape(-1) - pt[..., :1]) ** 2 + (ys.reshape(-1) - pt[..., 1:]) ** 2
@@ -124,26 +144,39 @@ def _np_contrastive(src, tgt, ps, pt, m, pos_margin=0.1, neg_margin=1.4, neg_rad
   ft = tgt.astype(np.float64)[np.arange(b)[:, None], pt[..., 1].astype(int), pt[..., 0].astype(int)]
   d = np.sqrt(np.maximum(2 - 2 * np.einsum("bic,bjc->bij", fs, ft), 0) + 1e-8)
   pos = np.maximum(np.diagonal(d, axis1=1, axis2=2) - pos_margin, 0) ** 2
-  far = ((pt[:, :, None] - pt[:, None, :]) ** 2).sum(-1) > neg_radius ** 2
+  far = ((pt[:, :, None] - pt[:, None, :]) ** 2).sum(-1) > neg_radius**2
   nw = far * m[:, None, :]
   neg = (nw * np.maximum(neg_margin - d, 0) ** 2).sum(-1) / np.maximum(nw.sum(-1), 1)
   return pos + neg
 
 
-@pytest.mark.parametrize("name", ["rr", "softargmax", "softmax_bce", "softargmax_bce",
-                                  "rr_softargmax", "contrastive", "hardest_contrastive"])
+@pytest.mark.parametrize(
+  "name",
+  [
+    "rr",
+    "softargmax",
+    "softmax_bce",
+    "softargmax_bce",
+    "rr_softargmax",
+    "contrastive",
+    "hardest_contrastive",
+  ],
+)
 def test_loss_matches_float64_numpy(name):
   src, tgt, ps, pt, m = _random_pair()
   ref = {
-      "rr": lambda: _np_rr(src, tgt, ps, pt, m),
-      "softargmax": lambda: _np_reduce(_np_softargmax_dist(src, tgt, ps, pt), m),
-      "softmax_bce": lambda: _np_reduce(_np_softmax_bce(src, tgt, ps, pt), m),
-      "softargmax_bce": lambda: _np_reduce(_np_softargmax_dist(src, tgt, ps, pt), m) +
-                                _np_reduce(_np_softmax_bce(src, tgt, ps, pt), m),
-      "rr_softargmax": lambda: _np_rr(src, tgt, ps, pt, m) +
-                               0.1 * _np_reduce(_np_softargmax_dist(src, tgt, ps, pt), m),
-      "contrastive": lambda: _np_reduce(_np_contrastive(src, tgt, ps, pt, m), m),
-      "hardest_contrastive": lambda: _np_reduce(_np_hardest(src, tgt, ps, pt), m),
+    "rr": lambda: _np_rr(src, tgt, ps, pt, m),
+    "softargmax": lambda: _np_reduce(_np_softargmax_dist(src, tgt, ps, pt), m),
+    "softmax_bce": lambda: _np_reduce(_np_softmax_bce(src, tgt, ps, pt), m),
+    "softargmax_bce": lambda: (
+      _np_reduce(_np_softargmax_dist(src, tgt, ps, pt), m)
+      + _np_reduce(_np_softmax_bce(src, tgt, ps, pt), m)
+    ),
+    "rr_softargmax": lambda: (
+      _np_rr(src, tgt, ps, pt, m) + 0.1 * _np_reduce(_np_softargmax_dist(src, tgt, ps, pt), m)
+    ),
+    "contrastive": lambda: _np_reduce(_np_contrastive(src, tgt, ps, pt, m), m),
+    "hardest_contrastive": lambda: _np_reduce(_np_hardest(src, tgt, ps, pt), m),
   }[name]()
   got = float(ddl_jax.LOSSES[name](src, tgt, ps, pt, m))
   np.testing.assert_allclose(got, ref, rtol=2e-5, atol=1e-6)
@@ -154,8 +187,11 @@ def test_jit_equals_eager(name):
   src, tgt, ps, pt, m = _random_pair(seed=3)
   jitted = float(ddl_jax.LOSSES[name](src, tgt, ps, pt, m))
   with jax.disable_jit():
-    eager = float(ddl_jax.LOSSES[name].core(jnp.asarray(src), jnp.asarray(tgt), jnp.asarray(ps),
-                                            jnp.asarray(pt), jnp.asarray(m)))
+    eager = float(
+      ddl_jax.LOSSES[name].core(
+        jnp.asarray(src), jnp.asarray(tgt), jnp.asarray(ps), jnp.asarray(pt), jnp.asarray(m)
+      )
+    )
   np.testing.assert_allclose(jitted, eager, rtol=1e-5, atol=1e-6)
 
 
@@ -164,8 +200,9 @@ def test_minimum_at_true_match_and_gradient_sign(name):
   """Identical maps: the true target gives a lower loss than a shifted one, and moving the
   target descriptor towards the source descriptor lowers the loss (negative derivative)."""
   rng = np.random.default_rng(1)
-  b, h, w, c, s = 1, 16, 16, 8, 4
+  b, h, w, c = 1, 16, 16, 8
   import cv2  # smooth maps, so every heatmap decays smoothly around its match
+
   src = rng.standard_normal((b, h, w, c)).astype(np.float32)
   src = np.stack([cv2.GaussianBlur(src[0], (0, 0), 1.5, borderType=cv2.BORDER_REFLECT)])
   src /= np.linalg.norm(src, axis=-1, keepdims=True)
@@ -218,5 +255,6 @@ def test_symmetric_loss_averages_both_directions():
   src, tgt, ps, pt, m = _random_pair(seed=2)
   f = ddl_jax.relative_response_loss
   sym = float(ddl_jax.symmetric_loss(f, src, tgt, ps, pt, m))
-  np.testing.assert_allclose(sym, 0.5 * (float(f(src, tgt, ps, pt, m)) + float(f(tgt, src, pt, ps, m))),
-                             rtol=1e-6)
+  np.testing.assert_allclose(
+    sym, 0.5 * (float(f(src, tgt, ps, pt, m)) + float(f(tgt, src, pt, ps, m))), rtol=1e-6
+  )

@@ -1,10 +1,11 @@
 """Dense matching: exact parity with the original cross-check matcher, invariances, errors."""
+
 import numpy as np
 import pytest
+from conftest import to_2d
 
 import ddl_jax
 from ddl_jax.matching import query_bucket
-from conftest import to_2d
 
 
 @pytest.fixture(scope="module")
@@ -23,12 +24,19 @@ def test_parity_kept_queries_and_targets(ref):
   np.testing.assert_array_equal(kept, m["valid_source_keypoint_indexes"])
   np.testing.assert_array_equal(out["points_b"][kept], m["valid_detected_target_2d_locations"])
   w = f1.shape[1]
-  np.testing.assert_array_equal(out["points_b"][:, 0] + out["points_b"][:, 1] * w, m["forward_argmax_1d"])
-  np.testing.assert_array_equal(out["points_a_back"][:, 0] + out["points_a_back"][:, 1] * w,
-                                m["backward_argmax_1d"])
+  np.testing.assert_array_equal(
+    out["points_b"][:, 0] + out["points_b"][:, 1] * w, m["forward_argmax_1d"]
+  )
+  np.testing.assert_array_equal(
+    out["points_a_back"][:, 0] + out["points_a_back"][:, 1] * w, m["backward_argmax_1d"]
+  )
   np.testing.assert_allclose(out["cycle_error"], m["cross_check_distances"], atol=1e-6)
   # score is the raw similarity at the forward match
-  sim = np.einsum("nc,nc->n", f1.reshape(-1, 32)[m["keypoints_1d"]], ref[2].reshape(-1, 32)[m["forward_argmax_1d"]])
+  sim = np.einsum(
+    "nc,nc->n",
+    f1.reshape(-1, 32)[m["keypoints_1d"]],
+    ref[2].reshape(-1, 32)[m["forward_argmax_1d"]],
+  )
   np.testing.assert_allclose(out["score"], sim, atol=1e-5)
 
 
@@ -120,8 +128,8 @@ def test_bad_inputs(ref):
 def _quadratic_maps(h, w, x0, y0):
   """desc_b (H, W, 5) and a query whose responses are -(x - x0)^2 - (y - y0)^2 + 100."""
   ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-  desc_b = np.stack([np.ones_like(xs), xs, ys, xs ** 2, ys ** 2], -1)
-  q = np.array([100.0 - x0 ** 2 - y0 ** 2, 2 * x0, 2 * y0, -1.0, -1.0])
+  desc_b = np.stack([np.ones_like(xs), xs, ys, xs**2, ys**2], -1)
+  q = np.array([100.0 - x0**2 - y0**2, 2 * x0, 2 * y0, -1.0, -1.0])
   desc_a = np.zeros((h, w, 5))
   desc_a[2, 3] = q
   return desc_a.astype(np.float32), desc_b.astype(np.float32)
@@ -130,6 +138,7 @@ def _quadratic_maps(h, w, x0, y0):
 @pytest.mark.parametrize("x0,y0", [(7.3, 4.8), (6.55, 5.0), (10.0, 3.45)])
 def test_refine_subpixel_recovers_a_quadratic_peak(x0, y0):
   from ddl_jax.matching import refine_subpixel
+
   desc_a, desc_b = _quadratic_maps(12, 16, x0, y0)
   pa = np.array([[3, 2]])
   pb = np.array([[int(np.floor(x0 + 0.5)), int(np.floor(y0 + 0.5))]])  # the integer arg-max
@@ -140,6 +149,7 @@ def test_refine_subpixel_recovers_a_quadratic_peak(x0, y0):
 
 def test_refine_subpixel_leaves_borders_and_flat_responses():
   from ddl_jax.matching import refine_subpixel
+
   desc_a, desc_b = _quadratic_maps(12, 16, 0.3, 5.2)
   ref = refine_subpixel(desc_a, desc_b, [[3, 2]], [[0, 5]])  # x at the border: no x offset
   np.testing.assert_allclose(ref, [[0.0, 5.2]], atol=1e-3)
@@ -154,7 +164,9 @@ def test_refine_subpixel_leaves_borders_and_flat_responses():
 
 def test_refine_subpixel_same_on_device_arrays():
   import jax.numpy as jnp
+
   from ddl_jax.matching import refine_subpixel
+
   desc_a, desc_b = _quadratic_maps(12, 16, 7.3, 4.8)
   ref = refine_subpixel(desc_a, desc_b, [[3, 2]], [[7, 5]])
   dev = refine_subpixel(jnp.asarray(desc_a), jnp.asarray(desc_b), [[3, 2]], [[7, 5]])

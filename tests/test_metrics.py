@@ -1,4 +1,5 @@
 """PCK and flow metrics against independent formulas."""
+
 import numpy as np
 
 from ddl_jax import metrics

@@ -1,12 +1,13 @@
 """FC-DenseNet: parity with the original implementation, shapes, errors, describe()."""
-import numpy as np
-import pytest
+
 import jax
 import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY, nchw_to_nhwc
 
 import ddl_jax
 from ddl_jax.model import FCDenseNet, preprocess
-from conftest import TINY, nchw_to_nhwc
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,9 @@ def test_preprocess_matches_reference(original):
 
 def test_eval_forward_parity(original):
   model, variables, io = original
-  out = jax.jit(lambda v, x: model.apply(v, x, train=False))(variables, preprocess(io["input_uint8_nhwc"]))
+  out = jax.jit(lambda v, x: model.apply(v, x, train=False))(
+    variables, preprocess(io["input_uint8_nhwc"])
+  )
   ref = nchw_to_nhwc(io["output_eval"])
   assert out.shape == (2, 32, 64, 256)
   np.testing.assert_allclose(np.asarray(out), ref, atol=1e-5, rtol=0)
@@ -50,6 +53,7 @@ def test_train_forward_and_bn_update_parity(original, parity_dir):
   np.testing.assert_allclose(np.asarray(out), nchw_to_nhwc(io["output_train"]), atol=1e-5, rtol=0)
   after = np.load(parity_dir / "fcdensenet_bn_after_train.npz")
   from ddl_jax.convert import _torch_name_map
+
   checked = 0
   for fpath, tkey in _torch_name_map(model.config()).items():
     if fpath[0] != "batch_stats":
@@ -57,8 +61,9 @@ def test_train_forward_and_bn_update_parity(original, parity_dir):
     node = updated["batch_stats"]
     for p in fpath[1:]:
       node = node[p]
-    np.testing.assert_allclose(np.asarray(node), after["module." + tkey], atol=1e-5, rtol=1e-5,
-                               err_msg=tkey)
+    np.testing.assert_allclose(
+      np.asarray(node), after["module." + tkey], atol=1e-5, rtol=1e-5, err_msg=tkey
+    )
     checked += 1
   assert checked == 78  # 39 BatchNorms x (running_mean, running_var)
   # eval and train differ a lot, so a mix-up could not pass the two checks above
@@ -112,14 +117,14 @@ def test_describe_shift_average_is_the_mean_of_the_realigned_shifted_runs(tiny_m
   ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
   total = np.zeros(got.shape, np.float64)
   for dx, dy in ddl_jax.model.SHIFTS:
-    d = np.asarray(ddl_jax.describe(model, variables, big[:, dy:dy + h, dx:dx + w]), np.float64)
+    d = np.asarray(ddl_jax.describe(model, variables, big[:, dy : dy + h, dx : dx + w]), np.float64)
     # d[:, y, x] describes input pixel (x + dx, y + dy); pixels left of / above the shift repeat the edge
     total += d[:, np.maximum(ys - dy, 0), np.maximum(xs - dx, 0)]
   ref = total / np.linalg.norm(total, axis=-1, keepdims=True)
   np.testing.assert_allclose(got, ref, atol=2e-6)
   np.testing.assert_allclose(np.linalg.norm(got, axis=-1), 1.0, atol=1e-5)
   plain = np.asarray(ddl_jax.describe(model, variables, img, batch_size=2))
-  assert np.abs(got - plain).max() > 1e-2   # the option does change the descriptors
+  assert np.abs(got - plain).max() > 1e-2  # the option does change the descriptors
   single = ddl_jax.describe(model, variables, img[1], shift_average=True)
   np.testing.assert_allclose(np.asarray(single), got[1], atol=1e-6)
 
@@ -130,8 +135,13 @@ def test_describe_rejects_bad_input(tiny_model):
     ddl_jax.describe(model, variables, np.zeros((1, 8, 8, 3), np.float32))
   with pytest.raises(ValueError, match="empty"):
     ddl_jax.describe(model, variables, np.zeros((0, 8, 8, 3), np.uint8))
-  for shape in [(2, 8, 8), (2, 8, 8, 4), (8, 8), (1, 2, 8, 8, 3)]:  # grey batch, RGBA, one grey, 5-D
-    with pytest.raises(ValueError, match=fr"got shape \({shape[0]}, "):
+  for shape in [
+    (2, 8, 8),
+    (2, 8, 8, 4),
+    (8, 8),
+    (1, 2, 8, 8, 3),
+  ]:  # grey batch, RGBA, one grey, 5-D
+    with pytest.raises(ValueError, match=rf"got shape \({shape[0]}, "):
       ddl_jax.describe(model, variables, np.zeros(shape, np.uint8))
 
 
@@ -139,10 +149,15 @@ def test_cross_device_bn_axis_name_matches_global_batch(tiny_model):
   """BN with axis_name over 2 vmapped shards == BN on the whole batch."""
   model, variables = tiny_model
   x = jax.random.normal(jax.random.PRNGKey(0), (4, 8, 8, 3))
-  whole, st = jax.jit(lambda v, x: model.apply(v, x, train=True, mutable=["batch_stats"]))(variables, x)
+  whole, st = jax.jit(lambda v, x: model.apply(v, x, train=True, mutable=["batch_stats"]))(
+    variables, x
+  )
   sharded = FCDenseNet(**TINY, axis_name="d")
-  out, st2 = jax.jit(jax.vmap(lambda xs: sharded.apply(variables, xs, train=True, mutable=["batch_stats"]),
-                      axis_name="d"))(x.reshape(2, 2, 8, 8, 3))
+  out, st2 = jax.jit(
+    jax.vmap(
+      lambda xs: sharded.apply(variables, xs, train=True, mutable=["batch_stats"]), axis_name="d"
+    )
+  )(x.reshape(2, 2, 8, 8, 3))
   np.testing.assert_allclose(np.asarray(out).reshape(whole.shape), np.asarray(whole), atol=1e-5)
   a = jax.tree_util.tree_leaves(st)
   b = [l[0] for l in jax.tree_util.tree_leaves(st2)]

@@ -1,27 +1,27 @@
 """Performance work must not change results: custom-VJP convolutions, blocked matching,
 coarse-to-fine and bfloat16 matching options."""
-import numpy as np
-import pytest
+
 import jax
 import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY
 
 import ddl_jax
 from ddl_jax import matching, ops
 from ddl_jax.coarse_to_fine import coarse_to_fine_match, pool_descriptors
-from conftest import TINY
-
 
 # ----------------------------------------------------------------------------- convolutions
 
 CONV_CASES = [  # (batch, H, W, Cin, Cout, k, padding)
-    (2, 8, 12, 5, 3, 3, 1),    # Cin > Cout: shifted-gradient product
-    (1, 7, 9, 12, 4, 3, 1),    # Cin = 3 Cout
-    (2, 6, 5, 3, 7, 3, 1),     # Cin < Cout: XLA weight gradient
-    (1, 6, 7, 4, 4, 3, 1),     # Cin = Cout (the 30 -> 30 up-sampling layers): shifted product
-    (1, 5, 6, 6, 4, 1, 0),     # 1x1: matrix products
-    (1, 9, 7, 10, 3, 3, 0),    # VALID 3x3
-    (1, 6, 6, 8, 2, 3, 2),     # over-padded
-    (1, 4, 4, 32, 32, 3, 1),   # 4x4 map, many channels
+  (2, 8, 12, 5, 3, 3, 1),  # Cin > Cout: shifted-gradient product
+  (1, 7, 9, 12, 4, 3, 1),  # Cin = 3 Cout
+  (2, 6, 5, 3, 7, 3, 1),  # Cin < Cout: XLA weight gradient
+  (1, 6, 7, 4, 4, 3, 1),  # Cin = Cout (the 30 -> 30 up-sampling layers): shifted product
+  (1, 5, 6, 6, 4, 1, 0),  # 1x1: matrix products
+  (1, 9, 7, 10, 3, 3, 0),  # VALID 3x3
+  (1, 6, 6, 8, 2, 3, 2),  # over-padded
+  (1, 4, 4, 32, 32, 3, 1),  # 4x4 map, many channels
 ]
 
 
@@ -29,6 +29,7 @@ def _conv_loss_and_grads(impl, x, k, b, padding):
   def loss(x, k, b):
     y = ops.conv2d(x, k, b, padding, impl=impl)
     return jnp.sum(jnp.sin(y) * jnp.arange(y.size, dtype=y.dtype).reshape(y.shape) / y.size)
+
   return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))(x, k, b)
 
 
@@ -84,8 +85,9 @@ def _tiny_step_fn(model, impl):
 
   def loss_fn(params, batch_stats, images, ps, pt):
     with ops.conv_impl(impl):
-      desc, new = model.apply({"params": params, "batch_stats": batch_stats}, images, train=True,
-                              mutable=["batch_stats"])
+      desc, new = model.apply(
+        {"params": params, "batch_stats": batch_stats}, images, train=True, mutable=["batch_stats"]
+      )
     b = ps.shape[0]
     ds, dt = desc[:b], desc[b:]
     loss = 0.5 * (loss_core(ds, dt, ps, pt) + loss_core(dt, ds, pt, ps))
@@ -104,7 +106,8 @@ def test_model_loss_and_gradients_equal_under_both_conv_impls():
   out = {}
   for impl in ("xla", "custom"):
     (loss, (bs, desc)), grads = _tiny_step_fn(model, impl)(
-        variables["params"], variables["batch_stats"], images, ps, pt)
+      variables["params"], variables["batch_stats"], images, ps, pt
+    )
     out[impl] = (float(loss), bs, desc, grads)
   (l0, bs0, d0, g0), (l1, bs1, d1, g1) = out["xla"], out["custom"]
   assert np.isfinite(l0)
@@ -120,6 +123,7 @@ def test_model_loss_and_gradients_equal_under_both_conv_impls():
 
 
 # ----------------------------------------------------------------------------- dense matching
+
 
 def _unit(rng, *shape):
   x = rng.standard_normal(shape).astype(np.float32)
@@ -137,7 +141,9 @@ def _naive_match(a, b, pts, thr=3.0):
   return t, r, err < thr
 
 
-@pytest.mark.parametrize("hw,block", [((40, 48), 64), ((37, 29), 96), ((40, 48), None), ((5, 7), 32)])
+@pytest.mark.parametrize(
+  "hw,block", [((40, 48), 64), ((37, 29), 96), ((40, 48), None), ((5, 7), 32)]
+)
 def test_blocked_matching_equals_naive_argmax(hw, block):
   h, w = hw
   rng = np.random.default_rng(h * w)
@@ -206,6 +212,7 @@ def test_bfloat16_matching_runs_and_mostly_agrees():
 
 
 # ----------------------------------------------------------------------------- coarse-to-fine
+
 
 def test_pool_descriptors_shapes_and_norm():
   rng = np.random.default_rng(0)

@@ -1,6 +1,6 @@
 """The shipped model has learned something: it matches held-out synthetic frames far better
 than the same network with fresh random weights (guards against shipping broken weights)."""
-import numpy as np
+
 import pytest
 
 import ddl_jax
@@ -12,8 +12,15 @@ from ddl_jax.model import init_variables
 @pytest.fixture(scope="module")
 def heldout_seq(tmp_path_factory):
   # seed 7100: used neither in training (1000-1013) nor in the demo/ablation (5000-5002)
-  return synthetic.generate_sequence(tmp_path_factory.mktemp("pre") / "s", seed=7100, frames=4,
-                                     height=128, width=160, texture_scarcity=0.5, num_points=400)
+  return synthetic.generate_sequence(
+    tmp_path_factory.mktemp("pre") / "s",
+    seed=7100,
+    frames=4,
+    height=128,
+    width=160,
+    texture_scarcity=0.5,
+    num_points=400,
+  )
 
 
 def test_shipped_model_beats_random_weights(heldout_seq):

@@ -1,4 +1,5 @@
 """ddl_jax.torch_pickle: PyTorch files read without torch, checked against torch.load itself."""
+
 import collections
 import os
 import pickle
@@ -43,12 +44,27 @@ def test_reads_the_original_checkpoint_as_torch_does(parity_dir):
 def test_both_file_formats_views_and_dtypes(tmp_path, zip_format):
   g = torch.Generator().manual_seed(0)
   base = torch.randn(6, 5, generator=g)
-  obj = {"model": collections.OrderedDict(
-             w=base, wt=base.t(), part=base[1:4, 2:], row=base[2], h=base.half(), bf=base.bfloat16(),
-             d=base.double(), i=torch.arange(7), i32=torch.arange(4, dtype=torch.int32),
-             u8=torch.arange(5, dtype=torch.uint8), b=base > 0, p=torch.nn.Parameter(torch.ones(3)),
-             scalar=torch.tensor(3), empty=torch.zeros(0, 4)),
-         "epoch": 3, "history": [1.5, "x", (2, None)], "flag": True}
+  obj = {
+    "model": collections.OrderedDict(
+      w=base,
+      wt=base.t(),
+      part=base[1:4, 2:],
+      row=base[2],
+      h=base.half(),
+      bf=base.bfloat16(),
+      d=base.double(),
+      i=torch.arange(7),
+      i32=torch.arange(4, dtype=torch.int32),
+      u8=torch.arange(5, dtype=torch.uint8),
+      b=base > 0,
+      p=torch.nn.Parameter(torch.ones(3)),
+      scalar=torch.tensor(3),
+      empty=torch.zeros(0, 4),
+    ),
+    "epoch": 3,
+    "history": [1.5, "x", (2, None)],
+    "flag": True,
+  }
   f = tmp_path / "c.pt"
   torch.save(obj, f, _use_new_zipfile_serialization=zip_format)
   assert zipfile.is_zipfile(f) == zip_format
@@ -64,8 +80,11 @@ def test_bad_files_are_clear_errors_and_run_no_code(tmp_path):
   good = tmp_path / "good.pt"
   torch.save({"w": torch.ones(100, 100)}, good)
   raw = good.read_bytes()
-  for name, data in [("truncated.pt", raw[:len(raw) // 2]), ("noise.pt", b"\x80\x04junk" * 50),
-                     ("empty.pt", b"")]:
+  for name, data in [
+    ("truncated.pt", raw[: len(raw) // 2]),
+    ("noise.pt", b"\x80\x04junk" * 50),
+    ("empty.pt", b""),
+  ]:
     (tmp_path / name).write_bytes(data)
     with pytest.raises(TP.TorchFileError, match=name):
       TP.load(tmp_path / name)
@@ -74,7 +93,9 @@ def test_bad_files_are_clear_errors_and_run_no_code(tmp_path):
     for n in z.namelist():
       data = z.read(n)
       out.writestr(n, data[:400] if n.endswith("/data/0") else data)
-  with pytest.raises(TP.TorchFileError, match="short.pt: tensor .* reaches past its storage of 100"):
+  with pytest.raises(
+    TP.TorchFileError, match="short.pt: tensor .* reaches past its storage of 100"
+  ):
     TP.load(tmp_path / "short.pt")
   legacy = tmp_path / "legacy.pt"
   torch.save({"w": torch.ones(100, 100)}, legacy, _use_new_zipfile_serialization=False)
@@ -87,6 +108,7 @@ def test_bad_files_are_clear_errors_and_run_no_code(tmp_path):
   class Evil:
     def __reduce__(self):
       return (os.system, (f"touch {marker}",))
+
   with zipfile.ZipFile(tmp_path / "evil.pt", "w") as z:
     z.writestr("archive/data.pkl", pickle.dumps({"w": Evil()}, protocol=2))
   with pytest.raises(TP.TorchFileError, match=r"refuses to load the global (posix|os)\.system"):
@@ -96,4 +118,3 @@ def test_bad_files_are_clear_errors_and_run_no_code(tmp_path):
   torch.save(torch.nn.Linear(2, 2), module)
   with pytest.raises(TP.TorchFileError, match="torch.nn.modules.linear.Linear"):
     TP.load(module)
-

@@ -1,4 +1,5 @@
 """Training: end to end on synthetic data, overfitting, multi-device parity, resume, NaN skip."""
+
 import json
 import os
 import signal
@@ -57,12 +58,15 @@ def test_quick_config_end_to_end(quick_run):
   assert list((wd / "tensorboard").glob("events.out.tfevents.*"))
   model, variables = T.load_checkpoint_variables(wd)
   assert model.feature_length == 16
-  np.testing.assert_array_equal(np.asarray(variables["params"]["finalconv"]["bias"]),
-                                np.asarray(out["state"].params["finalconv"]["bias"]))
+  np.testing.assert_array_equal(
+    np.asarray(variables["params"]["finalconv"]["bias"]),
+    np.asarray(out["state"].params["finalconv"]["bias"]),
+  )
 
 
 def _fixed_batches(synth_root, n=2):
   from ddl_jax.inputs import make_inputs
+
   inp = make_inputs(quick_config(synth_root), synth_root)
   return [next(inp.train_iter) for _ in range(n)]
 
@@ -107,8 +111,10 @@ def test_nan_step_is_skipped_and_counted(synth_root):
   state, m = step(state, T.shard_batch(batch, mesh))
   assert int(m["skipped"]) == 0 and int(state.nan_skips) == 1 and int(state.step) == 2
   assert np.isfinite(float(m["loss"]))
-  assert any(not np.array_equal(a, np.asarray(b)) for a, b in
-             zip(jax.tree_util.tree_leaves(good_params), jax.tree_util.tree_leaves(state.params)))
+  assert any(
+    not np.array_equal(a, np.asarray(b))
+    for a, b in zip(jax.tree_util.tree_leaves(good_params), jax.tree_util.tree_leaves(state.params))
+  )
 
 
 MULTI = textwrap.dedent("""
@@ -137,7 +143,9 @@ MULTI = textwrap.dedent("""
 
 def test_four_devices_equal_one_device(synth_root, tmp_path):
   import pickle
+
   from ddl_jax.inputs import make_inputs
+
   c = quick_config(synth_root)
   c.data.batch_size = 4
   inp = make_inputs(c, synth_root)
@@ -146,8 +154,19 @@ def test_four_devices_equal_one_device(synth_root, tmp_path):
   script = tmp_path / "multi.py"
   script.write_text(MULTI)
   env = dict(os.environ, JAX_PLATFORMS="cpu")
-  r = subprocess.run([sys.executable, str(script), str(ROOT / "configs"), str(tmp_path / "b.pkl"),
-                      str(tmp_path / "out.pkl")], capture_output=True, text=True, env=env, timeout=600)
+  r = subprocess.run(
+    [
+      sys.executable,
+      str(script),
+      str(ROOT / "configs"),
+      str(tmp_path / "b.pkl"),
+      str(tmp_path / "out.pkl"),
+    ],
+    capture_output=True,
+    text=True,
+    env=env,
+    timeout=600,
+  )
   assert r.returncode == 0, r.stderr[-3000:]
   out = pickle.load(open(tmp_path / "out.pkl", "rb"))
   (p1, s1, l1), (p4, s4, l4) = out[1], out[4]
@@ -161,6 +180,7 @@ def test_four_devices_equal_one_device(synth_root, tmp_path):
 
 def _free_port() -> int:
   import socket
+
   with socket.socket() as s:
     s.bind(("localhost", 0))
     return s.getsockname()[1]
@@ -169,16 +189,29 @@ def _free_port() -> int:
 def _run_two_hosts(cmd: list[str]) -> list[str]:
   """Run `cmd` as processes 0 and 1 of a two-process jax.distributed job; their logs."""
   cmd = cmd + [f"--config.coordinator_address=localhost:{_free_port()}", "--config.num_processes=2"]
-  env = dict(os.environ, JAX_PLATFORMS="cpu",
-             XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1")
-  procs = [subprocess.Popen(cmd + [f"--config.process_id={i}"], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
-           for i in range(2)]
+  env = dict(
+    os.environ,
+    JAX_PLATFORMS="cpu",
+    XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1",
+  )
+  procs = [
+    subprocess.Popen(
+      cmd + [f"--config.process_id={i}"],
+      stdout=subprocess.PIPE,
+      stderr=subprocess.STDOUT,
+      text=True,
+      env=env,
+      start_new_session=True,
+    )
+    for i in range(2)
+  ]
   try:
     logs = [p.communicate(timeout=300)[0] for p in procs]
   except subprocess.TimeoutExpired:
-    pytest.fail("the two processes did not finish within 300 s (a hang in a collective or at a "
-                "checkpoint barrier)")
+    pytest.fail(
+      "the two processes did not finish within 300 s (a hang in a collective or at a "
+      "checkpoint barrier)"
+    )
   finally:
     for p in procs:
       if p.poll() is None:
@@ -196,6 +229,7 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
   checkpoint at the same step), process 0 alone writes the logs. The synthetic data is rendered
   afresh, through the several-hosts path (process 0 renders, then a barrier)."""
   import shutil
+
   ref_wd, ref = quick_run
   wd = tmp_path / "two_hosts"
   shutil.copytree(ref_wd, wd)
@@ -203,20 +237,31 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
     for step in (wd / d).iterdir():
       if step.name.isdigit() and int(step.name) > 4:
         shutil.rmtree(step)
-  cmd = [sys.executable, str(ROOT / "train.py"), f"--config={ROOT / 'configs' / 'default.py'}:quick",
-         f"--workdir={wd}", f"--config.data.synthetic.out_dir={tmp_path / 'data'}",
-         "--config.progress=False", "--config.distributed=true",
-         "--config.image_every=0"]  # (the heatmap figure is process 0's alone: one compile less)
+  cmd = [
+    sys.executable,
+    str(ROOT / "train.py"),
+    f"--config={ROOT / 'configs' / 'default.py'}:quick",
+    f"--workdir={wd}",
+    f"--config.data.synthetic.out_dir={tmp_path / 'data'}",
+    "--config.progress=False",
+    "--config.distributed=true",
+    "--config.image_every=0",
+  ]  # (the heatmap figure is process 0's alone: one compile less)
   logs = _run_two_hosts(cmd)
   assert all("done: step 8," in log for log in logs)
   assert "validation" in logs[0] and "validation" not in logs[1]
   assert (tmp_path / "data" / "synth_01000" / "meta.json").is_file()
   _, v = T.load_checkpoint_variables(wd)
-  for a, b in zip(jax.tree_util.tree_leaves((ref["state"].params, ref["state"].batch_stats)),
-                  jax.tree_util.tree_leaves((v["params"], v["batch_stats"]))):
+  for a, b in zip(
+    jax.tree_util.tree_leaves((ref["state"].params, ref["state"].batch_stats)),
+    jax.tree_util.tree_leaves((v["params"], v["batch_stats"])),
+  ):
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-5, rtol=1e-5)
+
   # one metrics stream (no host writes twice), the same numbers as the one-process run's
-  read = lambda d: [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
+  def read(d):
+    return [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
+
   two, one = read(wd), read(ref_wd)
   assert [sorted(l) for l in two] == [sorted(l) for l in one]
   for a, b in zip(two, one):
@@ -230,10 +275,19 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
 def test_distributed_without_a_cluster_is_a_clear_error(tmp_path, monkeypatch):
   for k in T._CLUSTER_ENV:
     monkeypatch.delenv(k, raising=False)
-  r = subprocess.run([sys.executable, str(ROOT / "train.py"),
-                      f"--config={ROOT / 'configs' / 'default.py'}:quick", f"--workdir={tmp_path / 'w'}",
-                      "--config.distributed=true"], capture_output=True, text=True,
-                     env=dict(os.environ, JAX_PLATFORMS="cpu"), timeout=300)
+  r = subprocess.run(
+    [
+      sys.executable,
+      str(ROOT / "train.py"),
+      f"--config={ROOT / 'configs' / 'default.py'}:quick",
+      f"--workdir={tmp_path / 'w'}",
+      "--config.distributed=true",
+    ],
+    capture_output=True,
+    text=True,
+    env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    timeout=300,
+  )
   assert r.returncode == 2, r.stderr[-2000:]
   assert "config.coordinator_address=HOST:PORT, config.num_processes" in r.stderr, r.stderr[-2000:]
   assert not (tmp_path / "w").exists()  # nothing written
@@ -245,15 +299,20 @@ def test_distributed_without_a_cluster_is_a_clear_error(tmp_path, monkeypatch):
   assert T.maybe_initialize_distributed(c) is False
 
 
-@pytest.mark.parametrize("damage,match", [
+@pytest.mark.parametrize(
+  "damage,match",
+  [
     ("corrupt_frame", "cannot read image file"),
     ("no_points", "the reconstruction has no 3D point"),
-])
+  ],
+)
 def test_bad_training_sequence_is_a_clear_error(quick_run, synth_root, tmp_path, damage, match):
   """train.py on a COLMAP sequence with a broken frame or an empty reconstruction: exit 2,
   the message names the file, no traceback, no workdir."""
   import shutil
+
   import pycolmap
+
   seq = tmp_path / "seq"
   shutil.copytree(synth_root / "synth_01000", seq)
   frame = sorted((seq / "images").iterdir())[2]
@@ -265,11 +324,21 @@ def test_bad_training_sequence_is_a_clear_error(quick_run, synth_root, tmp_path,
       rec.delete_point3D(pid)
     rec.write(str(seq / "sparse" / "0"))
   wd = tmp_path / "w"
-  r = subprocess.run([sys.executable, str(ROOT / "train.py"),
-                      f"--config={ROOT / 'configs' / 'default.py'}:quick", f"--workdir={wd}",
-                      "--config.data.source=sequences", f"--config.data.train_dirs={seq}",
-                      "--config.progress=False"], capture_output=True, text=True,
-                     env=dict(os.environ, JAX_PLATFORMS="cpu"), timeout=300)
+  r = subprocess.run(
+    [
+      sys.executable,
+      str(ROOT / "train.py"),
+      f"--config={ROOT / 'configs' / 'default.py'}:quick",
+      f"--workdir={wd}",
+      "--config.data.source=sequences",
+      f"--config.data.train_dirs={seq}",
+      "--config.progress=False",
+    ],
+    capture_output=True,
+    text=True,
+    env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    timeout=300,
+  )
   assert r.returncode == 2, r.stderr[-3000:]
   assert match in r.stderr and "Traceback" not in r.stderr, r.stderr[-3000:]
   assert (str(frame) if damage == "corrupt_frame" else str(seq / "sparse" / "0")) in r.stderr
@@ -279,10 +348,20 @@ def test_bad_training_sequence_is_a_clear_error(quick_run, synth_root, tmp_path,
 def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_path):
   ref_wd, ref = quick_run
   wd = tmp_path / "killed"
-  cmd = [sys.executable, str(ROOT / "train.py"), f"--config={ROOT / 'configs' / 'default.py'}:quick",
-         f"--workdir={wd}", f"--config.data.synthetic.out_dir={synth_root}", "--config.progress=False"]
-  proc = subprocess.Popen(cmd + ["--config.num_steps=400", "--config.eval_every=1000"],
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+  cmd = [
+    sys.executable,
+    str(ROOT / "train.py"),
+    f"--config={ROOT / 'configs' / 'default.py'}:quick",
+    f"--workdir={wd}",
+    f"--config.data.synthetic.out_dir={synth_root}",
+    "--config.progress=False",
+  ]
+  proc = subprocess.Popen(
+    cmd + ["--config.num_steps=400", "--config.eval_every=1000"],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.STDOUT,
+    start_new_session=True,
+  )
   deadline = time.time() + 400
   ck = wd / "checkpoints"
   while time.time() < deadline and proc.poll() is None:
@@ -299,36 +378,48 @@ def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_p
   # resumed from a checkpoint at step >= 4: must end at the reference run's final state
   latest = max(int(p.name) for p in ck.iterdir() if p.name.isdigit())
   if latest == 8:
-    for a, b in zip(jax.tree_util.tree_leaves(jax.device_get(ref["state"].params)),
-                    jax.tree_util.tree_leaves(v["params"])):
+    for a, b in zip(
+      jax.tree_util.tree_leaves(jax.device_get(ref["state"].params)),
+      jax.tree_util.tree_leaves(v["params"]),
+    ):
       np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
   else:  # killed after step 8 already: nothing left to resume; compare at that step
     pytest.fail(f"the run was killed too late (latest checkpoint {latest}); increase num_steps")
 
 
-@pytest.mark.parametrize("key,value,match", [
+@pytest.mark.parametrize(
+  "key,value,match",
+  [
     ("loss.name", "nope", "config.loss.name: unknown loss 'nope'"),
-    ("data.image_height", 70, "config.data.image_height: 70 is not divisible by the network stride 4"),
+    (
+      "data.image_height",
+      70,
+      "config.data.image_height: 70 is not divisible by the network stride 4",
+    ),
     ("data.source", "sequences", "config.data.train_dirs: no training sequence folder"),
     ("data.tfds_data_dir", "/nonexistent/x", None),
     ("data.rim_band", -1.0, "config.data.rim_band: must be >= 0 (px), got -1.0"),
     ("data.rim_weight", 0.0, "config.data.rim_weight: must be > 0, got 0.0"),
     ("data.zoom_max", 0.5, "config.data.zoom_max: must be >= 1, got 0.5"),
-])
+  ],
+)
 def test_bad_config_fails_before_compile(synth_root, tmp_path, monkeypatch, key, value, match):
   c = quick_config(synth_root, **{key: value})
   if key == "data.tfds_data_dir":
     c.data.source = "tfds"
     match = "config.data.tfds_data_dir: '/nonexistent/x': no such directory"
   monkeypatch.setattr(T, "make_train_step", lambda *a: pytest.fail("compiled despite bad config"))
-  monkeypatch.setattr(T, "create_train_state", lambda *a: pytest.fail("built state despite bad config"))
+  monkeypatch.setattr(
+    T, "create_train_state", lambda *a: pytest.fail("built state despite bad config")
+  )
   with pytest.raises(T.ConfigError, match=match.replace("(", r"\(").replace(")", r"\)")):
     T.train_and_evaluate(c, tmp_path)
   assert not list(tmp_path.iterdir())  # nothing written
 
 
-def test_init_from_copies_a_trained_model_and_rejects_a_mismatched_one(synth_root, quick_run, tmp_path,
-                                                                      monkeypatch):
+def test_init_from_copies_a_trained_model_and_rejects_a_mismatched_one(
+  synth_root, quick_run, tmp_path, monkeypatch
+):
   ref_wd, _ = quick_run
   _, ref = T.load_checkpoint_variables(ref_wd)
   state = T.create_train_state(quick_config(synth_root, seed=7))
@@ -339,14 +430,20 @@ def test_init_from_copies_a_trained_model_and_rejects_a_mismatched_one(synth_roo
     assert len(a) == len(b) > 0
     for x, y in zip(a, b):
       np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-  assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
-             zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(new.params)))
+  assert any(
+    not np.array_equal(np.asarray(x), np.asarray(y))
+    for x, y in zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(new.params))
+  )
   assert int(new.step) == 0
   # a model with another descriptor length: clear error, before anything is compiled
   c = quick_config(synth_root, init_from=str(ref_wd))
   c.model.feature_length = 8
-  monkeypatch.setattr(T, "make_train_step", lambda *a: pytest.fail("compiled despite bad init_from"))
-  with pytest.raises(T.ConfigError, match=r"config.init_from: the params of .* do not fit config.model"):
+  monkeypatch.setattr(
+    T, "make_train_step", lambda *a: pytest.fail("compiled despite bad init_from")
+  )
+  with pytest.raises(
+    T.ConfigError, match=r"config.init_from: the params of .* do not fit config.model"
+  ):
     T.train_and_evaluate(c, tmp_path / "wd")
 
 
@@ -354,6 +451,7 @@ def test_synthetic_extra_training_sequences(tmp_path, monkeypatch):
   """extra_train grows the training set from extra_seed0 and leaves validation as it was."""
   from ddl_jax import inputs
   from ddl_jax.data import synthetic
+
   made = []
 
   def fake_generate(d, seed, texture_scarcity, **kw):
@@ -373,7 +471,7 @@ def test_synthetic_extra_training_sequences(tmp_path, monkeypatch):
   scarcity = dict(made)
   assert scarcity[2000] == c.data.synthetic.texture_scarcity_min
   assert scarcity[2002] == c.data.synthetic.texture_scarcity_max
-  c.data.synthetic.extra_seed0 = seed0 + 1   # overlaps the configured sequences
+  c.data.synthetic.extra_seed0 = seed0 + 1  # overlaps the configured sequences
   with pytest.raises(T.ConfigError, match="extra_seed0"):
     inputs.synthetic_dirs(c, tmp_path)
 
@@ -400,8 +498,15 @@ def test_summary_writer_loads_without_torch_and_torch_still_imports(tmp_path):
 def test_synthetic_sequences_rendered_in_parallel_equal_serial(tmp_path):
   """data.synthetic.workers=2 renders in separate processes and writes the same files."""
   from ddl_jax import inputs
-  over = {"data.synthetic.num_train": 2, "data.synthetic.num_val": 1, "data.synthetic.frames": 3,
-          "data.synthetic.height": 32, "data.synthetic.width": 40, "data.synthetic.num_points": 60}
+
+  over = {
+    "data.synthetic.num_train": 2,
+    "data.synthetic.num_val": 1,
+    "data.synthetic.frames": 3,
+    "data.synthetic.height": 32,
+    "data.synthetic.width": 40,
+    "data.synthetic.num_points": 60,
+  }
   trees = []
   for workers in (1, 2):
     root = tmp_path / f"w{workers}"

@@ -5,6 +5,7 @@ the RR loss on synthetic endoscopy sequences (see README, "The shipped model", f
 exact command, steps, time and machine). Files: `NAME.msgpack` (flax-serialised
 `{'params', 'batch_stats'}`) and `NAME.json` (model config and training provenance).
 """
+
 from __future__ import annotations
 
 import json
@@ -42,13 +43,18 @@ def info(name: str = "default", directory=None) -> dict:
 def load_pretrained(name: str = "default", directory=None):
   """`(model, variables)` of a shipped model (or of `NAME.msgpack` + `NAME.json` in `directory`)."""
   from flax import serialization
+
   from ddl_jax.model import model_from_config, variable_shapes
+
   meta = info(name, directory)
   if meta.get("format_version") != FORMAT_VERSION:
-    raise ValueError(f"shipped model {name!r}: unsupported format_version {meta.get('format_version')}")
+    raise ValueError(
+      f"shipped model {name!r}: unsupported format_version {meta.get('format_version')}"
+    )
   model = model_from_config(meta["model"])
-  target = __import__("jax").tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype),
-                                                variable_shapes(model))
+  target = __import__("jax").tree_util.tree_map(
+    lambda s: np.zeros(s.shape, s.dtype), variable_shapes(model)
+  )
   f = _where(directory) / f"{name}.msgpack"
   variables = serialization.from_bytes(target, f.read_bytes())
   return model, variables
@@ -57,10 +63,12 @@ def load_pretrained(name: str = "default", directory=None):
 def save_pretrained(model, variables, name: str, meta: dict, directory=None) -> Path:
   """Write `NAME.msgpack` + `NAME.json` (used once, to ship a trained model)."""
   from flax import serialization
+
   d = _where(directory)
   tree = {"params": variables["params"], "batch_stats": variables["batch_stats"]}
   tree = __import__("jax").tree_util.tree_map(np.asarray, tree)
   (d / f"{name}.msgpack").write_bytes(serialization.to_bytes(tree))
-  (d / f"{name}.json").write_text(json.dumps(
-      {"format_version": FORMAT_VERSION, "model": model.config(), **meta}, indent=2))
+  (d / f"{name}.json").write_text(
+    json.dumps({"format_version": FORMAT_VERSION, "model": model.config(), **meta}, indent=2)
+  )
   return d / f"{name}.msgpack"

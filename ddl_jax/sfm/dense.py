@@ -29,9 +29,23 @@ from typing import Callable
 import h5py
 import numpy as np
 
-from .common import (FORMAT_KEY, FORMAT_VERSION, SfMInputError, image_size, is_done, list_images,
-                     load_image, load_mask, logger, pair_key, params_digest, progress, remove_output,
-                     stamp_path, write_stamp)
+from .common import (
+  FORMAT_KEY,
+  FORMAT_VERSION,
+  SfMInputError,
+  image_size,
+  is_done,
+  list_images,
+  load_image,
+  load_mask,
+  logger,
+  pair_key,
+  params_digest,
+  progress,
+  remove_output,
+  stamp_path,
+  write_stamp,
+)
 from .pairs import AdaptiveSearch, read_pairs
 
 STAGE = "dense_matches"
@@ -40,400 +54,456 @@ STAGE = "dense_matches"
 # ----------------------------------------------------------------------------- reference matcher
 
 
-def numpy_dense_match(desc_a, desc_b, points_a, cycle_threshold: float = 3.0,
-                      chunk_size: int = 1024) -> dict:
-    """Reference (numpy) cycle-consistent dense matching with the `ddl_jax.dense_match` API.
+def numpy_dense_match(
+  desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_size: int = 1024
+) -> dict:
+  """Reference (numpy) cycle-consistent dense matching with the `ddl_jax.dense_match` API.
 
-    desc_a, desc_b (H, W, C) unit-norm descriptors; points_a (N, 2) (x, y) in image a.
-    Each source descriptor's best response in b (argmax of the dot product heat map) is the
-    match; that target descriptor's best response back in a must land strictly closer than
-    `cycle_threshold` px to the source point (as ddl_jax.dense_match). Returns dict points_b (N, 2) int32 (x, y),
-    valid (N,) bool, cycle_error (N,) float32 px, score (N,) float32 (best response).
-    """
-    desc_a = np.asarray(desc_a, np.float32)
-    desc_b = np.asarray(desc_b, np.float32)
-    h, w, c = desc_a.shape
-    pa = np.rint(np.asarray(points_a, np.float64)).astype(np.int64).reshape(-1, 2)
-    pa[:, 0] = np.clip(pa[:, 0], 0, w - 1)
-    pa[:, 1] = np.clip(pa[:, 1], 0, h - 1)
-    flat_a = desc_a.reshape(-1, c)
-    flat_b = desc_b.reshape(-1, c)
-    fa = flat_a[pa[:, 1] * w + pa[:, 0]]
-    n = len(pa)
-    lb = np.zeros(n, np.int64)
-    la = np.zeros(n, np.int64)
-    score = np.zeros(n, np.float32)
-    for s in range(0, n, chunk_size):
-        sim = fa[s:s + chunk_size] @ flat_b.T  # (n_c, H*W)
-        lb[s:s + chunk_size] = np.argmax(sim, axis=1)
-        score[s:s + chunk_size] = sim[np.arange(len(sim)), lb[s:s + chunk_size]]
-        back = flat_b[lb[s:s + chunk_size]] @ flat_a.T
-        la[s:s + chunk_size] = np.argmax(back, axis=1)
-    pb = np.stack([lb % w, lb // w], 1).astype(np.int32)
-    back_xy = np.stack([la % w, la // w], 1)
-    err = np.hypot(*(back_xy - pa).T).astype(np.float32)
-    return dict(points_b=pb, valid=err < cycle_threshold, cycle_error=err, score=score)
+  desc_a, desc_b (H, W, C) unit-norm descriptors; points_a (N, 2) (x, y) in image a.
+  Each source descriptor's best response in b (argmax of the dot product heat map) is the
+  match; that target descriptor's best response back in a must land strictly closer than
+  `cycle_threshold` px to the source point (as ddl_jax.dense_match). Returns dict points_b (N, 2) int32 (x, y),
+  valid (N,) bool, cycle_error (N,) float32 px, score (N,) float32 (best response).
+  """
+  desc_a = np.asarray(desc_a, np.float32)
+  desc_b = np.asarray(desc_b, np.float32)
+  h, w, c = desc_a.shape
+  pa = np.rint(np.asarray(points_a, np.float64)).astype(np.int64).reshape(-1, 2)
+  pa[:, 0] = np.clip(pa[:, 0], 0, w - 1)
+  pa[:, 1] = np.clip(pa[:, 1], 0, h - 1)
+  flat_a = desc_a.reshape(-1, c)
+  flat_b = desc_b.reshape(-1, c)
+  fa = flat_a[pa[:, 1] * w + pa[:, 0]]
+  n = len(pa)
+  lb = np.zeros(n, np.int64)
+  la = np.zeros(n, np.int64)
+  score = np.zeros(n, np.float32)
+  for s in range(0, n, chunk_size):
+    sim = fa[s : s + chunk_size] @ flat_b.T  # (n_c, H*W)
+    lb[s : s + chunk_size] = np.argmax(sim, axis=1)
+    score[s : s + chunk_size] = sim[np.arange(len(sim)), lb[s : s + chunk_size]]
+    back = flat_b[lb[s : s + chunk_size]] @ flat_a.T
+    la[s : s + chunk_size] = np.argmax(back, axis=1)
+  pb = np.stack([lb % w, lb // w], 1).astype(np.int32)
+  back_xy = np.stack([la % w, la // w], 1)
+  err = np.hypot(*(back_xy - pa).T).astype(np.float32)
+  return dict(points_b=pb, valid=err < cycle_threshold, cycle_error=err, score=score)
 
 
-def numpy_dense_match_batched(desc_a, desc_b, points_a, cycle_threshold: float = 3.0,
-                              chunk_size: int = 1024) -> dict:
-    """`numpy_dense_match` over a leading pair axis P: (P,H,W,C), (P,H,W,C), (P,N,2)."""
-    outs = [numpy_dense_match(a, b, p, cycle_threshold, chunk_size)
-            for a, b, p in zip(desc_a, desc_b, points_a)]
-    return {k: np.stack([o[k] for o in outs]) for k in outs[0]}
+def numpy_dense_match_batched(
+  desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_size: int = 1024
+) -> dict:
+  """`numpy_dense_match` over a leading pair axis P: (P,H,W,C), (P,H,W,C), (P,N,2)."""
+  outs = [
+    numpy_dense_match(a, b, p, cycle_threshold, chunk_size)
+    for a, b, p in zip(desc_a, desc_b, points_a)
+  ]
+  return {k: np.stack([o[k] for o in outs]) for k in outs[0]}
 
 
 def default_match_fns():
-    """(dense_match, dense_match_batched) of ddl_jax (imported lazily)."""
-    try:
-        import ddl_jax
+  """(dense_match, dense_match_batched) of ddl_jax (imported lazily)."""
+  try:
+    import ddl_jax
 
-        single = getattr(ddl_jax, "dense_match", None)
-        batched = getattr(ddl_jax, "dense_match_batched", None)
-        if single is None or batched is None:
-            from ddl_jax import matching
+    single = getattr(ddl_jax, "dense_match", None)
+    batched = getattr(ddl_jax, "dense_match_batched", None)
+    if single is None or batched is None:
+      from ddl_jax import matching
 
-            single, batched = matching.dense_match, matching.dense_match_batched
-        return single, batched
-    except (ImportError, AttributeError) as exc:
-        raise ImportError("ddl_jax.dense_match(_batched) is not available; pass match_fn=... "
-                          "(e.g. ddl_jax.sfm.numpy_dense_match)") from exc
+      single, batched = matching.dense_match, matching.dense_match_batched
+    return single, batched
+  except (ImportError, AttributeError) as exc:
+    raise ImportError(
+      "ddl_jax.dense_match(_batched) is not available; pass match_fn=... "
+      "(e.g. ddl_jax.sfm.numpy_dense_match)"
+    ) from exc
 
 
 # ----------------------------------------------------------------------------- descriptor cache
 
 
 def _is_jax(x) -> bool:
-    if "jax" not in sys.modules:
-        return False
-    import jax
+  if "jax" not in sys.modules:
+    return False
+  import jax
 
-    return isinstance(x, jax.Array)
+  return isinstance(x, jax.Array)
 
 
 def _stack(arrays: list):
-    if _is_jax(arrays[0]):
-        import jax.numpy as jnp
+  if _is_jax(arrays[0]):
+    import jax.numpy as jnp
 
-        return jnp.stack(arrays)
-    return np.stack(arrays)
+    return jnp.stack(arrays)
+  return np.stack(arrays)
 
 
 class DescriptorCache:
-    """LRU of per-frame descriptor maps (H, W, C), computed in batches by `describe_fn`.
+  """LRU of per-frame descriptor maps (H, W, C), computed in batches by `describe_fn`.
 
-    describe_fn(images (B, H, W, 3) uint8) -> (B, H, W, C); `load(i)` gives frame i's image.
-    Arrays are kept as returned (numpy, or jax arrays on their device) in `dtype`.
-    `calls` counts describe_fn calls, `described` the frames described.
-    """
+  describe_fn(images (B, H, W, 3) uint8) -> (B, H, W, C); `load(i)` gives frame i's image.
+  Arrays are kept as returned (numpy, or jax arrays on their device) in `dtype`.
+  `calls` counts describe_fn calls, `described` the frames described.
+  """
 
-    def __init__(self, describe_fn: Callable, load: Callable[[int], np.ndarray], num_frames: int,
-                 capacity: int, batch_size: int = 4, dtype="float16"):
-        self.describe_fn, self.load, self.num_frames = describe_fn, load, num_frames
-        self.capacity = max(int(capacity), batch_size, 1)
-        self.batch_size = max(int(batch_size), 1)
-        self.dtype = np.dtype(dtype) if dtype is not None else None
-        self._data: OrderedDict[int, object] = OrderedDict()
-        self.calls = 0
-        self.described = 0
+  def __init__(
+    self,
+    describe_fn: Callable,
+    load: Callable[[int], np.ndarray],
+    num_frames: int,
+    capacity: int,
+    batch_size: int = 4,
+    dtype="float16",
+  ):
+    self.describe_fn, self.load, self.num_frames = describe_fn, load, num_frames
+    self.capacity = max(int(capacity), batch_size, 1)
+    self.batch_size = max(int(batch_size), 1)
+    self.dtype = np.dtype(dtype) if dtype is not None else None
+    self._data: OrderedDict[int, object] = OrderedDict()
+    self.calls = 0
+    self.described = 0
 
-    def __contains__(self, i: int) -> bool:
-        return i in self._data
+  def __contains__(self, i: int) -> bool:
+    return i in self._data
 
-    def get(self, i: int):
-        """Descriptor map of frame i; describes i and the next missing frames on a miss."""
-        if i not in self._data:
-            todo = [k for k in range(i, self.num_frames) if k not in self._data][: self.batch_size]
-            images = np.stack([self.load(k) for k in todo])
-            desc = self.describe_fn(images)
-            self.calls += 1
-            if tuple(desc.shape[:3]) != images.shape[:3]:
-                raise ValueError(f"describe_fn returned shape {tuple(desc.shape)} for images "
-                                 f"{images.shape}; expected (B, H, W, C)")
-            for b, k in enumerate(todo):
-                d = desc[b]
-                if self.dtype is not None and d.dtype != self.dtype:
-                    d = d.astype(self.dtype)
-                self._data[k] = d
-                self.described += 1
-            while len(self._data) > self.capacity:
-                oldest = next(iter(self._data))
-                if oldest == i:
-                    self._data.move_to_end(i)
-                    continue
-                self._data.popitem(last=False)
-        self._data.move_to_end(i)
-        return self._data[i]
+  def get(self, i: int):
+    """Descriptor map of frame i; describes i and the next missing frames on a miss."""
+    if i not in self._data:
+      todo = [k for k in range(i, self.num_frames) if k not in self._data][: self.batch_size]
+      images = np.stack([self.load(k) for k in todo])
+      desc = self.describe_fn(images)
+      self.calls += 1
+      if tuple(desc.shape[:3]) != images.shape[:3]:
+        raise ValueError(
+          f"describe_fn returned shape {tuple(desc.shape)} for images "
+          f"{images.shape}; expected (B, H, W, C)"
+        )
+      for b, k in enumerate(todo):
+        d = desc[b]
+        if self.dtype is not None and d.dtype != self.dtype:
+          d = d.astype(self.dtype)
+        self._data[k] = d
+        self.described += 1
+      while len(self._data) > self.capacity:
+        oldest = next(iter(self._data))
+        if oldest == i:
+          self._data.move_to_end(i)
+          continue
+        self._data.popitem(last=False)
+    self._data.move_to_end(i)
+    return self._data[i]
 
 
 # ----------------------------------------------------------------------------- helpers
 
 
 def source_points(keypoints: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Keypoints (K, 2) float -> unique nearest pixels (N, 2) int32 (x, y), first-seen order."""
-    h, w = shape
-    q = np.rint(np.asarray(keypoints, np.float64)).astype(np.int64).reshape(-1, 2)
-    q[:, 0] = np.clip(q[:, 0], 0, w - 1)
-    q[:, 1] = np.clip(q[:, 1], 0, h - 1)
-    _, first = np.unique(q[:, 1] * w + q[:, 0], return_index=True)
-    return q[np.sort(first)].astype(np.int32)
+  """Keypoints (K, 2) float -> unique nearest pixels (N, 2) int32 (x, y), first-seen order."""
+  h, w = shape
+  q = np.rint(np.asarray(keypoints, np.float64)).astype(np.int64).reshape(-1, 2)
+  q[:, 0] = np.clip(q[:, 0], 0, w - 1)
+  q[:, 1] = np.clip(q[:, 1], 0, h - 1)
+  _, first = np.unique(q[:, 1] * w + q[:, 0], return_index=True)
+  return q[np.sort(first)].astype(np.int32)
 
 
 def batch_bucket(n: int, batch_size: int) -> int:
-    """Batch size a batch of n <= batch_size pairs is padded to: batch_size if n is, else the
-    next power of two (at most batch_size), so few shapes compile and few pairs are padding."""
-    if not 1 <= n <= batch_size:
-        raise ValueError(f"batch of {n} pairs for a batch size of {batch_size}")
-    return n if n == batch_size else min(batch_size, 1 << (n - 1).bit_length())
+  """Batch size a batch of n <= batch_size pairs is padded to: batch_size if n is, else the
+  next power of two (at most batch_size), so few shapes compile and few pairs are padding."""
+  if not 1 <= n <= batch_size:
+    raise ValueError(f"batch of {n} pairs for a batch size of {batch_size}")
+  return n if n == batch_size else min(batch_size, 1 << (n - 1).bit_length())
 
 
 def _pad_points(points: np.ndarray, bucket: int) -> np.ndarray:
-    """Pad (N, 2) to a multiple of `bucket` rows by repeating the last row (fixed jit shapes)."""
-    n = len(points)
-    m = max(bucket, int(np.ceil(n / bucket)) * bucket) if bucket > 0 else n
-    if m == n:
-        return points
-    return np.concatenate([points, np.repeat(points[-1:], m - n, 0)])
+  """Pad (N, 2) to a multiple of `bucket` rows by repeating the last row (fixed jit shapes)."""
+  n = len(points)
+  m = max(bucket, int(np.ceil(n / bucket)) * bucket) if bucket > 0 else n
+  if m == n:
+    return points
+  return np.concatenate([points, np.repeat(points[-1:], m - n, 0)])
 
 
 def upstream_params(path) -> object:
-    """The stamp params of an upstream output (so downstream stages notice changes)."""
-    try:
-        return json.loads(stamp_path(path).read_text()).get("params")
-    except (OSError, ValueError):
-        p = Path(path)
-        return {"mtime": p.stat().st_mtime if p.exists() else None}
+  """The stamp params of an upstream output (so downstream stages notice changes)."""
+  try:
+    return json.loads(stamp_path(path).read_text()).get("params")
+  except (OSError, ValueError):
+    p = Path(path)
+    return {"mtime": p.stat().st_mtime if p.exists() else None}
 
 
 def read_raw_matches(path) -> list[dict]:
-    """All pair groups of a raw matches file: dicts with name0, name1, arrays and attrs."""
-    out = []
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise SfMInputError(f"cannot open matches file {path}: {exc}") from exc
-    with f:
-        def visit(_, obj):
-            if isinstance(obj, h5py.Group) and "name0" in obj.attrs:
-                d = {k: v[()] for k, v in obj.items()}
-                d.update({k: (v.item() if hasattr(v, "item") else v) for k, v in obj.attrs.items()})
-                out.append(d)
-        f.visititems(visit)
-    return out
+  """All pair groups of a raw matches file: dicts with name0, name1, arrays and attrs."""
+  out = []
+  try:
+    f = h5py.File(path, "r")
+  except OSError as exc:
+    raise SfMInputError(f"cannot open matches file {path}: {exc}") from exc
+  with f:
+
+    def visit(_, obj):
+      if isinstance(obj, h5py.Group) and "name0" in obj.attrs:
+        d = {k: v[()] for k, v in obj.items()}
+        d.update({k: (v.item() if hasattr(v, "item") else v) for k, v in obj.attrs.items()})
+        out.append(d)
+
+    f.visititems(visit)
+  return out
 
 
 def _write_pair(f: h5py.File, name0: str, name1: str, data: dict, attrs: dict) -> None:
-    key = pair_key(name0, name1)
-    if key in f:
-        del f[key]
-    g = f.create_group(key)
-    for k, v in data.items():
-        g.create_dataset(k, data=v)
-    g.attrs["name0"], g.attrs["name1"] = name0, name1
-    for k, v in attrs.items():
-        g.attrs[k] = v
+  key = pair_key(name0, name1)
+  if key in f:
+    del f[key]
+  g = f.create_group(key)
+  for k, v in data.items():
+    g.create_dataset(k, data=v)
+  g.attrs["name0"], g.attrs["name1"] = name0, name1
+  for k, v in attrs.items():
+    g.attrs[k] = v
 
 
 def _open_partial(partial: Path, params: dict) -> h5py.File:
-    """Resume a half-written output with the same params, else start a new one."""
-    text = params_digest(params)
-    if partial.exists():
-        try:
-            f = h5py.File(partial, "a")
-            if f.attrs.get("params_sha1") == text:
-                return f
-            f.close()
-        except OSError:
-            pass
-        partial.unlink()
-    f = h5py.File(partial, "w")
-    f.attrs[FORMAT_KEY] = FORMAT_VERSION
-    f.attrs["params_sha1"] = text  # full params: the .meta.json stamp
-    return f
+  """Resume a half-written output with the same params, else start a new one."""
+  text = params_digest(params)
+  if partial.exists():
+    try:
+      f = h5py.File(partial, "a")
+      if f.attrs.get("params_sha1") == text:
+        return f
+      f.close()
+    except OSError:
+      pass
+    partial.unlink()
+  f = h5py.File(partial, "w")
+  f.attrs[FORMAT_KEY] = FORMAT_VERSION
+  f.attrs["params_sha1"] = text  # full params: the .meta.json stamp
+  return f
 
 
 # ----------------------------------------------------------------------------- stage
 
 
-def match_dense(seq_dir, keypoints_path, pairs_path, out_path, describe_fn: Callable,
-                match_fn: Callable | None = None, match_batched_fn: Callable | None = None,
-                cycle_threshold: float = 3.0, pair_batch_size: int = 2,
-                describe_batch_size: int = 4, cache_size: int | None = None,
-                storage_dtype="float16", match_dtype=None, adaptive: bool = False,
-                adaptive_max_extra: int = 30, point_bucket: int = 512, match_kwargs: dict | None = None,
-                descriptor_tag: str | None = None, subpixel: bool = False, target_mask_margin: int = 0,
-                allow_gaps: bool = False, overwrite: bool = False) -> Path:
-    """Stage 3: dense matches of every pair -> raw matches HDF5 (layout in the module docs).
+def match_dense(
+  seq_dir,
+  keypoints_path,
+  pairs_path,
+  out_path,
+  describe_fn: Callable,
+  match_fn: Callable | None = None,
+  match_batched_fn: Callable | None = None,
+  cycle_threshold: float = 3.0,
+  pair_batch_size: int = 2,
+  describe_batch_size: int = 4,
+  cache_size: int | None = None,
+  storage_dtype="float16",
+  match_dtype=None,
+  adaptive: bool = False,
+  adaptive_max_extra: int = 30,
+  point_bucket: int = 512,
+  match_kwargs: dict | None = None,
+  descriptor_tag: str | None = None,
+  subpixel: bool = False,
+  target_mask_margin: int = 0,
+  allow_gaps: bool = False,
+  overwrite: bool = False,
+) -> Path:
+  """Stage 3: dense matches of every pair -> raw matches HDF5 (layout in the module docs).
 
-    describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C) float32; match_fn: dense_match API;
-    match_batched_fn: dense_match_batched API (used when given, or when neither is given:
-    ddl_jax's). Source frames are processed in order; each batch matches one source frame
-    into up to `pair_batch_size` targets (a shorter last batch padded to the next power of
-    two, `batch_bucket`, and the points to a `point_bucket` multiple, so jitted matchers
-    compile once per shape and little is matched twice; the default 2 was the fastest of
-    1, 2 and 4 in `benchmarks/pair_batching.py`, and the matches do not depend on it). `adaptive=True` extends each
-    source frame's pairs past the window (`AdaptiveSearch`). `descriptor_tag` names the
-    descriptor (e.g. the checkpoint) in the stamp, so a new model recomputes. Resumes a
-    half-written file pair by pair; skips when done. Descriptors are passed to the matcher
-    in `storage_dtype` unless `match_dtype` is given (ddl_jax.dense_match casts to its
-    compute dtype inside the jitted program; the numpy reference casts to float32).
-    subpixel=True refines each kept target to sub-pixel precision (a parabola through the
-    source descriptor's responses around it, `ddl_jax.matching.refine_subpixel`) and
-    stores points1 as float32. `target_mask_margin` > 0 drops matches whose target lies within
-    that many px of the field-of-view rim (mask.png eroded; 0: anywhere inside the mask).
-    """
-    seq, out_path = Path(seq_dir), Path(out_path)
-    if target_mask_margin < 0:
-        raise ValueError(f"target_mask_margin must be >= 0, got {target_mask_margin}")
-    names = list_images(seq, allow_gaps=allow_gaps)
-    if describe_fn is None:
-        raise ValueError("match_dense needs describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)")
-    if match_fn is None and match_batched_fn is None:
-        match_fn, match_batched_fn = default_match_fns()
-    pairs = read_pairs(pairs_path, names)
-    tag = descriptor_tag or f"{getattr(describe_fn, '__module__', '')}.{getattr(describe_fn, '__qualname__', repr(describe_fn))}"
-    params = dict(cycle_threshold=cycle_threshold, adaptive=adaptive,
-                  adaptive_max_extra=adaptive_max_extra if adaptive else None,
-                  descriptor=tag, match_kwargs=match_kwargs or {},
-                  keypoints=upstream_params(keypoints_path), pairs=[list(p) for p in pairs])
-    if subpixel:  # only when on, so outputs of earlier versions stay valid
-        params["subpixel"] = True
-    if target_mask_margin:
-        params["target_mask_margin"] = int(target_mask_margin)
-    if is_done(out_path, STAGE, params, overwrite):
-        return out_path
-    remove_output(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    shape = image_size(seq, names)
-    tgt_mask = load_mask(seq, shape, margin=target_mask_margin)
-    with h5py.File(keypoints_path, "r") as kf:
-        queries = {}
-        for i, name in enumerate(names):
-            if name not in kf:
-                raise SfMInputError(f"keypoints file {keypoints_path} has no image {name}")
-            queries[i] = source_points(kf[name]["keypoints"][()], shape)
-    by_source: dict[int, list[int]] = {}
-    for i, j in pairs:
-        by_source.setdefault(i, []).append(j)
-    span = max([j - i for i, j in pairs] + [1])
-    cache = DescriptorCache(describe_fn, lambda k: load_image(seq, names[k]), len(names),
-                            capacity=cache_size or span + pair_batch_size + describe_batch_size + 1,
-                            batch_size=describe_batch_size, dtype=storage_dtype)
-    kw = dict(match_kwargs or {})
-    kw["cycle_threshold"] = cycle_threshold
-
-    def run_batch(i: int, targets: list[int]) -> list[dict]:
-        """Match frame i's queries into `targets`; list of per-target numpy result dicts."""
-        pts = queries[i]
-        n = len(pts)
-        if n == 0:
-            return [None] * len(targets)
-        padded = _pad_points(pts, point_bucket)
-        desc_a = cache.get(i)
-        descs_b = [cache.get(j) for j in targets]
-        if match_dtype is not None:
-            desc_a = desc_a.astype(match_dtype)
-            descs_b = [d.astype(match_dtype) for d in descs_b]
-        if match_batched_fn is not None:
-            p = len(targets)
-            full = descs_b + [descs_b[-1]] * (batch_bucket(p, pair_batch_size) - p)
-            stack_b = _stack(full)
-            stack_a = _stack([desc_a] * len(full))
-            res = match_batched_fn(stack_a, stack_b, np.broadcast_to(padded, (len(full),) + padded.shape), **kw)
-            res = {k: np.asarray(v) for k, v in res.items()}
-            outs = [{k: v[b, :n] for k, v in res.items()} for b in range(p)]
-        else:
-            outs = []
-            for d_b in descs_b:
-                res = match_fn(desc_a, d_b, padded, **kw)
-                outs.append({k: np.asarray(v)[:n] for k, v in res.items()})
-        if subpixel:
-            from ddl_jax.matching import refine_subpixel  # numpy and jax arrays alike
-
-            for out, d_b in zip(outs, descs_b):
-                out["points_b_subpixel"] = refine_subpixel(desc_a, d_b, pts, out["points_b"])
-        return outs
-
-    def keep(i: int, res: dict | None) -> tuple[dict, dict]:
-        """Filter one result -> (datasets, attrs)."""
-        pts = queries[i]
-        if res is None:
-            z = np.zeros((0, 2), np.int32)
-            return (dict(points0=z, points1=z, scores=np.zeros(0, np.float32),
-                         cycle_error=np.zeros(0, np.float32)),
-                    dict(n_query=0, n_valid=0, inlier_ratio=0.0))
-        pb = np.rint(res["points_b"]).astype(np.int64)
-        valid = res["valid"].astype(bool)
-        h, w = shape
-        inside = (pb[:, 0] >= 0) & (pb[:, 0] < w) & (pb[:, 1] >= 0) & (pb[:, 1] < h)
-        inside[inside] = tgt_mask[pb[inside, 1], pb[inside, 0]]
-        sel = valid & inside
-        ratio = float(valid.mean()) if len(valid) else 0.0
-        p1 = res["points_b_subpixel"][sel].astype(np.float32) if subpixel else pb[sel].astype(np.int32)
-        return (dict(points0=pts[sel].astype(np.int32), points1=p1,
-                     scores=res["score"][sel].astype(np.float32),
-                     cycle_error=res["cycle_error"][sel].astype(np.float32)),
-                dict(n_query=len(pts), n_valid=int(valid.sum()), inlier_ratio=ratio))
-
-    partial = out_path.with_name(out_path.name + ".partial")
-    f = _open_partial(partial, params)
-    f.attrs["kind"] = "dense"
-    f.attrs["cycle_threshold"] = cycle_threshold
-    f.attrs["subpixel"] = bool(subpixel)
-    n_pairs = 0
-    try:
-        bar = progress(total=len(pairs), desc="dense matching", unit="pair")
-        for i in sorted(by_source):
-            targets = by_source[i]
-            search = AdaptiveSearch(adaptive_max_extra)
-            todo = []
-            for j in targets:
-                key = pair_key(names[i], names[j])
-                if key in f:
-                    search.add(float(f[key].attrs["inlier_ratio"]))
-                    bar.update(1)
-                else:
-                    todo.append(j)
-            for s in range(0, len(todo), pair_batch_size):
-                batch = todo[s:s + pair_batch_size]
-                for j, res in zip(batch, run_batch(i, batch)):
-                    data, attrs = keep(i, res)
-                    _write_pair(f, names[i], names[j], data, attrs)
-                    search.add(attrs["inlier_ratio"])
-                    bar.update(1)
-            n_pairs += len(targets)
-            if adaptive and targets:
-                j = max(targets) + 1
-                stop = False
-                while not stop and j < len(names):
-                    batch = list(range(j, min(len(names), j + pair_batch_size)))
-                    results = []
-                    for k in batch:  # resume: reuse stored extra pairs
-                        key = pair_key(names[i], names[k])
-                        results.append(("stored", float(f[key].attrs["inlier_ratio"])) if key in f else None)
-                    missing = [k for k, r in zip(batch, results) if r is None]
-                    computed = dict(zip(missing, run_batch(i, missing))) if missing else {}
-                    for k, r in zip(batch, results):
-                        if r is None:
-                            data, attrs = keep(i, computed[k])
-                            ratio = attrs["inlier_ratio"]
-                        else:
-                            ratio = r[1]
-                        if not search.accept(ratio):
-                            stop = True
-                            key = pair_key(names[i], names[k])
-                            if key in f:
-                                del f[key]
-                            break
-                        if r is None:
-                            _write_pair(f, names[i], names[k], data, attrs)
-                        n_pairs += 1
-                    j += pair_batch_size
-        bar.close()
-        f.attrs["described_frames"] = cache.described
-    finally:
-        f.close()
-    partial.rename(out_path)
-    write_stamp(out_path, STAGE, params, num_pairs=n_pairs)
-    logger.info("dense matching: %d pairs, %d frames described", n_pairs, cache.described)
+  describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C) float32; match_fn: dense_match API;
+  match_batched_fn: dense_match_batched API (used when given, or when neither is given:
+  ddl_jax's). Source frames are processed in order; each batch matches one source frame
+  into up to `pair_batch_size` targets (a shorter last batch padded to the next power of
+  two, `batch_bucket`, and the points to a `point_bucket` multiple, so jitted matchers
+  compile once per shape and little is matched twice; the default 2 was the fastest of
+  1, 2 and 4 in `benchmarks/pair_batching.py`, and the matches do not depend on it). `adaptive=True` extends each
+  source frame's pairs past the window (`AdaptiveSearch`). `descriptor_tag` names the
+  descriptor (e.g. the checkpoint) in the stamp, so a new model recomputes. Resumes a
+  half-written file pair by pair; skips when done. Descriptors are passed to the matcher
+  in `storage_dtype` unless `match_dtype` is given (ddl_jax.dense_match casts to its
+  compute dtype inside the jitted program; the numpy reference casts to float32).
+  subpixel=True refines each kept target to sub-pixel precision (a parabola through the
+  source descriptor's responses around it, `ddl_jax.matching.refine_subpixel`) and
+  stores points1 as float32. `target_mask_margin` > 0 drops matches whose target lies within
+  that many px of the field-of-view rim (mask.png eroded; 0: anywhere inside the mask).
+  """
+  seq, out_path = Path(seq_dir), Path(out_path)
+  if target_mask_margin < 0:
+    raise ValueError(f"target_mask_margin must be >= 0, got {target_mask_margin}")
+  names = list_images(seq, allow_gaps=allow_gaps)
+  if describe_fn is None:
+    raise ValueError("match_dense needs describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)")
+  if match_fn is None and match_batched_fn is None:
+    match_fn, match_batched_fn = default_match_fns()
+  pairs = read_pairs(pairs_path, names)
+  tag = (
+    descriptor_tag
+    or f"{getattr(describe_fn, '__module__', '')}.{getattr(describe_fn, '__qualname__', repr(describe_fn))}"
+  )
+  params = dict(
+    cycle_threshold=cycle_threshold,
+    adaptive=adaptive,
+    adaptive_max_extra=adaptive_max_extra if adaptive else None,
+    descriptor=tag,
+    match_kwargs=match_kwargs or {},
+    keypoints=upstream_params(keypoints_path),
+    pairs=[list(p) for p in pairs],
+  )
+  if subpixel:  # only when on, so outputs of earlier versions stay valid
+    params["subpixel"] = True
+  if target_mask_margin:
+    params["target_mask_margin"] = int(target_mask_margin)
+  if is_done(out_path, STAGE, params, overwrite):
     return out_path
+  remove_output(out_path)
+  out_path.parent.mkdir(parents=True, exist_ok=True)
+  shape = image_size(seq, names)
+  tgt_mask = load_mask(seq, shape, margin=target_mask_margin)
+  with h5py.File(keypoints_path, "r") as kf:
+    queries = {}
+    for i, name in enumerate(names):
+      if name not in kf:
+        raise SfMInputError(f"keypoints file {keypoints_path} has no image {name}")
+      queries[i] = source_points(kf[name]["keypoints"][()], shape)
+  by_source: dict[int, list[int]] = {}
+  for i, j in pairs:
+    by_source.setdefault(i, []).append(j)
+  span = max([j - i for i, j in pairs] + [1])
+  cache = DescriptorCache(
+    describe_fn,
+    lambda k: load_image(seq, names[k]),
+    len(names),
+    capacity=cache_size or span + pair_batch_size + describe_batch_size + 1,
+    batch_size=describe_batch_size,
+    dtype=storage_dtype,
+  )
+  kw = dict(match_kwargs or {})
+  kw["cycle_threshold"] = cycle_threshold
+
+  def run_batch(i: int, targets: list[int]) -> list[dict]:
+    """Match frame i's queries into `targets`; list of per-target numpy result dicts."""
+    pts = queries[i]
+    n = len(pts)
+    if n == 0:
+      return [None] * len(targets)
+    padded = _pad_points(pts, point_bucket)
+    desc_a = cache.get(i)
+    descs_b = [cache.get(j) for j in targets]
+    if match_dtype is not None:
+      desc_a = desc_a.astype(match_dtype)
+      descs_b = [d.astype(match_dtype) for d in descs_b]
+    if match_batched_fn is not None:
+      p = len(targets)
+      full = descs_b + [descs_b[-1]] * (batch_bucket(p, pair_batch_size) - p)
+      stack_b = _stack(full)
+      stack_a = _stack([desc_a] * len(full))
+      res = match_batched_fn(
+        stack_a, stack_b, np.broadcast_to(padded, (len(full),) + padded.shape), **kw
+      )
+      res = {k: np.asarray(v) for k, v in res.items()}
+      outs = [{k: v[b, :n] for k, v in res.items()} for b in range(p)]
+    else:
+      outs = []
+      for d_b in descs_b:
+        res = match_fn(desc_a, d_b, padded, **kw)
+        outs.append({k: np.asarray(v)[:n] for k, v in res.items()})
+    if subpixel:
+      from ddl_jax.matching import refine_subpixel  # numpy and jax arrays alike
+
+      for out, d_b in zip(outs, descs_b):
+        out["points_b_subpixel"] = refine_subpixel(desc_a, d_b, pts, out["points_b"])
+    return outs
+
+  def keep(i: int, res: dict | None) -> tuple[dict, dict]:
+    """Filter one result -> (datasets, attrs)."""
+    pts = queries[i]
+    if res is None:
+      z = np.zeros((0, 2), np.int32)
+      return (
+        dict(
+          points0=z, points1=z, scores=np.zeros(0, np.float32), cycle_error=np.zeros(0, np.float32)
+        ),
+        dict(n_query=0, n_valid=0, inlier_ratio=0.0),
+      )
+    pb = np.rint(res["points_b"]).astype(np.int64)
+    valid = res["valid"].astype(bool)
+    h, w = shape
+    inside = (pb[:, 0] >= 0) & (pb[:, 0] < w) & (pb[:, 1] >= 0) & (pb[:, 1] < h)
+    inside[inside] = tgt_mask[pb[inside, 1], pb[inside, 0]]
+    sel = valid & inside
+    ratio = float(valid.mean()) if len(valid) else 0.0
+    p1 = res["points_b_subpixel"][sel].astype(np.float32) if subpixel else pb[sel].astype(np.int32)
+    return (
+      dict(
+        points0=pts[sel].astype(np.int32),
+        points1=p1,
+        scores=res["score"][sel].astype(np.float32),
+        cycle_error=res["cycle_error"][sel].astype(np.float32),
+      ),
+      dict(n_query=len(pts), n_valid=int(valid.sum()), inlier_ratio=ratio),
+    )
+
+  partial = out_path.with_name(out_path.name + ".partial")
+  f = _open_partial(partial, params)
+  f.attrs["kind"] = "dense"
+  f.attrs["cycle_threshold"] = cycle_threshold
+  f.attrs["subpixel"] = bool(subpixel)
+  n_pairs = 0
+  try:
+    bar = progress(total=len(pairs), desc="dense matching", unit="pair")
+    for i in sorted(by_source):
+      targets = by_source[i]
+      search = AdaptiveSearch(adaptive_max_extra)
+      todo = []
+      for j in targets:
+        key = pair_key(names[i], names[j])
+        if key in f:
+          search.add(float(f[key].attrs["inlier_ratio"]))
+          bar.update(1)
+        else:
+          todo.append(j)
+      for s in range(0, len(todo), pair_batch_size):
+        batch = todo[s : s + pair_batch_size]
+        for j, res in zip(batch, run_batch(i, batch)):
+          data, attrs = keep(i, res)
+          _write_pair(f, names[i], names[j], data, attrs)
+          search.add(attrs["inlier_ratio"])
+          bar.update(1)
+      n_pairs += len(targets)
+      if adaptive and targets:
+        j = max(targets) + 1
+        stop = False
+        while not stop and j < len(names):
+          batch = list(range(j, min(len(names), j + pair_batch_size)))
+          results = []
+          for k in batch:  # resume: reuse stored extra pairs
+            key = pair_key(names[i], names[k])
+            results.append(("stored", float(f[key].attrs["inlier_ratio"])) if key in f else None)
+          missing = [k for k, r in zip(batch, results) if r is None]
+          computed = dict(zip(missing, run_batch(i, missing))) if missing else {}
+          for k, r in zip(batch, results):
+            if r is None:
+              data, attrs = keep(i, computed[k])
+              ratio = attrs["inlier_ratio"]
+            else:
+              ratio = r[1]
+            if not search.accept(ratio):
+              stop = True
+              key = pair_key(names[i], names[k])
+              if key in f:
+                del f[key]
+              break
+            if r is None:
+              _write_pair(f, names[i], names[k], data, attrs)
+            n_pairs += 1
+          j += pair_batch_size
+    bar.close()
+    f.attrs["described_frames"] = cache.described
+  finally:
+    f.close()
+  partial.rename(out_path)
+  write_stamp(out_path, STAGE, params, num_pairs=n_pairs)
+  logger.info("dense matching: %d pairs, %d frames described", n_pairs, cache.described)
+  return out_path

@@ -26,22 +26,37 @@ import json
 import shutil
 from pathlib import Path
 
-from .common import (FORMAT_KEY, SfMInputError, colmap_log_level, is_done, logger, progress, read_sparse_model,
-                     remove_output, stamp_path, write_stamp)
+from .common import (
+  FORMAT_KEY,
+  SfMInputError,
+  colmap_log_level,
+  is_done,
+  logger,
+  progress,
+  read_sparse_model,
+  remove_output,
+  stamp_path,
+  write_stamp,
+)
 from .database import check_database, database_summary, open_database
 from .dense import upstream_params
 
 #: COLMAP's default pixel thresholds: option -> default, per options object
 COLMAP_PIXEL_THRESHOLDS = {
-    "verification": {"ransac.max_error": 4.0},
-    "mapping": {"mapper.init_max_error": 4.0, "mapper.abs_pose_max_error": 12.0,
-                "mapper.filter_max_reproj_error": 4.0,
-                "triangulation.merge_max_reproj_error": 4.0,
-                "triangulation.complete_max_reproj_error": 4.0},
-    # GlobalPipelineOptions: retriangulation filters and the bundle adjustment's Huber scale (px)
-    "global_mapping": {"mapper.retriangulation.merge_max_reproj_error": 15.0,
-                       "mapper.retriangulation.complete_max_reproj_error": 15.0,
-                       "mapper.bundle_adjustment.ceres.loss_function_scale": 1.0},
+  "verification": {"ransac.max_error": 4.0},
+  "mapping": {
+    "mapper.init_max_error": 4.0,
+    "mapper.abs_pose_max_error": 12.0,
+    "mapper.filter_max_reproj_error": 4.0,
+    "triangulation.merge_max_reproj_error": 4.0,
+    "triangulation.complete_max_reproj_error": 4.0,
+  },
+  # GlobalPipelineOptions: retriangulation filters and the bundle adjustment's Huber scale (px)
+  "global_mapping": {
+    "mapper.retriangulation.merge_max_reproj_error": 15.0,
+    "mapper.retriangulation.complete_max_reproj_error": 15.0,
+    "mapper.bundle_adjustment.ceres.loss_function_scale": 1.0,
+  },
 }
 #: mapping engines of `run_mapping`
 MAPPERS = ("incremental", "global")
@@ -53,257 +68,322 @@ MAP_STAGE = "mapping"
 
 
 def _set_fields(obj, overrides: dict | None, what: str):
-    """Apply {'a': v, 'ransac.max_error': v} style overrides to a pycolmap options object."""
-    for key, value in (overrides or {}).items():
-        target = obj
-        parts = key.split(".")
-        for p in parts[:-1]:
-            target = getattr(target, p)
-        if not hasattr(target, parts[-1]):
-            raise ValueError(f"{what} has no option {key!r}")
-        setattr(target, parts[-1], value)
-    return obj
+  """Apply {'a': v, 'ransac.max_error': v} style overrides to a pycolmap options object."""
+  for key, value in (overrides or {}).items():
+    target = obj
+    parts = key.split(".")
+    for p in parts[:-1]:
+      target = getattr(target, p)
+    if not hasattr(target, parts[-1]):
+      raise ValueError(f"{what} has no option {key!r}")
+    setattr(target, parts[-1], value)
+  return obj
 
 
 def _check_mapper(mapper: str) -> None:
-    if mapper not in MAPPERS:
-        raise ValueError(f"mapper must be one of {MAPPERS}, got {mapper!r}")
+  if mapper not in MAPPERS:
+    raise ValueError(f"mapper must be one of {MAPPERS}, got {mapper!r}")
 
 
-def pixel_thresholds(shape: tuple[int, int], scale="auto", mapper: str = "incremental") -> tuple[dict, dict]:
-    """(verification, mapping) overrides of COLMAP's pixel thresholds for (H, W) images.
+def pixel_thresholds(
+  shape: tuple[int, int], scale="auto", mapper: str = "incremental"
+) -> tuple[dict, dict]:
+  """(verification, mapping) overrides of COLMAP's pixel thresholds for (H, W) images.
 
-    scale: "auto" = min(1, max(H, W) / REFERENCE_SIZE); a number multiplies the defaults;
-    None or "colmap" keeps COLMAP's defaults (empty overrides). mapper: "incremental"
-    (IncrementalPipelineOptions keys) or "global" (GlobalPipelineOptions keys).
-    """
-    _check_mapper(mapper)
-    if scale is None or scale == "colmap":
-        return {}, {}
-    if scale == "auto":
-        scale = min(1.0, max(shape) / REFERENCE_SIZE)
-    scale = float(scale)
-    if not scale > 0:
-        raise ValueError(f"pixel threshold scale must be > 0, 'auto' or 'colmap', got {scale}")
-    groups = ("verification", "mapping" if mapper == "incremental" else "global_mapping")
-    return tuple({k: v * scale for k, v in COLMAP_PIXEL_THRESHOLDS[g].items()} for g in groups)
+  scale: "auto" = min(1, max(H, W) / REFERENCE_SIZE); a number multiplies the defaults;
+  None or "colmap" keeps COLMAP's defaults (empty overrides). mapper: "incremental"
+  (IncrementalPipelineOptions keys) or "global" (GlobalPipelineOptions keys).
+  """
+  _check_mapper(mapper)
+  if scale is None or scale == "colmap":
+    return {}, {}
+  if scale == "auto":
+    scale = min(1.0, max(shape) / REFERENCE_SIZE)
+  scale = float(scale)
+  if not scale > 0:
+    raise ValueError(f"pixel threshold scale must be > 0, 'auto' or 'colmap', got {scale}")
+  groups = ("verification", "mapping" if mapper == "incremental" else "global_mapping")
+  return tuple({k: v * scale for k, v in COLMAP_PIXEL_THRESHOLDS[g].items()} for g in groups)
 
 
 def two_view_options(seed: int = 0, num_threads: int = 2, overrides: dict | None = None):
-    """pycolmap.TwoViewGeometryOptions with a seeded RANSAC (+ dotted-name overrides)."""
-    import pycolmap
+  """pycolmap.TwoViewGeometryOptions with a seeded RANSAC (+ dotted-name overrides)."""
+  import pycolmap
 
-    opts = pycolmap.TwoViewGeometryOptions()
-    opts.ransac.random_seed = seed
-    opts.ransac.num_threads = 1
-    return _set_fields(opts, overrides, "TwoViewGeometryOptions")
+  opts = pycolmap.TwoViewGeometryOptions()
+  opts.ransac.random_seed = seed
+  opts.ransac.num_threads = 1
+  return _set_fields(opts, overrides, "TwoViewGeometryOptions")
 
 
-def verify_database(db_path, seed: int = 0, num_threads: int = 2, options: dict | None = None,
-                    verbose: bool = False, overwrite: bool = False) -> Path:
-    """Stage 5a: geometric verification of all matched pairs in db_path (in place).
+def verify_database(
+  db_path,
+  seed: int = 0,
+  num_threads: int = 2,
+  options: dict | None = None,
+  verbose: bool = False,
+  overwrite: bool = False,
+) -> Path:
+  """Stage 5a: geometric verification of all matched pairs in db_path (in place).
 
-    Writes db_path.verified as the done-marker (with its stamp). Existing two-view
-    geometries are cleared first. SfMInputError naming the file if the database is corrupt.
-    """
-    import pycolmap
+  Writes db_path.verified as the done-marker (with its stamp). Existing two-view
+  geometries are cleared first. SfMInputError naming the file if the database is corrupt.
+  """
+  import pycolmap
 
-    db_path = Path(db_path)
-    marker = db_path.with_name(db_path.name + ".verified")
-    params = dict(seed=seed, options=options or {}, database=upstream_params(db_path))
-    check_database(db_path)  # validates (read-only) even when skipping
-    if is_done(marker, VERIFY_STAGE, params, overwrite):
-        return marker
-    db = open_database(db_path)
-    try:
-        db.clear_two_view_geometries()
-    finally:
-        db.close()
-    pycolmap.set_random_seed(seed)
-    vopts = pycolmap.GeometricVerifierOptions()
-    vopts.num_threads = num_threads
-    bar = progress(total=1, desc="geometric verification")
-    with colmap_log_level(verbose):
-        pycolmap.geometric_verification(db_path, verifier_options=vopts,
-                                        two_view_geometry_options=two_view_options(seed, num_threads, options))
-    bar.update(1)
-    bar.close()
-    summary = database_summary(db_path)
-    stats = {k: summary[k] for k in ("verified_pairs", "inlier_matches", "matched_pairs")}
-    marker.write_text(str(stats) + "\n")
-    write_stamp(marker, VERIFY_STAGE, params, **stats)
-    logger.info("verification: %s", stats)
+  db_path = Path(db_path)
+  marker = db_path.with_name(db_path.name + ".verified")
+  params = dict(seed=seed, options=options or {}, database=upstream_params(db_path))
+  check_database(db_path)  # validates (read-only) even when skipping
+  if is_done(marker, VERIFY_STAGE, params, overwrite):
     return marker
+  db = open_database(db_path)
+  try:
+    db.clear_two_view_geometries()
+  finally:
+    db.close()
+  pycolmap.set_random_seed(seed)
+  vopts = pycolmap.GeometricVerifierOptions()
+  vopts.num_threads = num_threads
+  bar = progress(total=1, desc="geometric verification")
+  with colmap_log_level(verbose):
+    pycolmap.geometric_verification(
+      db_path,
+      verifier_options=vopts,
+      two_view_geometry_options=two_view_options(seed, num_threads, options),
+    )
+  bar.update(1)
+  bar.close()
+  summary = database_summary(db_path)
+  stats = {k: summary[k] for k in ("verified_pairs", "inlier_matches", "matched_pairs")}
+  marker.write_text(str(stats) + "\n")
+  write_stamp(marker, VERIFY_STAGE, params, **stats)
+  logger.info("verification: %s", stats)
+  return marker
 
 
-def mapper_options(seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False,
-                   overrides: dict | None = None):
-    """pycolmap.IncrementalPipelineOptions: seeded, threads, optional constant intrinsics.
+def mapper_options(
+  seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False, overrides: dict | None = None
+):
+  """pycolmap.IncrementalPipelineOptions: seeded, threads, optional constant intrinsics.
 
-    overrides: dotted names, e.g. {'mapper.init_min_tri_angle': 8.0, 'min_model_size': 3}.
-    """
-    import pycolmap
+  overrides: dotted names, e.g. {'mapper.init_min_tri_angle': 8.0, 'min_model_size': 3}.
+  """
+  import pycolmap
 
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.random_seed = seed
-    opts.num_threads = num_threads
-    opts.mapper.random_seed = seed
-    opts.mapper.num_threads = num_threads
-    opts.triangulation.random_seed = seed
-    if fix_intrinsics:
-        opts.ba_refine_focal_length = False
-        opts.ba_refine_principal_point = False
-        opts.ba_refine_extra_params = False
-        opts.mapper.abs_pose_refine_focal_length = False
-        opts.mapper.abs_pose_refine_extra_params = False
-    return _set_fields(opts, overrides, "IncrementalPipelineOptions")
+  opts = pycolmap.IncrementalPipelineOptions()
+  opts.random_seed = seed
+  opts.num_threads = num_threads
+  opts.mapper.random_seed = seed
+  opts.mapper.num_threads = num_threads
+  opts.triangulation.random_seed = seed
+  if fix_intrinsics:
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    opts.mapper.abs_pose_refine_focal_length = False
+    opts.mapper.abs_pose_refine_extra_params = False
+  return _set_fields(opts, overrides, "IncrementalPipelineOptions")
 
 
-def global_mapper_options(seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False,
-                          overrides: dict | None = None):
-    """pycolmap.GlobalPipelineOptions: seeded, threads, CPU solvers, optional constant intrinsics.
+def global_mapper_options(
+  seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False, overrides: dict | None = None
+):
+  """pycolmap.GlobalPipelineOptions: seeded, threads, CPU solvers, optional constant intrinsics.
 
-    overrides: dotted names, e.g. {'mapper.ba_num_iterations': 5}.
-    """
-    import pycolmap
+  overrides: dotted names, e.g. {'mapper.ba_num_iterations': 5}.
+  """
+  import pycolmap
 
-    opts = pycolmap.GlobalPipelineOptions()
-    opts.random_seed = seed
-    opts.num_threads = num_threads
-    m = opts.mapper
-    m.random_seed = seed
-    m.num_threads = num_threads
-    m.rotation_averaging.random_seed = seed
-    m.global_positioning.random_seed = seed
-    m.retriangulation.random_seed = seed
-    m.global_positioning.use_gpu = False      # CPU solvers: no CUDA needed, as for the incremental mapper
-    m.bundle_adjustment.ceres.use_gpu = False
-    if fix_intrinsics:
-        m.bundle_adjustment.refine_focal_length = False
-        m.bundle_adjustment.refine_principal_point = False
-        m.bundle_adjustment.refine_extra_params = False
-    return _set_fields(opts, overrides, "GlobalPipelineOptions")
+  opts = pycolmap.GlobalPipelineOptions()
+  opts.random_seed = seed
+  opts.num_threads = num_threads
+  m = opts.mapper
+  m.random_seed = seed
+  m.num_threads = num_threads
+  m.rotation_averaging.random_seed = seed
+  m.global_positioning.random_seed = seed
+  m.retriangulation.random_seed = seed
+  m.global_positioning.use_gpu = False  # CPU solvers: no CUDA needed, as for the incremental mapper
+  m.bundle_adjustment.ceres.use_gpu = False
+  if fix_intrinsics:
+    m.bundle_adjustment.refine_focal_length = False
+    m.bundle_adjustment.refine_principal_point = False
+    m.bundle_adjustment.refine_extra_params = False
+  return _set_fields(opts, overrides, "GlobalPipelineOptions")
 
 
 def largest_model(models: dict):
-    """(index, Reconstruction) with most registered images, then most points; (None, None) if empty."""
-    if not models:
-        return None, None
-    k = max(models, key=lambda i: (models[i].num_reg_images(), models[i].num_points3D()))
-    return k, models[k]
+  """(index, Reconstruction) with most registered images, then most points; (None, None) if empty."""
+  if not models:
+    return None, None
+  k = max(models, key=lambda i: (models[i].num_reg_images(), models[i].num_points3D()))
+  return k, models[k]
 
 
-def _map_once(mapper, db_path, image_dir, models_dir, seed, num_threads, fix_intrinsics, options,
-              num_images, verbose):
-    """One run of COLMAP's mapper with `seed` into models_dir: {index: Reconstruction}."""
-    import pycolmap
+def _map_once(
+  mapper,
+  db_path,
+  image_dir,
+  models_dir,
+  seed,
+  num_threads,
+  fix_intrinsics,
+  options,
+  num_images,
+  verbose,
+):
+  """One run of COLMAP's mapper with `seed` into models_dir: {index: Reconstruction}."""
+  import pycolmap
 
-    pycolmap.set_random_seed(seed)
-    if mapper == "global":
-        opts = global_mapper_options(seed, num_threads, fix_intrinsics, options)
-        bar = progress(total=1, desc=f"global mapping (seed {seed})")
-        with colmap_log_level(verbose):
-            models = pycolmap.global_mapping(db_path, Path(image_dir), models_dir, opts)
-        bar.update(1)
-    else:
-        opts = mapper_options(seed, num_threads, fix_intrinsics, options)
-        bar = progress(total=num_images, desc=f"incremental mapping (seed {seed})", unit="img")
-        with colmap_log_level(verbose):
-            models = pycolmap.incremental_mapping(
-                db_path, Path(image_dir), models_dir, opts,
-                initial_image_pair_callback=lambda: bar.update(2),
-                next_image_callback=lambda: bar.update(1))
-    bar.close()
-    return models
+  pycolmap.set_random_seed(seed)
+  if mapper == "global":
+    opts = global_mapper_options(seed, num_threads, fix_intrinsics, options)
+    bar = progress(total=1, desc=f"global mapping (seed {seed})")
+    with colmap_log_level(verbose):
+      models = pycolmap.global_mapping(db_path, Path(image_dir), models_dir, opts)
+    bar.update(1)
+  else:
+    opts = mapper_options(seed, num_threads, fix_intrinsics, options)
+    bar = progress(total=num_images, desc=f"incremental mapping (seed {seed})", unit="img")
+    with colmap_log_level(verbose):
+      models = pycolmap.incremental_mapping(
+        db_path,
+        Path(image_dir),
+        models_dir,
+        opts,
+        initial_image_pair_callback=lambda: bar.update(2),
+        next_image_callback=lambda: bar.update(1),
+      )
+  bar.close()
+  return models
 
 
-def run_mapping(db_path, image_dir, out_dir, seed: int = 0, num_threads: int = 2,
-                fix_intrinsics: bool = False, options: dict | None = None, verbose: bool = False,
-                overwrite: bool = False, mapper: str = "incremental", retries: int = 0) -> Path:
-    """Stage 5b: incremental or global mapping; returns OUT/sparse (largest model; may be absent if none).
+def run_mapping(
+  db_path,
+  image_dir,
+  out_dir,
+  seed: int = 0,
+  num_threads: int = 2,
+  fix_intrinsics: bool = False,
+  options: dict | None = None,
+  verbose: bool = False,
+  overwrite: bool = False,
+  mapper: str = "incremental",
+  retries: int = 0,
+) -> Path:
+  """Stage 5b: incremental or global mapping; returns OUT/sparse (largest model; may be absent if none).
 
-    The database must be verified (verify_database, or COLMAP's matchers). options:
-    dotted-name overrides of IncrementalPipelineOptions (mapper="incremental") or
-    GlobalPipelineOptions (mapper="global"). retries: when the mapper returns no model at
-    all (e.g. it finds no initial pair), run it again with seed+1, ..., seed+retries and
-    keep the first attempt that returns any model; attempts are never compared.
-    OUT/mapping.done's stamp records `seed_used` and `attempts` (`mapping_info`). Progress
-    bar counts registered images (incremental) or the one global run. Skips when
-    OUT/sparse's stamp matches.
-    """
-    _check_mapper(mapper)
-    if int(retries) != retries or retries < 0:
-        raise ValueError(f"mapping retries must be an integer >= 0, got {retries!r}")
-    retries = int(retries)
-    db_path, out_dir = Path(db_path), Path(out_dir)
-    best_dir = out_dir / "sparse"
-    verified = db_path.with_name(db_path.name + ".verified")
-    params = dict(seed=seed, num_threads=num_threads, fix_intrinsics=fix_intrinsics, options=options or {},
-                  database=upstream_params(verified if verified.exists() else db_path))
-    if mapper != "incremental":  # only when set, so stamps of earlier versions stay valid
-        params["mapper"] = mapper
-    if retries:  # likewise
-        params["retries"] = retries
-    summary = database_summary(db_path)  # read-only validation
-    num_images = summary["images"]
-    if summary["verified_pairs"] == 0:
-        logger.warning("database %s has no verified image pairs", db_path)
-    marker = out_dir / "mapping.done"
-    if is_done(marker, MAP_STAGE, params, overwrite):
-        return best_dir
-    for p in (best_dir, marker):
-        remove_output(p)
-    for attempt in range(retries + 1):
-        remove_output(out_dir / "models")  # no stale models of an earlier run or attempt
-        (out_dir / "models").mkdir(parents=True, exist_ok=True)
-        models = _map_once(mapper, db_path, image_dir, out_dir / "models", seed + attempt, num_threads,
-                           fix_intrinsics, options, num_images, verbose)
-        if models:
-            break
-        if attempt < retries:
-            logger.warning("mapping %s with seed %d produced no model: retrying with seed %d",
-                           db_path, seed + attempt, seed + attempt + 1)
-    k, rec = largest_model(models)
-    info = dict(num_models=len(models), best_model=k,
-                registered=0 if rec is None else rec.num_reg_images(),
-                points=0 if rec is None else rec.num_points3D(),
-                seed_used=seed + attempt, attempts=attempt + 1)
-    if rec is not None:
-        best_dir.mkdir(parents=True, exist_ok=True)
-        rec.write(best_dir)
-    else:
-        logger.warning("mapping produced no model from %s (%d attempt(s), seeds %d-%d)", db_path,
-                       attempt + 1, seed, seed + attempt)
-    marker.write_text(str(info) + "\n")
-    write_stamp(marker, MAP_STAGE, params, **info)
+  The database must be verified (verify_database, or COLMAP's matchers). options:
+  dotted-name overrides of IncrementalPipelineOptions (mapper="incremental") or
+  GlobalPipelineOptions (mapper="global"). retries: when the mapper returns no model at
+  all (e.g. it finds no initial pair), run it again with seed+1, ..., seed+retries and
+  keep the first attempt that returns any model; attempts are never compared.
+  OUT/mapping.done's stamp records `seed_used` and `attempts` (`mapping_info`). Progress
+  bar counts registered images (incremental) or the one global run. Skips when
+  OUT/sparse's stamp matches.
+  """
+  _check_mapper(mapper)
+  if int(retries) != retries or retries < 0:
+    raise ValueError(f"mapping retries must be an integer >= 0, got {retries!r}")
+  retries = int(retries)
+  db_path, out_dir = Path(db_path), Path(out_dir)
+  best_dir = out_dir / "sparse"
+  verified = db_path.with_name(db_path.name + ".verified")
+  params = dict(
+    seed=seed,
+    num_threads=num_threads,
+    fix_intrinsics=fix_intrinsics,
+    options=options or {},
+    database=upstream_params(verified if verified.exists() else db_path),
+  )
+  if mapper != "incremental":  # only when set, so stamps of earlier versions stay valid
+    params["mapper"] = mapper
+  if retries:  # likewise
+    params["retries"] = retries
+  summary = database_summary(db_path)  # read-only validation
+  num_images = summary["images"]
+  if summary["verified_pairs"] == 0:
+    logger.warning("database %s has no verified image pairs", db_path)
+  marker = out_dir / "mapping.done"
+  if is_done(marker, MAP_STAGE, params, overwrite):
     return best_dir
+  for p in (best_dir, marker):
+    remove_output(p)
+  for attempt in range(retries + 1):
+    remove_output(out_dir / "models")  # no stale models of an earlier run or attempt
+    (out_dir / "models").mkdir(parents=True, exist_ok=True)
+    models = _map_once(
+      mapper,
+      db_path,
+      image_dir,
+      out_dir / "models",
+      seed + attempt,
+      num_threads,
+      fix_intrinsics,
+      options,
+      num_images,
+      verbose,
+    )
+    if models:
+      break
+    if attempt < retries:
+      logger.warning(
+        "mapping %s with seed %d produced no model: retrying with seed %d",
+        db_path,
+        seed + attempt,
+        seed + attempt + 1,
+      )
+  k, rec = largest_model(models)
+  info = dict(
+    num_models=len(models),
+    best_model=k,
+    registered=0 if rec is None else rec.num_reg_images(),
+    points=0 if rec is None else rec.num_points3D(),
+    seed_used=seed + attempt,
+    attempts=attempt + 1,
+  )
+  if rec is not None:
+    best_dir.mkdir(parents=True, exist_ok=True)
+    rec.write(best_dir)
+  else:
+    logger.warning(
+      "mapping produced no model from %s (%d attempt(s), seeds %d-%d)",
+      db_path,
+      attempt + 1,
+      seed,
+      seed + attempt,
+    )
+  marker.write_text(str(info) + "\n")
+  write_stamp(marker, MAP_STAGE, params, **info)
+  return best_dir
 
 
 def mapping_info(out_dir) -> dict:
-    """What `run_mapping` recorded in OUT/mapping.done's stamp: num_models, registered,
-    points, seed_used and attempts (the last two absent in stamps of earlier versions)."""
-    sp = stamp_path(Path(out_dir) / "mapping.done")
-    try:
-        meta = json.loads(sp.read_text())
-    except (OSError, ValueError) as e:
-        raise SfMInputError(f"no readable mapping stamp {sp}: {e}") from e
-    return {k: v for k, v in meta.items() if k not in (FORMAT_KEY, "stage", "params")}
+  """What `run_mapping` recorded in OUT/mapping.done's stamp: num_models, registered,
+  points, seed_used and attempts (the last two absent in stamps of earlier versions)."""
+  sp = stamp_path(Path(out_dir) / "mapping.done")
+  try:
+    meta = json.loads(sp.read_text())
+  except (OSError, ValueError) as e:
+    raise SfMInputError(f"no readable mapping stamp {sp}: {e}") from e
+  return {k: v for k, v in meta.items() if k not in (FORMAT_KEY, "stage", "params")}
 
 
 def load_model(model_dir):
-    """The reconstruction at OUT/sparse, or None when mapping produced no model."""
-    model_dir = Path(model_dir)
-    if not model_dir.exists():
-        return None
-    if not any(model_dir.iterdir()):
-        raise SfMInputError(f"COLMAP model folder {model_dir} is empty")
-    return read_sparse_model(model_dir)
+  """The reconstruction at OUT/sparse, or None when mapping produced no model."""
+  model_dir = Path(model_dir)
+  if not model_dir.exists():
+    return None
+  if not any(model_dir.iterdir()):
+    raise SfMInputError(f"COLMAP model folder {model_dir} is empty")
+  return read_sparse_model(model_dir)
 
 
 def copy_model(src, dst) -> Path:
-    """Copy a model folder (e.g. for exports)."""
-    dst = Path(dst)
-    if dst.exists():
-        shutil.rmtree(dst)
-    shutil.copytree(src, dst)
-    return dst
+  """Copy a model folder (e.g. for exports)."""
+  dst = Path(dst)
+  if dst.exists():
+    shutil.rmtree(dst)
+  shutil.copytree(src, dst)
+  return dst

@@ -16,83 +16,87 @@ STAGE = "pairs"
 
 
 def temporal_pairs(num_frames: int, window: int = 30) -> list[tuple[int, int]]:
-    """All (i, j) with 0 < j - i <= window, sorted by i then j."""
-    if window < 1:
-        raise ValueError(f"window must be >= 1, got {window}")
-    return [(i, j) for i in progress(range(num_frames), desc="pairs")
-            for j in range(i + 1, min(num_frames, i + window + 1))]
+  """All (i, j) with 0 < j - i <= window, sorted by i then j."""
+  if window < 1:
+    raise ValueError(f"window must be >= 1, got {window}")
+  return [
+    (i, j)
+    for i in progress(range(num_frames), desc="pairs")
+    for j in range(i + 1, min(num_frames, i + window + 1))
+  ]
 
 
 def write_pairs(path, names: list[str], pairs: list[tuple[int, int]]) -> Path:
-    """Write 'name_i name_j' lines; returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
-    tmp.replace(path)
-    return path
+  """Write 'name_i name_j' lines; returns the path."""
+  path = Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(path.name + ".tmp")
+  tmp.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+  tmp.replace(path)
+  return path
 
 
 def read_pairs(path, names: list[str]) -> list[tuple[int, int]]:
-    """Pairs file -> list of (i, j) frame indices into `names`."""
-    index = {n: k for k, n in enumerate(names)}
-    out = []
-    for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = line.split()
-        if len(parts) < 2 or parts[0] not in index or parts[1] not in index:
-            raise SfMInputError(f"pairs file {path} line {lineno}: unknown image in {line!r}")
-        out.append((index[parts[0]], index[parts[1]]))
-    return out
+  """Pairs file -> list of (i, j) frame indices into `names`."""
+  index = {n: k for k, n in enumerate(names)}
+  out = []
+  for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
+    if not line.strip() or line.startswith("#"):
+      continue
+    parts = line.split()
+    if len(parts) < 2 or parts[0] not in index or parts[1] not in index:
+      raise SfMInputError(f"pairs file {path} line {lineno}: unknown image in {line!r}")
+    out.append((index[parts[0]], index[parts[1]]))
+  return out
 
 
-def make_pairs(names: list[str], out_path, window: int = 30, bidirectional: bool = False,
-               overwrite: bool = False) -> Path:
-    """Stage 2: write the in-window pairs of the frames `names` to `out_path` (skips if done).
+def make_pairs(
+  names: list[str], out_path, window: int = 30, bidirectional: bool = False, overwrite: bool = False
+) -> Path:
+  """Stage 2: write the in-window pairs of the frames `names` to `out_path` (skips if done).
 
-    bidirectional=True also lists each pair reversed (j, i), so the dense matcher matches
-    the later frame's keypoints back into the earlier frame too.
-    """
-    params = dict(window=window, names=list(names))
-    if bidirectional:  # only when on, so earlier outputs stay valid
-        params["bidirectional"] = True
-    if is_done(out_path, STAGE, params, overwrite):
-        return Path(out_path)
-    pairs = temporal_pairs(len(names), window)
-    if bidirectional:
-        pairs = sorted(pairs + [(j, i) for i, j in pairs])
-    write_pairs(out_path, names, pairs)
-    write_stamp(out_path, STAGE, params)
+  bidirectional=True also lists each pair reversed (j, i), so the dense matcher matches
+  the later frame's keypoints back into the earlier frame too.
+  """
+  params = dict(window=window, names=list(names))
+  if bidirectional:  # only when on, so earlier outputs stay valid
+    params["bidirectional"] = True
+  if is_done(out_path, STAGE, params, overwrite):
     return Path(out_path)
+  pairs = temporal_pairs(len(names), window)
+  if bidirectional:
+    pairs = sorted(pairs + [(j, i) for i, j in pairs])
+  write_pairs(out_path, names, pairs)
+  write_stamp(out_path, STAGE, params)
+  return Path(out_path)
 
 
 class AdaptiveSearch:
-    """The authors' adaptive frame search beyond the temporal window, for one source frame.
+  """The authors' adaptive frame search beyond the temporal window, for one source frame.
 
-    After the in-window pairs of source frame i, frames i + window + 1, i + window + 2, ...
-    are matched one after another while the pair's inlier ratio (cycle-consistent fraction
-    of the source keypoints) is at least the running mean of the ratios of frame i's pairs
-    so far; the first pair below the mean stops the search (and is not kept). At most
-    `max_extra` extra frames.
-    """
+  After the in-window pairs of source frame i, frames i + window + 1, i + window + 2, ...
+  are matched one after another while the pair's inlier ratio (cycle-consistent fraction
+  of the source keypoints) is at least the running mean of the ratios of frame i's pairs
+  so far; the first pair below the mean stops the search (and is not kept). At most
+  `max_extra` extra frames.
+  """
 
-    def __init__(self, max_extra: int = 30):
-        self.max_extra = max_extra
-        self.ratios: list[float] = []
-        self.extra = 0
+  def __init__(self, max_extra: int = 30):
+    self.max_extra = max_extra
+    self.ratios: list[float] = []
+    self.extra = 0
 
-    def add(self, ratio: float) -> None:
-        """Record an in-window (or accepted) pair's inlier ratio."""
-        self.ratios.append(float(ratio))
+  def add(self, ratio: float) -> None:
+    """Record an in-window (or accepted) pair's inlier ratio."""
+    self.ratios.append(float(ratio))
 
-    def accept(self, ratio: float) -> bool:
-        """Decide on an extra pair; accepted ratios join the running mean."""
-        if self.extra >= self.max_extra:
-            return False
-        mean = sum(self.ratios) / len(self.ratios) if self.ratios else 0.0
-        if ratio >= mean and ratio > 0:
-            self.ratios.append(float(ratio))
-            self.extra += 1
-            return True
-        return False
+  def accept(self, ratio: float) -> bool:
+    """Decide on an extra pair; accepted ratios join the running mean."""
+    if self.extra >= self.max_extra:
+      return False
+    mean = sum(self.ratios) / len(self.ratios) if self.ratios else 0.0
+    if ratio >= mean and ratio > 0:
+      self.ratios.append(float(ratio))
+      self.extra += 1
+      return True
+    return False

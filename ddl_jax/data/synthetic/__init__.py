@@ -35,29 +35,89 @@ Usage::
     python -m ddl_jax.data.synthetic --out /tmp/seq --seed 0 --frames 60 \
         --preview /tmp/seq_pair.png
 """
+
 # The renderer lives in submodules (one stage each); everything public is re-exported here.
-from ddl_jax.data.synthetic.noise import (
-    fbm3, make_lattice, value_noise2_periodic, value_noise3)
-from ddl_jax.data.synthetic.scene import (
-    TubeScene, centreline, make_scene, radius, sdf, tube_coords, tube_frame)
 from ddl_jax.data.synthetic.camera import (
-    DEFAULT_OCCLUSION_TOL, backproject, camera_path, camera_rays, fov_mask, intrinsics, project,
-    sample_bilinear, visible_in)
+  DEFAULT_OCCLUSION_TOL,
+  backproject,
+  camera_path,
+  camera_rays,
+  fov_mask,
+  intrinsics,
+  project,
+  sample_bilinear,
+  visible_in,
+)
+from ddl_jax.data.synthetic.noise import fbm3, make_lattice, value_noise2_periodic, value_noise3
 from ddl_jax.data.synthetic.render import (
-    exposure_gain, finish_image, march, render_frame, shade, surface_normals, tissue_albedo,
-    vignette)
-from ddl_jax.data.synthetic.sparse import (
-    add_sfm_noise, sample_surface_points, write_colmap_model)
+  exposure_gain,
+  finish_image,
+  march,
+  render_frame,
+  shade,
+  surface_normals,
+  tissue_albedo,
+  vignette,
+)
+from ddl_jax.data.synthetic.scene import (
+  TubeScene,
+  centreline,
+  make_scene,
+  radius,
+  sdf,
+  tube_coords,
+  tube_frame,
+)
 from ddl_jax.data.synthetic.sequence import (
-    FORMAT_VERSION, MIN_SIZE, build_scene, dense_correspondences, generate_sequence,
-    load_ground_truth, main, save_preview)
+  FORMAT_VERSION,
+  MIN_SIZE,
+  build_scene,
+  dense_correspondences,
+  generate_sequence,
+  load_ground_truth,
+  main,
+  save_preview,
+)
+from ddl_jax.data.synthetic.sparse import add_sfm_noise, sample_surface_points, write_colmap_model
 
 __all__ = [
-    "fbm3", "make_lattice", "value_noise2_periodic", "value_noise3", "TubeScene", "centreline",
-    "make_scene", "radius", "sdf", "tube_coords", "tube_frame", "DEFAULT_OCCLUSION_TOL",
-    "backproject", "camera_path", "camera_rays", "fov_mask", "intrinsics", "project",
-    "sample_bilinear", "visible_in", "exposure_gain", "finish_image", "march", "render_frame",
-    "shade", "surface_normals", "tissue_albedo", "vignette", "add_sfm_noise",
-    "sample_surface_points", "write_colmap_model", "FORMAT_VERSION", "MIN_SIZE", "build_scene",
-    "dense_correspondences", "generate_sequence", "load_ground_truth", "main", "save_preview",
+  "fbm3",
+  "make_lattice",
+  "value_noise2_periodic",
+  "value_noise3",
+  "TubeScene",
+  "centreline",
+  "make_scene",
+  "radius",
+  "sdf",
+  "tube_coords",
+  "tube_frame",
+  "DEFAULT_OCCLUSION_TOL",
+  "backproject",
+  "camera_path",
+  "camera_rays",
+  "fov_mask",
+  "intrinsics",
+  "project",
+  "sample_bilinear",
+  "visible_in",
+  "exposure_gain",
+  "finish_image",
+  "march",
+  "render_frame",
+  "shade",
+  "surface_normals",
+  "tissue_albedo",
+  "vignette",
+  "add_sfm_noise",
+  "sample_surface_points",
+  "write_colmap_model",
+  "FORMAT_VERSION",
+  "MIN_SIZE",
+  "build_scene",
+  "dense_correspondences",
+  "generate_sequence",
+  "load_ground_truth",
+  "main",
+  "save_preview",
 ]
