@@ -29,10 +29,16 @@ _EXPORTS = {
   "LOSSES": "losses",
   "dense_match": "matching",
   "dense_match_batched": "matching",
-  "load_torch_checkpoint": "convert",
-  "save_model": "convert",
-  "load_model": "convert",
+  "load": "checkpoints",
+  "load_torch_checkpoint": "torch_checkpoint",
+  "save_model": "checkpoints",
+  "load_model": "checkpoints",
   "load_pretrained": "pretrained",
+  "DDLError": "errors",
+  "ConfigError": "errors",
+  "CheckpointError": "errors",
+  "SequenceError": "errors",
+  "EvalError": "errors",
 }
 
 __all__ = [
@@ -51,10 +57,16 @@ __all__ = [
   "dense_match",
   "dense_match_batched",
   "metrics",
+  "load",
   "load_torch_checkpoint",
   "save_model",
   "load_model",
   "load_pretrained",
+  "DDLError",
+  "ConfigError",
+  "CheckpointError",
+  "SequenceError",
+  "EvalError",
 ]
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ddl_jax.train import ConfigError
+from ddl_jax.errors import ConfigError
 
 
 @dataclasses.dataclass

@@ -27,11 +27,13 @@ from typing import Any
 
 import numpy as np
 
+from ddl_jax.errors import CheckpointError
+
 _LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
 _LEGACY_PROTOCOL = 1001
 
 
-class TorchFileError(ValueError):
+class TorchFileError(CheckpointError):
   """The file is not a PyTorch file this reader can (or may safely) read."""
 
 

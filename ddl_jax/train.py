@@ -38,13 +38,16 @@ from jax.sharding import PartitionSpec as P
 
 from ddl_jax import losses as losses_lib
 from ddl_jax import metrics as metrics_lib
+from ddl_jax.checkpoints import (
+  checkpoint_managers,
+  load_checkpoint_variables,  # noqa: F401  (moved to ddl_jax.checkpoints)
+  restore_train_state,
+  save_train_state,
+)
+from ddl_jax.errors import ConfigError
 from ddl_jax.model import FCDenseNet, init_variables, model_from_config, preprocess
 
 AXIS = "data"
-
-
-class ConfigError(ValueError):
-  """A configuration value is invalid; the message names the key."""
 
 
 # ----------------------------------------------------------------------------- state
@@ -109,14 +112,14 @@ def create_train_state(config, model: FCDenseNet | None = None) -> TrainState:
 def init_from_model(state: TrainState, spec: str) -> TrainState:
   """`state` with its params and batch statistics taken from a trained model (fine-tuning).
 
-  spec: anything `ddl_jax.evaluation.load_any_model` accepts ("pretrained", an original
+  spec: anything `ddl_jax.load` accepts ("pretrained", an original
   `.pt`, a converted model dir, a training workdir[@STEP]). The step and the optimizer
   state stay fresh (a new optimizer's state does not depend on the parameter values).
   ConfigError naming `spec` when its variables do not fit `config.model`.
   """
-  from ddl_jax.evaluation import load_any_model
+  from ddl_jax.checkpoints import load
 
-  _, variables = load_any_model(spec)
+  _, variables = load(spec)
   new = {}
   for group in ("params", "batch_stats"):
     ours = jax.tree_util.tree_flatten_with_path(getattr(state, group))
@@ -508,48 +511,6 @@ def heatmap_figure(config, state, batch, rows: int = 2) -> np.ndarray:
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def _managers(workdir: Path, config):
-  import orbax.checkpoint as ocp
-
-  # two managers save at the same steps: on several hosts their barriers need distinct names
-  opts = ocp.CheckpointManagerOptions(
-    max_to_keep=int(config.keep_checkpoints),
-    create=True,
-    multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="latest"),
-  )
-  best_opts = ocp.CheckpointManagerOptions(
-    max_to_keep=1,
-    best_fn=lambda m: m["pck@5"],
-    best_mode="max",
-    create=True,
-    multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="best"),
-  )
-  latest = ocp.CheckpointManager(workdir / "checkpoints", options=opts)
-  best = ocp.CheckpointManager(workdir / "checkpoints_best", options=best_opts)
-  return latest, best
-
-
-def _save(manager, step, state, data_state, metrics=None):
-  import orbax.checkpoint as ocp
-
-  args = ocp.args.Composite(
-    state=ocp.args.StandardSave(jax.device_get(state)), data=ocp.args.JsonSave(data_state)
-  )
-  manager.save(int(step), args=args, metrics=metrics, force=True)
-
-
-def _restore(manager, step, abstract_state):
-  import orbax.checkpoint as ocp
-
-  out = manager.restore(
-    int(step),
-    args=ocp.args.Composite(
-      state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()
-    ),
-  )
-  return out["state"], out["data"]
-
-
 def _data_state(it):
   st = it.get_state()
   return st if isinstance(st, dict) else {"bytes": list(st)}
@@ -627,7 +588,7 @@ def train_and_evaluate(config, workdir) -> dict:
   workdir.mkdir(parents=True, exist_ok=True)
   mesh = make_mesh()
   state = create_train_state(config)
-  latest, best = _managers(workdir, config)
+  latest, best = checkpoint_managers(workdir, int(config.keep_checkpoints))
   start = 0
   try:
     if latest.latest_step() is None and config.get("init_from"):
@@ -635,7 +596,7 @@ def train_and_evaluate(config, workdir) -> dict:
     if latest.latest_step() is not None:
       start = int(latest.latest_step())
       abstract = jax.tree_util.tree_map(np.asarray, jax.device_get(state))
-      state, data_state = _restore(latest, start, abstract)
+      state, data_state = restore_train_state(latest, start, abstract)
       _set_data_state(inputs.train_iter, data_state)
     if jax.process_index() == 0:
       (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
@@ -684,9 +645,9 @@ def train_and_evaluate(config, workdir) -> dict:
             f"step {step}: validation " + ", ".join(f"{k}={v:.3f}" for k, v in val_pck.items())
           )
       if step % int(config.checkpoint_every) == 0 or step == int(config.num_steps):
-        _save(latest, step, state, _data_state(inputs.train_iter))
+        save_train_state(latest, step, state, _data_state(inputs.train_iter))
       if do_eval and np.isfinite(val_pck.get("pck@5", np.nan)):
-        _save(best, step, state, _data_state(inputs.train_iter), metrics=val_pck)
+        save_train_state(best, step, state, _data_state(inputs.train_iter), metrics=val_pck)
     bar.close()
     writer.close()
   finally:
@@ -701,30 +662,3 @@ def train_and_evaluate(config, workdir) -> dict:
     "step": int(state.step),
     "state": jax.device_get(state),
   }
-
-
-def load_checkpoint_variables(path, step: int | None = None, best: bool = False):
-  """`(model, variables)` from a training workdir (latest step, or the best with `best`).
-
-  `path` may be the workdir (with `config.json`) or its `checkpoints*/` folder.
-  """
-  import orbax.checkpoint as ocp
-
-  path = Path(path).absolute()
-  workdir = path if (path / "config.json").is_file() else path.parent
-  cfg_file = workdir / "config.json"
-  if not cfg_file.is_file():
-    raise ConfigError(f"{path}: not a training workdir (no config.json)")
-  cfg = ml_collections.ConfigDict(json.loads(cfg_file.read_text()))
-  ckdir = (
-    path
-    if path.name.startswith("checkpoints")
-    else workdir / ("checkpoints_best" if best else "checkpoints")
-  )
-  with ocp.CheckpointManager(ckdir, options=ocp.CheckpointManagerOptions(read_only=True)) as mgr:
-    step = mgr.latest_step() if step is None else step
-    if step is None:
-      raise ConfigError(f"{ckdir}: no checkpoint")
-    abstract = jax.tree_util.tree_map(np.asarray, jax.device_get(create_train_state(cfg)))
-    state, _ = _restore(mgr, step, abstract)
-  return make_model(cfg), {"params": state.params, "batch_stats": state.batch_stats}

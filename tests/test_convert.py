@@ -9,7 +9,8 @@ import torch
 from conftest import nchw_to_nhwc
 
 import ddl_jax
-from ddl_jax.convert import CheckpointError, _torch_name_map
+from ddl_jax.errors import CheckpointError
+from ddl_jax.torch_checkpoint import _torch_name_map
 
 # `python -m ddl_jax.convert IN OUT` in an interpreter where torch cannot be imported
 NO_TORCH_CLI = (

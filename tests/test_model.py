@@ -52,7 +52,7 @@ def test_train_forward_and_bn_update_parity(original, parity_dir):
   out, updated = fn(variables, preprocess(io["input_uint8_nhwc"]))
   np.testing.assert_allclose(np.asarray(out), nchw_to_nhwc(io["output_train"]), atol=1e-5, rtol=0)
   after = np.load(parity_dir / "fcdensenet_bn_after_train.npz")
-  from ddl_jax.convert import _torch_name_map
+  from ddl_jax.torch_checkpoint import _torch_name_map
 
   checked = 0
   for fpath, tkey in _torch_name_map(model.config()).items():
