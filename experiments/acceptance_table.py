@@ -1,13 +1,13 @@
-"""Issue 6's acceptance table from demo runs: one column per held-out seed, one row per criterion.
+"""The acceptance table from demo runs: one column per held-out seed, one row per criterion.
 
 Reads OUT/seed<S>/{pck,flow,sfm}/results.json as written by `python -m ddl_jax.demo --seed S
---out OUT/seed<S>` (or `experiments/acceptance.sh OUT "S1 S2 ..."`) and prints the README's
-markdown table: PCK@5 against DoG+SIFT+MNN, matching score against dense SIFT, registered
-views and sparse points against COLMAP's SIFT, rotation error against DoG+SIFT+MNN (COLMAP's
-SIFT beside it), and on how many seeds each criterion is met. A seed whose SfM mapper needed a
+--out OUT/seed<S>` (or `experiments/acceptance.sh OUT "S1 S2 ..."`) and prints the markdown
+table of docs/results.md: PCK@5 against DoG+SIFT+MNN, matching score against dense SIFT,
+registered views and sparse points against COLMAP's SIFT, rotation error against DoG+SIFT+MNN
+(COLMAP's SIFT beside it), and on how many seeds each criterion is met. A seed whose SfM mapper needed a
 retry (no model at the first seed) is marked.
 
-  python experiments/acceptance_table.py /work/scratch/s20/fresh --seeds 7000,7001,7002,7003,7004
+  python experiments/acceptance_table.py ACC --seeds 7000,7001,7002,7003,7004
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # A model on the development sequences (seeds 6000-6003, rendered like the demo's; never the
-# evaluation seeds 5000-5002): PCK and flow with the demo's flags, and the demo's SfM settings.
+# evaluation seeds 5000-5002): PCK and flow with the demo's flags (docs/results.md, "Models trained
+# and not shipped"). sfm_options.py renders the sequences (and runs ddl's SfM on them, 4-frame window).
 # Usage: experiments/dev_check.sh MODEL OUT   (MODEL: pretrained, a workdir, WORKDIR@STEP, ...)
 set -euo pipefail
 cd "$(dirname "$0")/.."

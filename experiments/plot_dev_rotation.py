@@ -1,6 +1,6 @@
 """Picture of per-sequence rotation errors: a reference run against a baseline, and variants.
 
-  python experiments/plot_dev_rotation.py --seeds 6000-6023 --out docs/images/dev_rotation.png \\
+  python experiments/plot_dev_rotation.py --seeds 6000-6023 --out rotation.png \\
       --reference "ddl (shipped)=DEV/sfm{seed}/dense_grid_step2_keypointsgrid_window3" \\
       --baseline "SIFT=DEV/sfm{seed}/sift_window4" \\
       --variant "shift-averaged=DEV/sfm{seed}/dense_shiftavg_window3_grid2" ...

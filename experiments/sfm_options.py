@@ -1,6 +1,6 @@
 """SfM settings study on development sequences (never the evaluation seeds 5000-5002).
 
-  python experiments/sfm_options.py --seeds 6000,6001,6002,6003 --out /work/scratch/dev \\
+  python experiments/sfm_options.py --seeds 6000,6001,6002,6003 --out DEV \\
       --methods dense,sift --variants colmap,auto,auto_subpixel
 
 Renders each held-out synthetic sequence as the demo does (20 frames, 128x160), runs
@@ -9,8 +9,9 @@ row per run: registered views, sparse points, rotation error (deg, after the bes
 rotation) and the median / worst consecutive-pair relative rotation error, then the mean,
 median and worst rotation error of each method and variant over the seeds. Variants share
 the matches where they can (only the changed stages rerun). This is how the pipeline's
-`threshold_scale="auto"` default was chosen (README, "Evaluation"). `--shift-average` gives the
-learned descriptor `ddl_jax.describe(..., shift_average=True)` (its run folders end in `_shiftavg`).
+`threshold_scale="auto"` default and the demo's settings were chosen (docs/results.md).
+`--shift-average` gives the learned descriptor `ddl_jax.describe(..., shift_average=True)` (its
+run folders end in `_shiftavg`).
 `--size 256x320` renders the sequences at another size (same scenes and camera paths; give it its
 own `--out`, the sequence folders are named by seed only).
 `--lag-correction=LAG,RADIAL` (with "=": the values are negative) moves each dense target against a
@@ -67,7 +68,7 @@ VARIANTS = {  # name -> run_sfm keyword arguments
   "auto_window2_grid2_cycle1": dict(
     threshold_scale="auto", window=2, keypoints="grid", grid_step=2, cycle_threshold=1.0
   ),
-  # no source or target within 12 / 20 px of the field-of-view rim (decision_log, session 15)
+  # no source or target within 12 / 20 px of the field-of-view rim
   "auto_window3_grid2_rim12": dict(
     threshold_scale="auto",
     window=3,
@@ -84,7 +85,7 @@ VARIANTS = {  # name -> run_sfm keyword arguments
     mask_margin=20,
     target_mask_margin=20,
   ),
-  # the demo's ddl settings, also matching each pair backward (decision_log, session 18)
+  # the demo's ddl settings: each pair matched in both directions
   "auto_window3_grid2_bidirectional": dict(
     threshold_scale="auto", window=3, keypoints="grid", grid_step=2, bidirectional=True
   ),

@@ -1,10 +1,15 @@
-"""Copy a trained checkpoint into the package as the shipped model (ddl_jax/pretrained/NAME.*).
+"""Copy a trained checkpoint into the package as a shipped model (ddl_jax/pretrained/NAME.*).
 
-python experiments/ship_model.py RUNS/rr --name default [--step N | --best] [--out_dir DIR]
+  python experiments/ship_model.py RUNS/rr_ft5 --best                # what train_shipped.sh ships
+  python experiments/ship_model.py WORKDIR --name NAME [--step N | --best] [--out_dir DIR]
+
+Writes NAME.msgpack (the weights) and NAME.json (the model, the training config, the validation
+curve from metrics.jsonl, the machine and a note); every model spec accepts the .msgpack.
 """
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 from pathlib import Path
@@ -13,18 +18,18 @@ from ddl_jax.pretrained import save_pretrained
 from ddl_jax.train import load_checkpoint_variables
 
 
-def main():
+def main(argv=None):
   p = argparse.ArgumentParser()
   p.add_argument("workdir", type=Path)
   p.add_argument("--name", default="default")
   p.add_argument("--step", type=int, default=None)
   p.add_argument("--best", action="store_true")
   p.add_argument("--note", default="")
-  p.add_argument("--machine", default="", help="what trained it (default: this CPU, 2 cores)")
+  p.add_argument("--machine", default="", help="what trained it (default: this machine)")
   p.add_argument(
     "--out_dir", default=None, help="write NAME.msgpack/.json here, not into the package"
   )
-  a = p.parse_args()
+  a = p.parse_args(argv)
   model, variables = load_checkpoint_variables(a.workdir, step=a.step, best=a.best)
   lines = [
     json.loads(l) for l in (a.workdir / "metrics.jsonl").read_text().splitlines() if l.strip()
@@ -36,7 +41,7 @@ def main():
   meta = {
     "training_config": json.loads((a.workdir / "config.json").read_text()),
     "validation": val,
-    "machine": a.machine or f"{cpu}, {platform.machine()}, 2 cores (CPU only)",
+    "machine": a.machine or f"{cpu}, {platform.machine()}, {os.cpu_count()} cores",
     "note": a.note,
   }
   print(save_pretrained(model, variables, a.name, meta, directory=a.out_dir))

@@ -10,7 +10,6 @@ import acceptance_table  # noqa: E402
 import full_fov  # noqa: E402
 import plot_dev_rotation as pdr  # noqa: E402
 from match_lag import _rim_accumulate, fit_bias  # noqa: E402
-from rim_share import rim_shares  # noqa: E402
 
 
 def test_fit_bias_recovers_a_lag_a_radial_pull_and_an_offset():
@@ -80,91 +79,6 @@ def test_plot_dev_rotation_reads_runs_and_places_dots_on_log_axes(tmp_path):
   y2 = pdr.log_position(0.7, pdr.LO, pdr.HI, bottom, top)
   assert (img[y2, x] == 0).all()  # seed 2's dot, below the diagonal
   assert (img[y2, x - 12] == 255).all()
-
-
-def test_device_train_script_quick_run_exports_a_loadable_model(tmp_path):
-  """experiments/device_train.sh (the prepared accelerator run) end to end with the :quick network:
-  renders with worker processes, trains, exports the latest checkpoint as NAME.msgpack + NAME.json
-  that the model specs accept; a second run, stopped by its time budget (exit 124) while it
-  resumes, still exports the latest checkpoint."""
-  import json
-  import os
-  import subprocess
-
-  root = Path(__file__).resolve().parents[1]
-  out = tmp_path / "out"
-  base = dict(
-    os.environ, QUICK="1", OUT=str(out), RUN=str(tmp_path / "run"), PY=sys.executable, WHEELS=""
-  )
-  script = ["bash", str(root / "experiments" / "device_train.sh")]
-  r = subprocess.run(
-    script,
-    env=dict(base, QUICK_BUDGET="300", EXTRA="--config.eval_every=100000"),
-    capture_output=True,
-    text=True,
-    timeout=400,
-  )
-  assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
-  assert "train rc=0" in (out / "device.txt").read_text()
-  assert "2 training, 1 validation sequences" in (out / "render.log").read_text()
-  from ddl_jax.evaluation import load_any_model
-  from ddl_jax.train import load_checkpoint_variables
-
-  model, v = load_any_model(str(out / "device_quick.msgpack"))
-  _, ref = load_checkpoint_variables(tmp_path / "run" / "w", step=8)
-  np.testing.assert_array_equal(
-    np.asarray(v["params"]["finalconv"]["kernel"]), np.asarray(ref["params"]["finalconv"]["kernel"])
-  )
-  meta = json.loads((out / "device_quick.json").read_text())
-  assert "device_train.sh" in meta["machine"] and meta["training_config"]["data"]["batch_size"] == 2
-  (out / "device_quick.msgpack").unlink()
-  # resuming towards 100000 steps: always stopped by the 5 s budget, the step-8 checkpoint exported
-  r = subprocess.run(
-    script,
-    env=dict(base, QUICK_BUDGET="5", EXTRA="--config.num_steps=100000"),
-    capture_output=True,
-    text=True,
-    timeout=400,
-  )
-  assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
-  assert "train rc=124" in (out / "device.txt").read_text()
-  _, v2 = load_any_model(str(out / "device_quick.msgpack"))
-  np.testing.assert_array_equal(
-    np.asarray(v2["params"]["finalconv"]["kernel"]),
-    np.asarray(ref["params"]["finalconv"]["kernel"]),
-  )
-
-
-def test_rim_shares_against_brute_force_distances(tmp_path):
-  from data_helpers import make_sequence
-
-  from ddl_jax.data.colmap import load_sequence
-  from ddl_jax.data.pairs import common_points
-
-  gt = make_sequence(tmp_path, n_frames=5, n_points=60, seed=3)
-  seq = load_sequence(gt["dir"])
-  edges = [0.0, 5.0, 12.0]
-  corr, area, n = rim_shares([seq], (1, 2), edges)
-  out = np.argwhere(seq.mask == 0)
-
-  def exact(yx):  # distance to the nearest outside pixel, from the definition
-    return np.sqrt(((yx[:, None, :] - out[None, :, :]) ** 2).sum(-1)).min(1)
-
-  inside = np.argwhere(seq.mask > 0)
-  d_area = exact(inside)
-  d_corr = []
-  for i in range(5):
-    for j in range(i + 1, min(i + 3, 5)):
-      a, b, _ = common_points(seq, i, j)
-      ya, yb = (np.floor(v[:, ::-1] + 0.5).astype(int) for v in (a, b))
-      d_corr.append(np.minimum(exact(ya), exact(yb)))
-  d_corr = np.concatenate(d_corr)
-  assert n == d_corr.size > 50
-  for k, (lo, hi) in enumerate([(0, 5), (5, 12), (12, np.inf)]):
-    # OpenCV's approximate distances may put a point that sits within 2 % of an edge in the next bin
-    assert abs(corr[k] - np.mean((d_corr >= lo) & (d_corr < hi))) <= 0.03
-    assert abs(area[k] - np.mean((d_area >= lo) & (d_area < hi))) <= 0.03
-  assert 0.05 < corr[0] < 0.9 and abs(corr.sum() - 1) < 1e-9 and abs(area.sum() - 1) < 1e-9
 
 
 def test_full_fov_folders_differ_only_outside_the_usual_view(tmp_path):
@@ -285,3 +199,37 @@ def test_acceptance_table_judges_each_criterion_per_seed(tmp_path):
   )
   with pytest.raises(SystemExit, match="seed3"):
     acceptance_table.table(tmp_path, [1, 3])
+
+
+def test_ship_model_exports_the_chosen_checkpoint_as_a_loadable_model(tmp_path):
+  """A 4-step :quick run, shipped with experiments/ship_model.py --out_dir: the .msgpack loads to
+  that checkpoint's variables and the .json carries the training config and validation curve."""
+  import json
+
+  import jax
+  import ship_model
+
+  sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "configs"))
+  import default as default_config
+
+  from ddl_jax import train as T
+  from ddl_jax.pretrained import load_pretrained
+
+  c = default_config.get_config("quick")
+  c.progress = False
+  c.num_steps = 4
+  c.data.synthetic.out_dir = str(tmp_path / "data")
+  wd, out = tmp_path / "run", tmp_path / "out"
+  T.train_and_evaluate(c, wd)
+  ship_model.main([str(wd), "--name", "tiny", "--step", "4", "--out_dir", str(out), "--note", "n"])
+  model, v = load_pretrained("tiny", out)
+  ref_model, ref = T.load_checkpoint_variables(wd, step=4)
+  assert model.feature_length == ref_model.feature_length == 16
+  got, want = jax.tree_util.tree_leaves_with_path(v), jax.tree_util.tree_leaves_with_path(ref)
+  assert [k for k, _ in got] == [k for k, _ in want]
+  for (k, a), (_, b) in zip(got, want):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=str(k))
+  meta = json.loads((out / "tiny.json").read_text())
+  assert meta["training_config"]["num_steps"] == 4 and meta["note"] == "n"
+  assert [m["step"] for m in meta["validation"]] == [4] and "val/pck@5" in meta["validation"][0]
+  assert meta["machine"]
