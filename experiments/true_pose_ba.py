@@ -71,7 +71,7 @@ def main(argv=None):
   import pycolmap
 
   from ddl_jax.sfm import evaluate as ev
-  from ddl_jax.sequences import image_size, list_images, load_ground_truth
+  from ddl_jax.sfm.common import image_size, list_images, load_ground_truth
   from ddl_jax.sfm.mapping import mapper_options, pixel_thresholds
 
   pairs = sequence_runs(args)
