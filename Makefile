@@ -11,7 +11,7 @@ $(CORE): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check --upgrade pip
 	$(PY) -m pip install -q --disable-pip-version-check --no-compile -e .
-	@# pip byte-compiles on one core: do it on all of them instead (about 1 min less here), except
+	@# pip byte-compiles on one core: do it on all of them instead (about 1 min less on 2 cores), except
 	@# torch and its sympy/networkx where a later `make test` installed them (compiled on import).
 	@# (`|| true`: a few packages ship files that do not compile; pip skips those silently too.)
 	$(PY) -m compileall -qq -j 0 -x '/site-packages/(torch|sympy|networkx|mpmath)/' $(VENV)/lib || true
@@ -29,7 +29,7 @@ venv: $(STAMP)
 demo: $(CORE)
 	$(PY) -m ddl_jax.demo --out demo_out
 
-## The test suite (CPU; 6.5-8 minutes on the slower of our 2-core VMs after installation)
+## The test suite (CPU; about 7 minutes on a 2-core x86 VM, the test extra's installation included)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
