@@ -14,8 +14,8 @@ import platform
 import subprocess
 from pathlib import Path
 
+from ddl_jax.checkpoints import load_checkpoint_variables
 from ddl_jax.pretrained import save_pretrained
-from ddl_jax.train import load_checkpoint_variables
 
 
 def main(argv=None):

@@ -213,6 +213,7 @@ def test_ship_model_exports_the_chosen_checkpoint_as_a_loadable_model(tmp_path):
   import default as default_config
 
   from ddl_jax import train as T
+  from ddl_jax.checkpoints import load_checkpoint_variables
   from ddl_jax.pretrained import load_pretrained
 
   c = default_config.get_config("quick")
@@ -223,7 +224,7 @@ def test_ship_model_exports_the_chosen_checkpoint_as_a_loadable_model(tmp_path):
   T.train_and_evaluate(c, wd)
   ship_model.main([str(wd), "--name", "tiny", "--step", "4", "--out_dir", str(out), "--note", "n"])
   model, v = load_pretrained("tiny", out)
-  ref_model, ref = T.load_checkpoint_variables(wd, step=4)
+  ref_model, ref = load_checkpoint_variables(wd, step=4)
   assert model.feature_length == ref_model.feature_length == 16
   got, want = jax.tree_util.tree_leaves_with_path(v), jax.tree_util.tree_leaves_with_path(ref)
   assert [k for k, _ in got] == [k for k, _ in want]
