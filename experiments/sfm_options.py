@@ -117,7 +117,7 @@ def main(argv=None):
   p.add_argument(
     "--model",
     default="pretrained",
-    help="model spec (ddl_jax.evaluation.load_any_model); 'A+B' for an ensemble of models "
+    help="model spec (as for ddl_jax.load); 'A+B' for an ensemble of models "
     "(ddl_jax.evaluation.describe_fns)",
   )
   p.add_argument(
