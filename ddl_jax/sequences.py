@@ -177,7 +177,7 @@ def read_image(path, shape: tuple[int, int] | None = None) -> np.ndarray:
   img = cv2.imread(str(path), cv2.IMREAD_COLOR)
   if img is None:
     why = "corrupt or not an image" if Path(path).is_file() else "no such file"
-    raise SequenceError(f"cannot read image {path} ({why})")
+    raise SequenceError(f"cannot read image file {path} ({why})")
   if shape is not None and img.shape[:2] != tuple(shape):
     raise SequenceError(
       f"image {path} is {_size_text(img.shape)} pixels, the sequence's frames are "
@@ -211,7 +211,7 @@ def read_mask(
     return None
   m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
   if m is None:
-    raise SequenceError(f"cannot read mask {path} (corrupt or not an image)")
+    raise SequenceError(f"cannot read mask file {path} (corrupt or not an image)")
   if shape is not None and m.shape != tuple(shape):
     raise SequenceError(
       f"mask {path} is {_size_text(m.shape)} pixels, the sequence's frames are {_size_text(shape)}"

@@ -1,5 +1,5 @@
-"""COLMAP sequence reading: exact correspondences, pixel-centre convention, downsample/crop,
-outlier pruning and clear errors on bad input."""
+"""Training sequences from COLMAP folders: exact correspondences, pixel-centre convention,
+downsample/crop, outlier pruning and clear errors on bad input."""
 
 import shutil
 
@@ -9,15 +9,9 @@ import pycolmap
 import pytest
 from data_helpers import expected_observations, make_sequence
 
-from ddl_jax.data.colmap import (
-  FrameTransform,
-  ProcessingConfig,
-  SfmDataError,
-  compute_frame_transform,
-  load_sequence,
-  load_sequences,
-)
+from ddl_jax.data.colmap import ProcessingConfig, load_sequence, load_sequences
 from ddl_jax.data.pairs import common_points
+from ddl_jax.errors import ConfigError, SequenceError
 
 
 def observed(seq):
@@ -106,22 +100,6 @@ def test_pixel_centre_convention(tmp_path):
   np.testing.assert_allclose(seq.K[0], [[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]])
 
 
-def test_frame_transform_maps_points_and_pixels():
-  t = FrameTransform((128, 192), (64, 96), (3, 5, 32, 64))
-  # ours x -> (x + 0.5) / 2 - 0.5 - x0
-  np.testing.assert_allclose(
-    t.apply_points(np.array([[1.0, 1.0], [-0.5, -0.5]])),
-    [[0.25 - 5, 0.25 - 3], [-0.5 - 5, -0.5 - 3]],
-  )
-  img = np.zeros((128, 192, 3), np.uint8)
-  img[2 * 13 : 2 * 13 + 2, 2 * 17 : 2 * 17 + 2] = 255  # original pixels (34..35, 26..27)
-  out = t.apply_image(img)
-  assert out.shape == (32, 64, 3)
-  assert np.argwhere(out[..., 0] == 255).tolist() == [[13 - 3, 17 - 5]]
-  # the centre of that 2x2 block, ours (34.5, 26.5), maps to the processed pixel centre
-  np.testing.assert_allclose(t.apply_points(np.array([34.5, 26.5])), [17 - 5, 13 - 3])
-
-
 def test_downsample_and_crop_adjust_intrinsics(tmp_path):
   """Downsample by 2 and crop to stride 32 around the mask: projections, K and pixels agree."""
   h0, w0, f = 160, 256, 2
@@ -180,19 +158,6 @@ def test_downsample_and_crop_adjust_intrinsics(tmp_path):
   np.testing.assert_array_equal(seq.mask, m2)
 
 
-def test_crop_size_rules():
-  m = np.zeros((100, 150), np.uint8)
-  m[10:90, 5:140] = 1
-  t = compute_frame_transform((100, 150), m, ProcessingConfig(stride=32))
-  assert t.crop[2:] == (96, 128)  # ceil(80/32)*32 = 96 fits; ceil(135/32)*32 = 160 > 150 -> 128
-  t = compute_frame_transform((100, 150), None, ProcessingConfig(stride=None))
-  assert t.crop == (0, 0, 100, 150)
-  t = compute_frame_transform((100, 150), m, ProcessingConfig(target_size=(64, 64)))
-  assert t.crop[2:] == (64, 64)
-  with pytest.raises(SfmDataError, match="target size"):
-    compute_frame_transform((100, 150), m, ProcessingConfig(target_size=(128, 64)))
-
-
 def test_outlier_pruning_removes_inconsistent_point(tmp_path):
   n = 20
   pts = np.stack([np.linspace(-0.5, 0.5, n), np.zeros(n), np.full(n, 4.0)], axis=1)
@@ -243,7 +208,7 @@ def test_frame_numbers_count_unregistered_files(tmp_path):
 def test_missing_image_file(tmp_path):
   gt = make_sequence(tmp_path)
   (gt["dir"] / "images" / gt["names"][2]).unlink()
-  with pytest.raises(SfmDataError, match=gt["names"][2]):
+  with pytest.raises(SequenceError, match=gt["names"][2]):
     load_sequence(gt["dir"])
 
 
@@ -251,7 +216,7 @@ def test_model_names_do_not_exist(tmp_path):
   gt = make_sequence(tmp_path, n_frames=3)
   for n in gt["names"]:
     (gt["dir"] / "images" / n).rename(gt["dir"] / "images" / ("x" + n))
-  with pytest.raises(SfmDataError, match="3 image\\(s\\) of the model are missing"):
+  with pytest.raises(SequenceError, match="3 image\\(s\\) of the model are missing"):
     load_sequence(gt["dir"])
 
 
@@ -261,21 +226,21 @@ def test_empty_reconstruction(tmp_path):
   shutil.rmtree(model)
   model.mkdir()
   pycolmap.Reconstruction().write(str(model))
-  with pytest.raises(SfmDataError, match="no registered image"):
+  with pytest.raises(SequenceError, match="no registered image"):
     load_sequence(gt["dir"])
 
 
 def test_missing_sparse_folder(tmp_path):
   gt = make_sequence(tmp_path, n_frames=2)
   shutil.rmtree(gt["dir"] / "sparse")
-  with pytest.raises(SfmDataError, match="sparse"):
+  with pytest.raises(SequenceError, match="sparse"):
     load_sequence(gt["dir"])
 
 
 def test_image_references_missing_camera(tmp_path):
   gt = make_sequence(tmp_path, n_frames=2, fmt="txt", legacy=True)
   (gt["dir"] / "sparse/0/cameras.txt").write_text("# no cameras\n")
-  with pytest.raises(SfmDataError, match="sparse/0"):
+  with pytest.raises(SequenceError, match="sparse/0"):
     load_sequence(gt["dir"])
 
 
@@ -287,34 +252,34 @@ def test_track_references_missing_image(tmp_path):
   fields[8] = "99"  # first track element's image id
   lines[-1] = " ".join(fields)
   p.write_text("\n".join(lines) + "\n")
-  with pytest.raises(SfmDataError, match="COLMAP model"):
+  with pytest.raises(SequenceError, match="COLMAP model"):
     load_sequence(gt["dir"])
 
 
 def test_mask_of_wrong_size(tmp_path):
   gt = make_sequence(tmp_path, n_frames=2)
   cv2.imwrite(str(gt["dir"] / "mask.png"), np.full((32, 48), 255, np.uint8))
-  with pytest.raises(SfmDataError, match="mask.png"):
+  with pytest.raises(SequenceError, match="mask.png"):
     load_sequence(gt["dir"])
 
 
 def test_image_size_differs_from_camera(tmp_path):
   gt = make_sequence(tmp_path, n_frames=2, mask=None)
   cv2.imwrite(str(gt["dir"] / "images" / gt["names"][0]), np.zeros((32, 48, 3), np.uint8))
-  with pytest.raises(SfmDataError, match=gt["names"][0]):
+  with pytest.raises(SequenceError, match=gt["names"][0]):
     load_sequence(gt["dir"])
 
 
 def test_no_point_in_view(tmp_path):
   pts = np.array([[0.0, 0.0, -2.0], [0.1, 0.0, -3.0]])  # all behind the cameras
   gt = make_sequence(tmp_path, n_frames=2, points=pts, track_prob=1.0)
-  with pytest.raises(SfmDataError, match="no 3D point projects"):
+  with pytest.raises(SequenceError, match="no 3D point projects"):
     load_sequence(gt["dir"])
 
 
 def test_bad_processing_options():
-  with pytest.raises(SfmDataError):
+  with pytest.raises(ConfigError):
     ProcessingConfig(downsample=0)
-  with pytest.raises(SfmDataError):
+  with pytest.raises(ConfigError):
     ProcessingConfig(inlier_percentage=1.5)
-  assert issubclass(SfmDataError, ValueError)
+  assert issubclass(ConfigError, ValueError) and issubclass(SequenceError, ValueError)

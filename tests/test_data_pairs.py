@@ -7,7 +7,7 @@ import pytest
 from data_helpers import expected_observations, make_sequence
 
 from ddl_jax.data.augment import AugmentConfig, augment_image
-from ddl_jax.data.colmap import SfmDataError, load_sequence
+from ddl_jax.data.colmap import load_sequence
 from ddl_jax.data.pairs import (
   ValidationPairs,
   build_pair_list,
@@ -21,6 +21,7 @@ from ddl_jax.data.pairs import (
   zoom_points,
 )
 from ddl_jax.data.pipeline import PairExampleFn, PipelineConfig
+from ddl_jax.errors import SequenceError
 
 
 @pytest.fixture(scope="module")
@@ -82,9 +83,9 @@ def test_pair_list_respects_range_and_skips_pairs_without_common_points(tmp_path
   assert all(c == 2 for c in pairs[:, 3])
   pairs = build_pair_list(seq, (2, 3))
   assert {(int(i), int(j)) for _, i, j, _ in pairs} == {(0, 2)}
-  with pytest.raises(SfmDataError, match="no common 3D point"):
+  with pytest.raises(SequenceError, match="no common 3D point"):
     make_pair_example(seq, 0, 4, 10, np.random.default_rng(0))
-  with pytest.raises(SfmDataError, match="adjacent_range"):
+  with pytest.raises(SequenceError, match="adjacent_range"):
     build_pair_list(seq, (0, 3))
 
 
@@ -215,7 +216,7 @@ def test_rim_distance_against_brute_force():
   # OpenCV's 5x5 L2 approximation: within 2 % (plus rounding) of the exact distance
   np.testing.assert_allclose(got, exact, rtol=0.02, atol=0.05)
   assert rim_distance(np.ones((5, 6))).min() > 1e3  # no outside pixel: far from any rim
-  with pytest.raises(SfmDataError, match="rim_distance needs an"):
+  with pytest.raises(SequenceError, match="rim_distance needs an"):
     rim_distance(np.ones((4, 4, 3)))
 
 
@@ -226,7 +227,7 @@ def test_rim_weights_mark_a_source_or_target_near_the_rim():
   w = rim_weights(dist, src, tgt, band=3.0, weight=5.0)
   # near source / near target / neither / neither (rounded to x = 9 and 8) / x rounds 2 and 3
   np.testing.assert_array_equal(w, [5.0, 5.0, 1.0, 1.0, 5.0])
-  with pytest.raises(SfmDataError, match="rim weight must be > 0"):
+  with pytest.raises(SequenceError, match="rim weight must be > 0"):
     rim_weights(dist, src, tgt, 3.0, 0.0)
 
 
@@ -253,7 +254,7 @@ def test_weighted_sampling_follows_the_weights():
   sigma = np.sqrt(expect * (1 - expect) / n)
   assert np.all(np.abs(counts / n - expect) < 5 * sigma), (counts / n, expect)
   for bad in (np.ones(5), np.array([1.0, 1, 1, 0, 1, 1]), np.array([1.0, 1, 1, np.nan, 1, 1])):
-    with pytest.raises(SfmDataError, match="sampling weights must be 6 finite positive"):
+    with pytest.raises(SequenceError, match="sampling weights must be 6 finite positive"):
       sample_correspondences(xy, xy, 3, rng, weights=bad)
 
 
@@ -294,7 +295,7 @@ def test_pipeline_draws_near_rim_correspondences_more_often(scene):
   for k in range(5):
     a, b = fn1(k, np.random.default_rng(k)), fn0(k, np.random.default_rng(k))
     np.testing.assert_array_equal(a["points_src"], b["points_src"])
-  with pytest.raises(SfmDataError, match="rim_band must be >= 0 and rim_weight > 0"):
+  with pytest.raises(SequenceError, match="rim_band must be >= 0 and rim_weight > 0"):
     PairExampleFn([seq], pairs, dataclasses.replace(base, rim_band=band, rim_weight=-1.0))
 
 
@@ -322,7 +323,7 @@ def test_zoom_about_centre_moves_content_and_points_alike():
   back = zoom_points(np.stack([src_x[inside], src_y[inside]], 1), h, w, 1.25)
   np.testing.assert_allclose(back, np.stack([xx[inside], yy[inside]], 1), atol=1e-9)
   np.testing.assert_array_equal(zoom_about_centre(img, mask, 1.0)[inside], img[inside])
-  with pytest.raises(SfmDataError, match="zoom scale must be >= 1"):
+  with pytest.raises(SequenceError, match="zoom scale must be >= 1"):
     zoom_about_centre(img, mask, 0.9)
 
 
@@ -364,5 +365,5 @@ def test_pipeline_zoom_moves_the_target_points_with_the_target_frame(tmp_path):
     np.testing.assert_array_equal(ex["image_src"], seq.image(i))
     scales.append(s)
   assert sum(s > 1.02 for s in scales) >= 6
-  with pytest.raises(SfmDataError, match="zoom_prob must be in"):
+  with pytest.raises(SequenceError, match="zoom_prob must be in"):
     PairExampleFn([seq], pairs, dataclasses.replace(cfg, zoom_max=0.8))

@@ -11,6 +11,8 @@ import pycolmap
 import pytest
 
 from ddl_jax.data import synthetic as syn
+from ddl_jax.geometry import backproject, project
+from ddl_jax.sequences import load_ground_truth
 
 H, W, N = 64, 80, 5
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -59,7 +61,7 @@ def test_layout(seq):
   d = np.load(seq / "depth" / "00000000.npy")
   assert d.dtype == np.float32 and d.shape == (H, W)
   assert np.all(d[mask == 0] == 0) and (d[mask > 0] > 0).mean() > 0.99
-  gt = syn.load_ground_truth(seq)
+  gt = load_ground_truth(seq)
   assert (
     gt["K"].shape == (3, 3) and gt["cam_from_world"].shape == (N, 3, 4) and gt["names"] == names
   )
@@ -85,7 +87,7 @@ def test_looks_like_endoscopy(seq):
 
 def test_colmap_model_matches_ground_truth(seq):
   rec, xyz, ids, vis, obs = _model(seq)
-  gt = syn.load_ground_truth(seq)
+  gt = load_ground_truth(seq)
   K, poses = gt["K"], gt["cam_from_world"]
   cam = rec.cameras[1]
   assert cam.model == pycolmap.CameraModelId.PINHOLE and (cam.width, cam.height) == (W, H)
@@ -98,7 +100,7 @@ def test_colmap_model_matches_ground_truth(seq):
   assert vis.sum(1).min() >= 2
   for f in range(N):
     rows = np.flatnonzero(vis[:, f])
-    ours, z = syn.project(K, poses[f], xyz[rows])
+    ours, z = project(K, poses[f], xyz[rows])
     assert np.all(z > 0)
     np.testing.assert_allclose(obs[rows, f], ours + 0.5, atol=1e-6)  # COLMAP xy = ours + 0.5
     # pycolmap's own projection agrees with the stored observations
@@ -141,15 +143,13 @@ def test_dense_correspondences_identity_and_depth(seq):
   np.testing.assert_allclose(pts[ys, xs], np.stack([xs, ys], 1), atol=1e-3)
   assert np.all(pts[~valid] == -1)
   # i -> j: the reprojected z agrees with frame j's depth where valid
-  gt = syn.load_ground_truth(seq)
+  gt = load_ground_truth(seq)
   pts, valid = syn.dense_correspondences(seq, 0, 3, occlusion_tol=0.01)
   d0 = np.load(seq / "depth" / "00000000.npy").astype(np.float64)
   d3 = np.load(seq / "depth" / "00000003.npy").astype(np.float64)
   ys, xs = np.nonzero(valid)
-  X = syn.backproject(
-    gt["K"], gt["cam_from_world"][0], np.stack([xs, ys], 1).astype(float), d0[ys, xs]
-  )
-  xy, z = syn.project(gt["K"], gt["cam_from_world"][3], X)
+  X = backproject(gt["K"], gt["cam_from_world"][0], np.stack([xs, ys], 1).astype(float), d0[ys, xs])
+  xy, z = project(gt["K"], gt["cam_from_world"][3], X)
   np.testing.assert_allclose(xy, pts[ys, xs], atol=1e-3)
   near = np.rint(xy).astype(int)
   assert np.median(np.abs(d3[near[:, 1], near[:, 0]] - z) / z) < 0.01
@@ -168,7 +168,7 @@ def _ray_cast_ratio(scene, pose, u_cam, xyz):
 
 def _in_fov(K, pose, mask, xyz):
   """Projections (N, 2), z (N,), and in-front-and-inside-image-and-mask flags (N,)."""
-  xy, z = syn.project(K, pose, xyz)
+  xy, z = project(K, pose, xyz)
   inb = (z > 0) & np.all((xy >= -1e-6) & (xy <= [W - 1 + 1e-6, H - 1 + 1e-6]), 1)
   ix, iy = np.clip(np.rint(np.nan_to_num(xy)), 0, [W - 1, H - 1]).astype(int).T
   return xy, z, inb & (mask[iy, ix] > 0)
@@ -189,7 +189,7 @@ def test_tracks_are_occlusion_correct(seq):
   """Model tracks checked against an independent ray cast from each camera to each point."""
   meta = json.loads((seq / "meta.json").read_text())
   scene, poses, u_cam = syn.build_scene(meta["seed"], N, meta["texture_scarcity"], meta["speed"])
-  gt = syn.load_ground_truth(seq)
+  gt = load_ground_truth(seq)
   np.testing.assert_allclose(poses, gt["cam_from_world"])
   _, xyz, _, vis, obs = _model(seq)
   mask = cv2.imread(str(seq / "mask.png"), 0)
@@ -223,7 +223,7 @@ def test_visibility_handles_points_behind_folds(seq):
   d_src = np.load(seq / "depth" / f"{N - 1:08d}.npy").astype(np.float64)
   d_0 = np.load(seq / "depth" / "00000000.npy").astype(np.float64)
   ys, xs = np.nonzero(d_src > 0)
-  xyz = syn.backproject(K, poses[N - 1], np.stack([xs, ys], 1).astype(float), d_src[ys, xs])
+  xyz = backproject(K, poses[N - 1], np.stack([xs, ys], 1).astype(float), d_src[ys, xs])
   xy, z, inb = _in_fov(K, poses[0], mask, xyz)
   xy, z, xyz = xy[inb], z[inb], xyz[inb]
   _, vis = syn.visible_in(K, poses[0], d_0, mask, xyz)
@@ -241,7 +241,7 @@ def test_visible_in_rejects_occluded_point():
   K = syn.intrinsics(40, 50)
   pose = np.concatenate([np.eye(3), np.zeros((3, 1))], 1)
   mask = np.full((40, 50), 255, np.uint8)
-  point = syn.backproject(K, pose, np.array([[20.0, 15.0]]), np.array([2.0]))
+  point = backproject(K, pose, np.array([[20.0, 15.0]]), np.array([2.0]))
   _, ok = syn.visible_in(K, pose, np.full((40, 50), 2.0, np.float32), mask, point)
   assert ok.all()
   _, ok = syn.visible_in(K, pose, np.full((40, 50), 1.0, np.float32), mask, point)  # fold in front
@@ -284,7 +284,7 @@ def test_sfm_noise(tmp_path):
   )
   meta = json.loads((seq / "meta.json").read_text())
   rec = pycolmap.Reconstruction(str(seq / "sparse" / "0"))
-  gt = syn.load_ground_truth(seq)
+  gt = load_ground_truth(seq)
   outliers = meta["outlier_point3D_ids"]
   assert meta["sfm_noise"] and len(outliers) >= 1 and rec.num_points3D() == 100 + len(outliers)
   for f in range(4):

@@ -5,17 +5,7 @@ Light modules are imported eagerly; ``pipeline`` (grain) and ``tfds_sfm_pairs``
 """
 
 from ddl_jax.data.augment import AugmentConfig, Augmenter, augment_image
-from ddl_jax.data.colmap import (
-  FrameTransform,
-  ProcessingConfig,
-  SfmDataError,
-  SfmSequence,
-  compute_frame_transform,
-  find_sequence_dirs,
-  load_sequence,
-  load_sequences,
-  read_reconstruction,
-)
+from ddl_jax.data.colmap import ProcessingConfig, SfmSequence, load_sequence, load_sequences
 from ddl_jax.data.pairs import (
   ValidationPairs,
   build_pair_list,
@@ -29,15 +19,10 @@ __all__ = [
   "AugmentConfig",
   "Augmenter",
   "augment_image",
-  "FrameTransform",
   "ProcessingConfig",
-  "SfmDataError",
   "SfmSequence",
-  "compute_frame_transform",
-  "find_sequence_dirs",
   "load_sequence",
   "load_sequences",
-  "read_reconstruction",
   "ValidationPairs",
   "build_pair_list",
   "common_points",

@@ -133,11 +133,11 @@ def main(argv=None) -> int:
 
 def cli(argv=None) -> int:
   """`main` for the command line: bad input is one line naming it and exit status 2."""
-  from ddl_jax.data.colmap import SfmDataError
+  from ddl_jax.errors import DDLError
 
   try:
     return main(argv)
-  except (SfmDataError, FileNotFoundError) as e:
+  except (DDLError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
 

@@ -5,7 +5,7 @@ frame_numbers[j]| <= hi`` for ``adjacent_range = (lo, hi)`` (paper: 1 to 50) and
 frames observe at least ``min_common`` common 3D points (see ``colmap.py`` for which
 observations are valid). Pairs without common points are *excluded* from pair lists (a
 documented skip); asking for the correspondences of such a pair explicitly raises
-:class:`~ddl_jax.data.colmap.SfmDataError`.
+:class:`~ddl_jax.errors.SequenceError`.
 
 Points in examples are integer pixel centres ``floor(x + 0.5)`` (x, y), int32.
 """
@@ -17,7 +17,8 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
-from ddl_jax.data.colmap import SfmDataError, SfmSequence
+from ddl_jax.data.colmap import SfmSequence
+from ddl_jax.errors import SequenceError
 
 EXAMPLE_KEYS = (
   "image_src",
@@ -58,7 +59,7 @@ def num_common(seq: SfmSequence, i: int, j: int) -> int:
 def _check_range(adjacent_range: tuple[int, int]) -> tuple[int, int]:
   lo, hi = int(adjacent_range[0]), int(adjacent_range[1])
   if lo < 1 or hi < lo:
-    raise SfmDataError(f"adjacent_range must satisfy 1 <= lo <= hi, got {adjacent_range!r}")
+    raise SequenceError(f"adjacent_range must satisfy 1 <= lo <= hi, got {adjacent_range!r}")
   return lo, hi
 
 
@@ -122,7 +123,7 @@ def rim_distance(mask: np.ndarray) -> np.ndarray:
 
   m = np.asarray(mask)
   if m.ndim != 2 or m.size == 0:
-    raise SfmDataError(f"rim_distance needs an (H, W) mask, got shape {m.shape}")
+    raise SequenceError(f"rim_distance needs an (H, W) mask, got shape {m.shape}")
   return cv2.distanceTransform((m > 0).astype(np.uint8), cv2.DIST_L2, 5)
 
 
@@ -148,7 +149,7 @@ def rim_weights(
     ``(C,)`` float64 weights.
   """
   if not weight > 0:
-    raise SfmDataError(f"rim weight must be > 0, got {weight!r}")
+    raise SequenceError(f"rim weight must be > 0, got {weight!r}")
   near = np.minimum(rim_distance_at(rim_dist, xy_src), rim_distance_at(rim_dist, xy_tgt)) < band
   return np.where(near, float(weight), 1.0)
 
@@ -168,7 +169,7 @@ def zoom_about_centre(image: np.ndarray, mask: np.ndarray, scale: float) -> np.n
   import cv2  # lazy, as rim_distance
 
   if not scale >= 1.0:
-    raise SfmDataError(
+    raise SequenceError(
       f"zoom scale must be >= 1 (a smaller one would pull the rim inside), got {scale!r}"
     )
   h, w = image.shape[:2]
@@ -208,11 +209,11 @@ def sample_correspondences(
   c = int(xy_src.shape[0])
   s = int(sampling_size)
   if s < 1:
-    raise SfmDataError(f"sampling_size must be >= 1, got {sampling_size!r}")
+    raise SequenceError(f"sampling_size must be >= 1, got {sampling_size!r}")
   if weights is not None:
     weights = np.asarray(weights, np.float64)
     if weights.shape != (c,) or not np.all(np.isfinite(weights)) or np.any(weights <= 0):
-      raise SfmDataError(
+      raise SequenceError(
         f"sampling weights must be {c} finite positive values, got shape {weights.shape}"
       )
   if rng is None:
@@ -253,12 +254,12 @@ def make_pair_example(
     dict with image_src/image_tgt ``(H, W, 3)`` uint8, points_src/points_tgt ``(S, 2)`` int32,
     valid ``(S,)`` bool, mask_src/mask_tgt ``(H, W)`` uint8.
   Raises:
-    SfmDataError: the pair has no common point.
+    SequenceError: the pair has no common point.
   """
   if points is None:
     xy_i, xy_j, _ = common_points(seq, i, j)
     if xy_i.shape[0] == 0:
-      raise SfmDataError(
+      raise SequenceError(
         f"sequence {seq.name}: frames {seq.names[i]!r} and {seq.names[j]!r} have no common 3D point"
       )
     points = sample_correspondences(xy_i, xy_j, sampling_size, rng)
@@ -266,7 +267,7 @@ def make_pair_example(
   img_s, img_t = seq.image(i), seq.image(j)
   if augment is not None:
     if rng is None:
-      raise SfmDataError("augmentation needs an rng")
+      raise SequenceError("augmentation needs an rng")
     img_s = augment(img_s, rng, seq.mask)
     img_t = augment(img_t, rng, seq.mask)
   return {
@@ -283,7 +284,7 @@ def make_pair_example(
 def check_example(
   example: dict, height: int, width: int, sampling_size: int, what: str = "example"
 ) -> None:
-  """Raise :class:`SfmDataError` unless ``example`` has the exact keys, shapes and dtypes."""
+  """Raise :class:`SequenceError` unless ``example`` has the exact keys, shapes and dtypes."""
   spec = {
     "image_src": ((height, width, 3), np.uint8),
     "image_tgt": ((height, width, 3), np.uint8),
@@ -294,11 +295,13 @@ def check_example(
     "mask_tgt": ((height, width), np.uint8),
   }
   if set(example) != set(spec):
-    raise SfmDataError(f"{what}: keys {sorted(example)} differ from {sorted(spec)}")
+    raise SequenceError(f"{what}: keys {sorted(example)} differ from {sorted(spec)}")
   for k, (shape, dtype) in spec.items():
     v = np.asarray(example[k])
     if v.shape != shape or v.dtype != dtype:
-      raise SfmDataError(f"{what}: {k} has {v.shape} {v.dtype}, expected {shape} {np.dtype(dtype)}")
+      raise SequenceError(
+        f"{what}: {k} has {v.shape} {v.dtype}, expected {shape} {np.dtype(dtype)}"
+      )
 
 
 @dataclasses.dataclass
@@ -335,7 +338,7 @@ class ValidationPairs:
     sequences = list(sequences)
     sizes = {(q.height, q.width) for q in sequences}
     if len(sizes) > 1:
-      raise SfmDataError(f"validation sequences have different frame sizes {sorted(sizes)}")
+      raise SequenceError(f"validation sequences have different frame sizes {sorted(sizes)}")
     pairs = build_pair_list(sequences, adjacent_range, min_common)
     rng = np.random.default_rng(seed)
     if max_pairs is not None and pairs.shape[0] > max_pairs:

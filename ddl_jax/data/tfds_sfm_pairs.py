@@ -30,14 +30,9 @@ import cv2
 import numpy as np
 import tensorflow_datasets as tfds
 
-from ddl_jax.data.colmap import (
-  ProcessingConfig,
-  SfmDataError,
-  SfmSequence,
-  find_sequence_dirs,
-  load_sequence,
-  natural_key,
-)
+from ddl_jax.data.colmap import ProcessingConfig, SfmSequence, load_sequence
+from ddl_jax.errors import SequenceError
+from ddl_jax.sequences import find_sequence_dirs, natural_sort_key
 
 VERSION = "1.0.0"
 _EMPTY_IMAGE = b""
@@ -116,7 +111,7 @@ def encode_png(image: np.ndarray) -> bytes:
     image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
   ok, buf = cv2.imencode(".png", image)
   if not ok:
-    raise SfmDataError("PNG encoding failed")
+    raise SequenceError("PNG encoding failed")
   return buf.tobytes()
 
 
@@ -126,7 +121,7 @@ def decode_png(data: bytes, color: bool = True) -> np.ndarray:
     np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE
   )
   if arr is None:
-    raise SfmDataError("cannot decode PNG bytes")
+    raise SequenceError("cannot decode PNG bytes")
   return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB) if color else arr
 
 
@@ -195,12 +190,12 @@ def sequence_records(seq: SfmSequence) -> Iterator[dict]:
 
 def split_sequences(dirs: Sequence[Path], config: SfmPairsConfig) -> dict[str, list[Path]]:
   """Assign sequence folders to ``train`` / ``validation`` (empty splits are omitted)."""
-  dirs = sorted(dirs, key=lambda p: natural_key(p.name))
+  dirs = sorted(dirs, key=lambda p: natural_sort_key(p.name))
   names = [p.name for p in dirs]
   if config.validation_sequences:
     unknown = sorted(set(config.validation_sequences) - set(names))
     if unknown:
-      raise SfmDataError(f"validation sequences {unknown} not found among {names}")
+      raise SequenceError(f"validation sequences {unknown} not found among {names}")
     val = [p for p in dirs if p.name in set(config.validation_sequences)]
   elif config.validation_fraction > 0:
     n_val = min(len(dirs), int(math.ceil(config.validation_fraction * len(dirs))))
@@ -235,7 +230,7 @@ class SfmPairs(tfds.core.GeneratorBasedBuilder):
   def _split_generators(self, dl_manager):
     manual = dl_manager.manual_dir
     if manual is None or not Path(manual).is_dir():
-      raise SfmDataError(f"sfm_pairs needs a manual dir of sequence folders (got {manual})")
+      raise SequenceError(f"sfm_pairs needs a manual dir of sequence folders (got {manual})")
     dirs = find_sequence_dirs(Path(manual), self.builder_config.processing.images_subdir)
     splits = split_sequences(dirs, self.builder_config)
     return {name: self._generate_examples(ds) for name, ds in splits.items()}
@@ -255,14 +250,14 @@ def build_tfds(
   """Build (``download_and_prepare``) ``sfm_pairs`` from ``manual_dir`` into ``data_dir``.
 
   An existing build of the same config name is reused by TFDS; it must have been built
-  with the same options, else :class:`SfmDataError` (use another config name or delete it).
+  with the same options, else :class:`SequenceError` (use another config name or delete it).
   """
   config = config or SfmPairsConfig(name="default")
   existing = Path(data_dir) / "sfm_pairs" / config.name / VERSION / "dataset_info.json"
   if existing.is_file():
     old = json.loads(existing.read_text()).get("description", "")
     if old.strip() != config_description(config).strip():
-      raise SfmDataError(
+      raise SequenceError(
         f"{existing.parent} was built with other options ({old}); choose another "
         "config name (--config_name) or delete that folder"
       )
@@ -281,11 +276,11 @@ def _dataset_dir(data_dir, config_name: str, version: str | None) -> Path:
       key=lambda p: tuple(int(x) for x in p.name.split(".")),
     )
     if not versions:
-      raise SfmDataError(f"no built sfm_pairs dataset under {base}")
+      raise SequenceError(f"no built sfm_pairs dataset under {base}")
     return versions[-1]
   path = base / version
   if not (path / "dataset_info.json").is_file():
-    raise SfmDataError(f"no built sfm_pairs dataset at {path}")
+    raise SequenceError(f"no built sfm_pairs dataset at {path}")
   return path
 
 
@@ -302,7 +297,7 @@ class TfdsFrameLoader:
   def __call__(self, index: int) -> np.ndarray:
     rec = self.source[self.offset + 1 + int(index)]
     if _text(rec["sequence"]) != self.name or int(rec["frame"]) != int(index):
-      raise SfmDataError(
+      raise SequenceError(
         f"sfm_pairs record order broken: expected {self.name} frame {index}, found "
         f"{_text(rec['sequence'])} frame {int(rec['frame'])}"
       )
@@ -353,7 +348,7 @@ def load_tfds_sequences(
   """
   builder = tfds.builder_from_directory(str(_dataset_dir(data_dir, config_name, version)))
   if split not in builder.info.splits:
-    raise SfmDataError(
+    raise SequenceError(
       f"split {split!r} not in sfm_pairs at {data_dir} (available: {sorted(builder.info.splits)})"
     )
   source = builder.as_data_source(split=split)
@@ -361,7 +356,7 @@ def load_tfds_sequences(
   while offset < total:
     rec = source[offset]
     if int(rec["frame"]) != -1:
-      raise SfmDataError(f"sfm_pairs {split}: record {offset} is not a sequence record")
+      raise SequenceError(f"sfm_pairs {split}: record {offset} is not a sequence record")
     seq = sequence_from_record(rec, TfdsFrameLoader(source, offset, _text(rec["sequence"])))
     if cache_images:
       seq.cache_images()

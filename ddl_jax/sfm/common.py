@@ -1,12 +1,10 @@
-"""Shared helpers of the SfM pipeline: sequence-folder reading, errors, stage stamps.
+"""Shared helpers of the SfM pipeline: known intrinsics, stage stamps, progress, logging.
 
-Coordinates follow docs/CONVENTIONS.md: points are (x, y) with integer = pixel centre;
-COLMAP coordinates are ours + 0.5.
-
-pycolmap 4.2.1 wheel quirk: if `import pycolmap` is the first thing to load libz into the
-process, later zlib users (Python's zlib, OpenCV's PNG writer) abort with "free(): invalid
-pointer". Importing zlib / cv2 / h5py / jax (or this package) before pycolmap avoids it;
-this module imports zlib and cv2 first for that reason.
+Sequence folders are read by :mod:`ddl_jax.sequences` (frames, mask, ground truth, COLMAP
+models; errors are :class:`~ddl_jax.errors.SequenceError`), cameras converted by
+:mod:`ddl_jax.geometry`. Coordinates follow docs/CONVENTIONS.md: points are (x, y) with
+integer = pixel centre; COLMAP coordinates are ours + 0.5. pycolmap is imported inside
+functions, after zlib (see :mod:`ddl_jax.sequences` for why the order matters).
 """
 
 from __future__ import annotations
@@ -15,149 +13,20 @@ import contextlib
 import json
 import logging
 import os
-import re
-import zlib  # noqa: F401  (must be loaded before pycolmap, see module docstring)
 from pathlib import Path
 from typing import Any, Iterable
 
-import cv2
 import numpy as np
+
+from ddl_jax.errors import SequenceError
+from ddl_jax.geometry import CameraSpec
+from ddl_jax.sequences import SPARSE_DIR, load_ground_truth, read_sparse_model
 
 logger = logging.getLogger("ddl_jax.sfm")
 
 #: Version of every file this package writes (HDF5 attribute / sidecar JSON field).
 FORMAT_VERSION = 1
 FORMAT_KEY = "ddl_sfm_format_version"
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
-
-class SfMInputError(RuntimeError):
-  """An input (sequence folder, image, database, model) is missing or unusable."""
-
-
-# ----------------------------------------------------------------------------- sequence folder
-
-
-def _natural_key(name: str):
-  return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
-
-
-def list_images(seq_dir, allow_gaps: bool = False) -> list[str]:
-  """Frame names (relative to SEQ/images/, naturally sorted) of a sequence folder.
-
-  Raises SfMInputError naming the folder when images/ is missing or empty, when numbered
-  frames have gaps (e.g. 00000003.png missing between 00000002.png and 00000004.png;
-  `allow_gaps=True` accepts them), or when ground_truth.npz lists frames not on disk.
-  """
-  seq = Path(seq_dir)
-  img_dir = seq / "images"
-  if not img_dir.is_dir():
-    raise SfMInputError(f"sequence folder {seq}: no images/ folder ({img_dir} does not exist)")
-  names = sorted(
-    (p.name for p in img_dir.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
-    key=_natural_key,
-  )
-  if not names:
-    raise SfMInputError(
-      f"image folder {img_dir} contains no images ({', '.join(IMAGE_EXTENSIONS)})"
-    )
-  stems = [Path(n).stem for n in names]
-  if not allow_gaps and all(s.isdigit() for s in stems) and len(names) > 1:
-    idx = np.array([int(s) for s in stems])
-    step = int(np.min(np.diff(idx))) if len(idx) > 1 else 1
-    step = max(step, 1)
-    expected = np.arange(idx[0], idx[-1] + 1, step)
-    missing = sorted(set(expected.tolist()) - set(idx.tolist()))
-    if missing:
-      width = len(stems[0])
-      ext = Path(names[0]).suffix
-      shown = ", ".join(f"{m:0{width}d}{ext}" for m in missing[:10])
-      more = f" and {len(missing) - 10} more" if len(missing) > 10 else ""
-      raise SfMInputError(
-        f"image folder {img_dir} is missing frames: {shown}{more} "
-        f"(found {len(names)} frames numbered {idx[0]}..{idx[-1]}; pass allow_gaps=True "
-        "to accept a subsampled sequence)"
-      )
-  gt_path = seq / "ground_truth.npz"
-  if gt_path.exists():
-    try:
-      gt_names = [str(n) for n in np.load(gt_path)["names"]]
-    except Exception as exc:  # noqa: BLE001
-      raise SfMInputError(f"cannot read frame names from {gt_path}: {exc}") from exc
-    missing = [n for n in gt_names if n not in set(names)]
-    if missing:
-      raise SfMInputError(
-        f"image folder {img_dir} is missing frames listed in {gt_path}: "
-        + ", ".join(missing[:10])
-        + (" ..." if len(missing) > 10 else "")
-      )
-  return names
-
-
-def load_image(seq_dir, name: str) -> np.ndarray:
-  """RGB uint8 image (H, W, 3) SEQ/images/name; SfMInputError naming the file if unreadable."""
-  path = Path(seq_dir) / "images" / name
-  img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-  if img is None:
-    raise SfMInputError(f"cannot read image {path} (missing or corrupt)")
-  return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def image_size(seq_dir, names: list[str]) -> tuple[int, int]:
-  """(H, W) of the first frame (all frames of a sequence share it)."""
-  return load_image(seq_dir, names[0]).shape[:2]
-
-
-def load_mask(seq_dir, shape: tuple[int, int], margin: int = 0) -> np.ndarray:
-  """Field-of-view mask (H, W) bool from SEQ/mask.png (all True without one).
-
-  `margin` > 0 erodes the mask by that many pixels (drops points at the FOV border).
-  """
-  path = Path(seq_dir) / "mask.png"
-  if path.exists():
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if m is None:
-      raise SfMInputError(f"cannot read mask {path}")
-    if m.shape != tuple(shape):
-      raise SfMInputError(f"mask {path} has shape {m.shape}, images have {tuple(shape)}")
-    mask = m > 127
-  else:
-    mask = np.ones(shape, bool)
-  if margin > 0:
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin + 1, 2 * margin + 1))
-    padded = np.pad(mask.astype(np.uint8), margin, constant_values=0)
-    mask = cv2.erode(padded, k)[margin:-margin, margin:-margin] > 0
-  return mask
-
-
-def load_ground_truth(seq_dir) -> dict | None:
-  """ground_truth.npz as a dict (K (3,3), cam_from_world (N,3,4), names (N,) str) or None."""
-  path = Path(seq_dir) / "ground_truth.npz"
-  if not path.exists():
-    return None
-  try:
-    with np.load(path) as z:
-      gt = {k: z[k] for k in z.files}
-  except Exception as exc:  # noqa: BLE001
-    raise SfMInputError(f"cannot read {path}: {exc}") from exc
-  for key in ("K", "cam_from_world", "names"):
-    if key not in gt:
-      raise SfMInputError(f"{path} has no '{key}' array")
-  gt["names"] = np.array([str(n) for n in gt["names"]])
-  return gt
-
-
-def read_sparse_model(path):
-  """pycolmap.Reconstruction from a COLMAP model folder (.bin or .txt), clear error otherwise."""
-  import pycolmap
-
-  path = Path(path)
-  if not path.is_dir():
-    raise SfMInputError(f"COLMAP model folder {path} does not exist")
-  try:
-    return pycolmap.Reconstruction(path)
-  except Exception as exc:  # noqa: BLE001
-    raise SfMInputError(f"cannot read COLMAP model {path}: {exc}") from exc
 
 
 def known_camera(seq_dir, shape: tuple[int, int], source: str = "auto"):
@@ -172,26 +41,17 @@ def known_camera(seq_dir, shape: tuple[int, int], source: str = "auto"):
   seq = Path(seq_dir)
   h, w = shape
   if source in ("auto", "ground_truth"):
-    gt = load_ground_truth(seq)
+    gt = load_ground_truth(seq, required=source == "ground_truth")
     if gt is not None:
-      K = gt["K"]
-      return pycolmap.Camera(
-        model="PINHOLE", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
-      )
-    if source == "ground_truth":
-      raise SfMInputError(f"{seq / 'ground_truth.npz'} does not exist")
+      return CameraSpec.from_k(gt["K"], h, w).to_pycolmap()
   if source in ("auto", "sparse"):
-    sp = seq / "sparse" / "0"
-    if sp.is_dir():
+    sp = seq / SPARSE_DIR
+    if sp.is_dir() or source == "sparse":
       rec = read_sparse_model(sp)
-      if rec.num_cameras() == 0:
-        raise SfMInputError(f"COLMAP model {sp} has no camera")
       cam = rec.cameras[sorted(rec.cameras.keys())[0]]
       if (cam.width, cam.height) != (w, h):
-        raise SfMInputError(f"camera of {sp} is {cam.width}x{cam.height}, images are {w}x{h}")
+        raise SequenceError(f"camera of {sp} is {cam.width}x{cam.height}, images are {w}x{h}")
       return pycolmap.Camera(model=cam.model_name, width=w, height=h, params=list(cam.params))
-    if source == "sparse":
-      raise SfMInputError(f"{sp} does not exist")
   return None
 
 

@@ -39,12 +39,10 @@ Usage::
 # The renderer lives in submodules (one stage each); everything public is re-exported here.
 from ddl_jax.data.synthetic.camera import (
   DEFAULT_OCCLUSION_TOL,
-  backproject,
   camera_path,
   camera_rays,
   fov_mask,
   intrinsics,
-  project,
   sample_bilinear,
   visible_in,
 )
@@ -74,7 +72,6 @@ from ddl_jax.data.synthetic.sequence import (
   build_scene,
   dense_correspondences,
   generate_sequence,
-  load_ground_truth,
   main,
   save_preview,
 )
@@ -93,12 +90,10 @@ __all__ = [
   "tube_coords",
   "tube_frame",
   "DEFAULT_OCCLUSION_TOL",
-  "backproject",
   "camera_path",
   "camera_rays",
   "fov_mask",
   "intrinsics",
-  "project",
   "sample_bilinear",
   "visible_in",
   "exposure_gain",
@@ -117,7 +112,6 @@ __all__ = [
   "build_scene",
   "dense_correspondences",
   "generate_sequence",
-  "load_ground_truth",
   "main",
   "save_preview",
 ]

@@ -1,4 +1,7 @@
-"""Pinhole camera, field-of-view mask, camera path along the tube; projection helpers."""
+"""Pinhole camera, field-of-view mask, camera path along the tube; visibility helpers.
+
+Projection itself (``project``, ``backproject``) is :mod:`ddl_jax.geometry`'s.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +9,7 @@ import numpy as np
 
 from ddl_jax.data.synthetic.noise import _smooth_series
 from ddl_jax.data.synthetic.scene import _UP, TubeScene, centreline, sdf, tube_frame
+from ddl_jax.geometry import project
 
 DEFAULT_OCCLUSION_TOL = 0.01  # relative depth tolerance
 
@@ -108,21 +112,6 @@ def camera_rays(K: np.ndarray, pose: np.ndarray, pix: np.ndarray):
 # --------------------------------------------------------------------------
 # Geometry helpers shared by tracks and dense ground truth.
 # --------------------------------------------------------------------------
-
-
-def project(K: np.ndarray, pose: np.ndarray, xyz: np.ndarray):
-  """World points xyz (N, 3) -> pixels (N, 2) (our convention) and camera z (N,)."""
-  cam = xyz @ pose[:, :3].T + pose[:, 3]
-  z = cam[:, 2]
-  with np.errstate(divide="ignore", invalid="ignore"):
-    uv = cam[:, :2] / z[:, None]
-  return uv * K[[0, 1], [0, 1]] + K[:2, 2], z
-
-
-def backproject(K: np.ndarray, pose: np.ndarray, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
-  """Pixels xy (N, 2) with z depth (N,) -> world points (N, 3)."""
-  cam = np.concatenate([(xy - K[:2, 2]) / K[[0, 1], [0, 1]], np.ones((len(xy), 1))], 1) * z[:, None]
-  return (cam - pose[:, 3]) @ pose[:, :3]
 
 
 def sample_bilinear(img: np.ndarray, xy: np.ndarray):

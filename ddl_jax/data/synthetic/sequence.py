@@ -15,7 +15,6 @@ import numpy as np
 
 from ddl_jax.data.synthetic.camera import (
   DEFAULT_OCCLUSION_TOL,
-  backproject,
   camera_path,
   fov_mask,
   intrinsics,
@@ -24,6 +23,9 @@ from ddl_jax.data.synthetic.camera import (
 from ddl_jax.data.synthetic.render import exposure_gain, finish_image, render_frame, vignette
 from ddl_jax.data.synthetic.scene import make_scene
 from ddl_jax.data.synthetic.sparse import add_sfm_noise, sample_surface_points, write_colmap_model
+from ddl_jax.errors import SequenceError
+from ddl_jax.geometry import backproject
+from ddl_jax.sequences import load_ground_truth, read_mask
 
 FORMAT_VERSION = 1
 MIN_SIZE = 32
@@ -220,30 +222,19 @@ def _generate_into(
 
 
 # --------------------------------------------------------------------------
-# Ground truth access.
+# Dense ground truth (ground_truth.npz is read by ddl_jax.sequences.load_ground_truth).
 # --------------------------------------------------------------------------
 
 
-def load_ground_truth(seq_dir):
-  """Read ground_truth.npz -> dict(K (3, 3), cam_from_world (N, 3, 4), names list[str])."""
-  with np.load(pathlib.Path(seq_dir) / "ground_truth.npz") as z:
-    return {
-      "K": z["K"],
-      "cam_from_world": z["cam_from_world"],
-      "names": [str(n) for n in z["names"]],
-    }
-
-
-def _load_depth_mask(seq_dir: pathlib.Path, name: str, shape=None):
-  """Depth (H, W) float32 and mask (H, W) uint8 (all 255 when mask.png is absent) of a frame."""
-  depth = np.load(seq_dir / "depth" / (pathlib.Path(name).stem + ".npy"))
-  mpath = seq_dir / "mask.png"
-  mask = (
-    cv2.imread(str(mpath), cv2.IMREAD_GRAYSCALE)
-    if mpath.exists()
-    else np.full(depth.shape, 255, np.uint8)
-  )
-  return depth, mask
+def _load_depth_mask(seq_dir: pathlib.Path, name: str):
+  """Depth (H, W) float32 and mask (H, W) uint8 0/1 (all 1 when mask.png is absent) of a frame."""
+  path = seq_dir / "depth" / (pathlib.Path(name).stem + ".npy")
+  try:
+    depth = np.load(path)
+  except (OSError, ValueError) as exc:
+    raise SequenceError(f"cannot read depth map {path}: {exc}") from exc
+  mask = read_mask(seq_dir, depth.shape)
+  return depth, (np.ones(depth.shape, np.uint8) if mask is None else mask)
 
 
 def dense_correspondences(seq_dir, i: int, j: int, occlusion_tol: float = DEFAULT_OCCLUSION_TOL):
@@ -256,7 +247,7 @@ def dense_correspondences(seq_dir, i: int, j: int, occlusion_tol: float = DEFAUL
   projected z within ``occlusion_tol * z`` (so points hidden in j are invalid).
   """
   seq_dir = pathlib.Path(seq_dir)
-  gt = load_ground_truth(seq_dir)
+  gt = load_ground_truth(seq_dir, required=True)
   n = len(gt["names"])
   if not (0 <= i < n and 0 <= j < n):
     raise IndexError(f"frame indices must be in [0, {n}), got i={i}, j={j}")

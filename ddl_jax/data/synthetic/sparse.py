@@ -8,7 +8,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from ddl_jax.data.synthetic.camera import backproject, visible_in
+from ddl_jax.data.synthetic.camera import visible_in
+from ddl_jax.geometry import CameraSpec, backproject
 
 # --------------------------------------------------------------------------
 # Sparse model.
@@ -131,7 +132,7 @@ def write_colmap_model(
     width=int(width),
     height=int(height),
     camera_id=1,
-    params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5],
+    params=list(CameraSpec.from_k(K, height, width).params),
   )
   rec.add_camera_with_trivial_rig(cam)
   point_ids = np.arange(1, len(xyz) + 1)
