@@ -275,7 +275,8 @@ def read_sparse_model(model_dir):
 
   Raises:
     SequenceError naming the folder: missing, unreadable or inconsistent (e.g. an image
-    referencing a missing camera), or empty (no registered image or no 3D point).
+    referencing a missing camera), or empty (no registered image). A model without 3D
+    points (known poses and cameras only) is read.
   """
   import pycolmap
 
@@ -296,6 +297,4 @@ def read_sparse_model(model_dir):
       )
   if not any(im.has_pose for im in rec.images.values()):
     raise SequenceError(f"{model_dir}: the reconstruction has no registered image")
-  if rec.num_points3D() == 0:
-    raise SequenceError(f"{model_dir}: the reconstruction has no 3D point")
   return rec

@@ -211,3 +211,15 @@ def test_sequences_and_geometry_are_leaves():
       elif isinstance(node, ast.ImportFrom):
         found.add("." * node.level + (node.module or ""))
     assert {m for m in found if m.startswith(("ddl_jax", "."))} == {"ddl_jax.errors"}, module
+
+
+def test_model_without_points_is_read_but_not_trained_on(tmp_path):
+  gt = make_sequence(tmp_path, n_frames=2, mask=None)
+  model = gt["dir"] / "sparse" / "0"
+  rec = pycolmap.Reconstruction(str(model))
+  for pid in list(rec.points3D):
+    rec.delete_point3D(pid)
+  rec.write(str(model))
+  assert read_sparse_model(model).num_reg_images() == 2  # known poses and cameras only
+  with pytest.raises(SequenceError, match=re.escape(str(model)) + ".*no 3D point"):
+    load_sequence(gt["dir"])

@@ -230,6 +230,8 @@ def load_sequence(
   images_dir = seq_dir / config.images_subdir
   files = list_frames(seq_dir, config.images_subdir)
   rec = read_sparse_model(seq_dir / config.sparse_subdir)
+  if rec.num_points3D() == 0:
+    raise SequenceError(f"{seq_dir / config.sparse_subdir}: the reconstruction has no 3D point")
   reg = _registered_images(rec, files, seq_dir, images_dir)
 
   cams = {im.image_id: rec.cameras[im.camera_id] for im in reg}
