@@ -339,10 +339,9 @@ def save_preview(
 
 
 def _parser() -> argparse.ArgumentParser:
-  import ddl_jax.data.synthetic as package
-
   p = argparse.ArgumentParser(
-    prog="python -m ddl_jax.data.synthetic", description=package.__doc__.split("\n\n")[0]
+    prog="python -m ddl_jax.data.synthetic",
+    description="Synthetic endoscopy sequences with exact ground truth.",
   )
   p.add_argument("--out", required=True, help="output sequence folder")
   p.add_argument("--seed", type=int, required=True)
