@@ -25,7 +25,14 @@ from ddl_jax.data.synthetic.scene import make_scene
 from ddl_jax.data.synthetic.sparse import add_sfm_noise, sample_surface_points, write_colmap_model
 from ddl_jax.errors import SequenceError
 from ddl_jax.geometry import backproject
-from ddl_jax.sequences import load_ground_truth, read_mask
+from ddl_jax.sequences import (
+  SPARSE_DIR,
+  load_ground_truth,
+  load_image,
+  natural_sort_key,
+  read_mask,
+  read_sparse_model,
+)
 
 FORMAT_VERSION = 1
 MIN_SIZE = 32
@@ -285,12 +292,10 @@ def save_preview(
   Uses the points of ``sparse/0`` observed in both frames (their 2D observations
   minus 0.5).  j defaults to i + 10 (clipped).  Returns out_png's path.
   """
-  import pycolmap
-
   seq_dir, out_png = pathlib.Path(seq_dir), pathlib.Path(out_png)
-  rec = pycolmap.Reconstruction(str(seq_dir / "sparse" / "0"))
+  rec = read_sparse_model(seq_dir / SPARSE_DIR)
   by_name = {img.name: img for img in rec.images.values()}
-  names = sorted(by_name)
+  names = sorted(by_name, key=natural_sort_key)
   j = min(i + 10, len(names) - 1) if j is None else j
   ia, ib = by_name[names[i]], by_name[names[j]]
   obs_b = {p.point3D_id: p.xy for p in ib.points2D if p.has_point3D()}
@@ -302,8 +307,7 @@ def save_preview(
   rng = np.random.default_rng(seed)
   if len(pairs) > num_matches:
     pairs = [pairs[k] for k in np.sort(rng.choice(len(pairs), num_matches, replace=False))]
-  a = cv2.imread(str(seq_dir / "images" / names[i]))
-  b = cv2.imread(str(seq_dir / "images" / names[j]))
+  a, b = (cv2.cvtColor(load_image(seq_dir, n), cv2.COLOR_RGB2BGR) for n in (names[i], names[j]))
   h, w = a.shape[:2]
   canvas = cv2.resize(
     np.concatenate([a, b], 1), (2 * w * scale, h * scale), interpolation=cv2.INTER_CUBIC
