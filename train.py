@@ -2,6 +2,9 @@ r"""Train a dense descriptor. Thin entry point: flags -> ddl_jax.train.train_and
 
 python train.py --config=configs/synthetic.py:quick --workdir=/tmp/run
 python train.py --config=configs/default.py --workdir=runs/endo --config.optim.lr_max=1e-3
+
+Bad input (a config value or variant, sequences, frames, checkpoints) prints one line
+`error: ...` naming it and exits with status 2.
 """
 
 import sys
@@ -14,23 +17,43 @@ flags.DEFINE_string("workdir", None, "Directory for checkpoints, logs and metric
 flags.mark_flags_as_required(["config", "workdir"])
 
 
+def _fail(message: str):
+  print(f"error: {message}", file=sys.stderr)
+  sys.exit(2)
+
+
+def parse_flags(argv):
+  """absl's flag parsing, with a bad flag or config file as one `error:` line (no traceback)."""
+  try:
+    args = flags.FLAGS(argv)
+  except flags.Error as e:
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    if len(lines) > 1:  # a config file raised: "flag --config=...: Error whilst parsing ...
+      flag = lines[0].split(": Error whilst parsing config file", 1)[0]
+      _fail(f"{flag}: {lines[-1].split(': ', 1)[-1]}")  # ... ValueError: <the message>"
+    _fail(lines[0] if lines else type(e).__name__)
+  try:
+    flags.FLAGS.config.get("seed")  # a config file that could not be read raises here
+  except OSError as e:
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    _fail(f"flag --config={flags.FLAGS['config'].serialize().split('=', 1)[-1]}: {lines[-1]}")
+  return args
+
+
 def main(argv):
   del argv
   from absl import logging
 
   if not any(a.lstrip("-").startswith(("v=", "verbosity")) or a == "-v" for a in sys.argv[1:]):
     logging.set_verbosity(logging.WARNING)  # Orbax logs every file operation at INFO
-  from ddl_jax.convert import CheckpointError
-  from ddl_jax.data.colmap import SfmDataError
-  from ddl_jax.torch_pickle import TorchFileError
-  from ddl_jax.train import ConfigError, train_and_evaluate
+  from ddl_jax.errors import DDLError
+  from ddl_jax.train import train_and_evaluate
 
   try:
     out = train_and_evaluate(flags.FLAGS.config, flags.FLAGS.workdir)
-  except (ConfigError, SfmDataError, CheckpointError, TorchFileError, FileNotFoundError) as e:
+  except (DDLError, FileNotFoundError) as e:
     # bad input (config, sequences, frames, reconstructions, checkpoints): the message names it
-    print(f"error: {e}", file=sys.stderr)
-    sys.exit(2)
+    _fail(str(e))
   val = out["val"]
   print(
     f"done: step {out['step']}, final loss {out['train'].get('loss', float('nan')):.4f}, "
@@ -40,4 +63,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=parse_flags)

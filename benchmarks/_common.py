@@ -13,17 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from ddl_jax.configs import TINY_MODEL  # noqa: F401  (the network of the `--tiny` smoke runs)
 
-# the network of the `--tiny` smoke runs (stride 4, 16-d descriptors)
-TINY_MODEL = dict(
-  down_blocks=(1, 1),
-  up_blocks=(1, 1),
-  bottleneck_layers=1,
-  growth_rate=4,
-  first_conv_channels=8,
-  feature_length=16,
-)
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def cpu_seconds() -> float:

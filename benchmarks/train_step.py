@@ -60,8 +60,7 @@ def _build_jax(a):
   from ddl_jax import losses, ops
   from ddl_jax.model import FCDenseNet, init_variables, preprocess
 
-  ops.set_conv_impl(a.impl)
-  model = FCDenseNet(**_model_kwargs(a))
+  model = FCDenseNet(**_model_kwargs(a), conv_impl=a.impl)
   variables = init_variables(model)
   tx = optax.sgd(1e-3, momentum=0.9)
   loss_core = losses.relative_response_loss.core

@@ -14,6 +14,9 @@ Variants (`--config=configs/default.py:VARIANT`, comma-separated):
 
 import ml_collections
 
+from ddl_jax.configs import TINY_MODEL
+from ddl_jax.errors import ConfigError
+
 LOSS_HPARAMS = {
   "rr": {"scale": 20.0, "threshold": 0.9},
   "softargmax": {"scale": 20.0},
@@ -49,6 +52,7 @@ def base_config() -> ml_collections.ConfigDict:
       growth_rate=10,
       first_conv_channels=16,
       feature_length=256,
+      conv_impl="auto",  # "custom" on the CPU, "xla" elsewhere (speed only; see ddl_jax.ops)
     )
   )
 
@@ -121,16 +125,7 @@ def apply_variant(c: ml_collections.ConfigDict, arg: str | None) -> ml_collectio
       c.checkpoint_every = 4
       c.image_every = 8
       # stride 4, 16-d descriptors: the smallest network that still has the skip connections
-      c.model.update(
-        dict(
-          down_blocks=(1, 1),
-          up_blocks=(1, 1),
-          bottleneck_layers=1,
-          growth_rate=4,
-          first_conv_channels=8,
-          feature_length=16,
-        )
-      )
+      c.model.update(dict(TINY_MODEL))
       c.optim.half_cycle_steps = 4
       c.optim.lr_min, c.optim.lr_max = 1e-3, 1e-2
       d = c.data
@@ -152,13 +147,13 @@ def apply_variant(c: ml_collections.ConfigDict, arg: str | None) -> ml_collectio
     elif token.startswith("loss="):
       name = token.split("=", 1)[1]
       if name not in LOSS_HPARAMS:
-        raise ValueError(
+        raise ConfigError(
           f"config variant {token!r}: unknown loss; choose one of {sorted(LOSS_HPARAMS)}"
         )
       c.loss.name = name
       c.loss.hparams = dict(LOSS_HPARAMS[name])
     else:
-      raise ValueError(f"unknown config variant {token!r} (quick, natural, loss=NAME)")
+      raise ConfigError(f"unknown config variant {token!r} (quick, natural, loss=NAME)")
   return c
 
 

@@ -291,7 +291,9 @@ def restore_train_state(manager, step: int, abstract_state=None):
   return out["state"], out["data"]
 
 
-def _steps(ckdir: Path) -> list[int]:
+def saved_steps(ckdir) -> list[int]:
+  """The steps saved in an Orbax checkpoint folder (e.g. `WORKDIR/checkpoints`), ascending."""
+  ckdir = Path(ckdir)
   if not ckdir.is_dir():
     return []
   return sorted(int(p.name) for p in ckdir.iterdir() if p.name.isdigit() and p.is_dir())
@@ -327,14 +329,14 @@ def load_checkpoint_variables(path, step: int | None = None, best: bool = False)
     if best and step is None:
       dirs.reverse()
   if step is None:
-    ckdir = next((d for d in dirs if _steps(d)), None)
+    ckdir = next((d for d in dirs if saved_steps(d)), None)
     if ckdir is None:
       raise CheckpointError(f"{workdir}: no checkpoint in {', '.join(d.name for d in dirs)}")
-    step = _steps(ckdir)[-1]
+    step = saved_steps(ckdir)[-1]
   else:
-    ckdir = next((d for d in dirs if int(step) in _steps(d)), None)
+    ckdir = next((d for d in dirs if int(step) in saved_steps(d)), None)
     if ckdir is None:
-      have = sorted({s for d in dirs for s in _steps(d)})
+      have = sorted({s for d in dirs for s in saved_steps(d)})
       raise CheckpointError(f"{workdir}: no checkpoint of step {step} (steps: {have})")
   with ocp.CheckpointManager(ckdir, options=ocp.CheckpointManagerOptions(read_only=True)) as mgr:
     tree, _ = restore_train_state(mgr, step)

@@ -155,7 +155,6 @@ def make_inputs(config, workdir) -> Inputs:
   """Build this host's training iterator and the validation pairs from `config.data`."""
   import jax
 
-  from ddl_jax.data.augment import AugmentConfig
   from ddl_jax.data.pairs import ValidationPairs
   from ddl_jax.data.pipeline import PipelineConfig, check_same_size, train_loader
 
@@ -182,18 +181,7 @@ def make_inputs(config, workdir) -> Inputs:
     raise ConfigError(
       f"config.data.batch_size={d.batch_size} is not divisible by the {n_proc} processes"
     )
-  pc = PipelineConfig(
-    batch_size=int(d.batch_size) // n_proc,
-    sampling_size=int(d.sampling_size),
-    adjacent_range=tuple(int(v) for v in d.adjacent_range),
-    augment=AugmentConfig() if d.augment else None,
-    homography_prob=float(d.get("homography_prob", 0.0)),
-    rim_band=float(d.get("rim_band", 0.0)),
-    rim_weight=float(d.get("rim_weight", 1.0)),
-    zoom_prob=float(d.get("zoom_prob", 0.0)),
-    zoom_max=float(d.get("zoom_max", 1.0)),
-    num_workers=int(d.num_workers),
-  )
+  pc = PipelineConfig.from_config(d, batch_size=int(d.batch_size) // n_proc)
   loader = train_loader(
     train_seqs, pc, seed=int(config.seed), homography_fn=_homography_fn(config, height, width)
   )

@@ -35,6 +35,7 @@ class Conv(nn.Module):
 
   features: int
   kernel_size: int
+  conv_impl: str = "auto"
 
   @nn.compact
   def __call__(self, x):
@@ -42,7 +43,7 @@ class Conv(nn.Module):
       "kernel", _kaiming, (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
     )
     bias = self.param("bias", nn.initializers.zeros, (self.features,))
-    return ops.conv2d(x, kernel, bias, padding=self.kernel_size // 2)
+    return ops.conv2d(x, kernel, bias, padding=self.kernel_size // 2, impl=self.conv_impl)
 
 
 class BatchNorm(nn.Module):
@@ -90,11 +91,12 @@ class DenseLayer(nn.Module):
 
   growth_rate: int
   axis_name: str | None = None
+  conv_impl: str = "auto"
 
   @nn.compact
   def __call__(self, x, train: bool):
     x = BatchNorm(axis_name=self.axis_name, name="norm")(x, train)
-    return Conv(self.growth_rate, 3, name="conv")(nn.relu(x))
+    return Conv(self.growth_rate, 3, self.conv_impl, name="conv")(nn.relu(x))
 
 
 class DenseBlock(nn.Module):
@@ -107,12 +109,13 @@ class DenseBlock(nn.Module):
   growth_rate: int
   new_only: bool
   axis_name: str | None = None
+  conv_impl: str = "auto"
 
   @nn.compact
   def __call__(self, x, train: bool):
     new = []
     for j in range(self.num_layers):
-      out = DenseLayer(self.growth_rate, self.axis_name, name=f"layer{j}")(x, train)
+      out = DenseLayer(self.growth_rate, self.axis_name, self.conv_impl, name=f"layer{j}")(x, train)
       x = jnp.concatenate([x, out], axis=-1)
       new.append(out)
     return jnp.concatenate(new, axis=-1) if self.new_only else x
@@ -122,21 +125,24 @@ class TransitionDown(nn.Module):
   """BN -> ReLU -> 1x1 conv -> 2x2 max-pool: `(B, H, W, C) -> (B, H/2, W/2, C)`."""
 
   axis_name: str | None = None
+  conv_impl: str = "auto"
 
   @nn.compact
   def __call__(self, x, train: bool):
     x = BatchNorm(axis_name=self.axis_name, name="norm")(x, train)
-    x = Conv(x.shape[-1], 1, name="conv")(nn.relu(x))
+    x = Conv(x.shape[-1], 1, self.conv_impl, name="conv")(nn.relu(x))
     return ops.max_pool_2x2(x)
 
 
 class TransitionUp(nn.Module):
   """Nearest x2 -> 3x3 conv -> centre crop to skip -> concat([up, skip])."""
 
+  conv_impl: str = "auto"
+
   @nn.compact
   def __call__(self, x, skip):
     x = ops.upsample_nearest_2x(x)
-    x = Conv(x.shape[-1], 3, name="conv")(x)
+    x = Conv(x.shape[-1], 3, self.conv_impl, name="conv")(x)
     x = ops.center_crop(x, skip.shape[1], skip.shape[2])
     return jnp.concatenate([x, skip], axis=-1)
 
@@ -151,7 +157,9 @@ class FCDenseNet(nn.Module):
 
   With `train=True`, BatchNorm uses batch statistics and updates the `batch_stats`
   collection (pass `mutable=["batch_stats"]`); `axis_name` synchronises the
-  statistics across devices (inside `shard_map`/`pmap`).
+  statistics across devices (inside `shard_map`/`pmap`). `conv_impl` picks the
+  convolution implementation (`"auto"`, `"custom"` or `"xla"`; see `ddl_jax.ops`), read
+  when the network is traced; it changes speed, not results.
   """
 
   down_blocks: Sequence[int] = (3, 3, 3, 3, 3)
@@ -162,13 +170,15 @@ class FCDenseNet(nn.Module):
   feature_length: int = 256
   in_channels: int = 3
   axis_name: str | None = None
+  conv_impl: str = "auto"
 
   @property
   def stride(self) -> int:
     return 2 ** len(self.down_blocks)
 
   def config(self) -> dict[str, Any]:
-    """Constructor arguments as a JSON-friendly dict (without `axis_name`)."""
+    """The architecture's constructor arguments as a JSON-friendly dict (without `axis_name`
+    and `conv_impl`, which change how it runs, not what it computes)."""
     return {
       "down_blocks": list(self.down_blocks),
       "up_blocks": list(self.up_blocks),
@@ -187,21 +197,21 @@ class FCDenseNet(nn.Module):
         f"FCDenseNet needs as many up blocks as down blocks, got "
         f"down_blocks={tuple(self.down_blocks)} up_blocks={tuple(self.up_blocks)}"
       )
-    ax = self.axis_name
-    x = Conv(self.first_conv_channels, 3, name="firstconv")(images)
+    ops.resolve_conv_impl(self.conv_impl)  # a clear error for an unknown name
+    kw = dict(axis_name=self.axis_name, conv_impl=self.conv_impl)
+    g = self.growth_rate
+    x = Conv(self.first_conv_channels, 3, self.conv_impl, name="firstconv")(images)
     skips = []
     for i, n in enumerate(self.down_blocks):
-      x = DenseBlock(n, self.growth_rate, new_only=False, axis_name=ax, name=f"down{i}")(x, train)
+      x = DenseBlock(n, g, new_only=False, **kw, name=f"down{i}")(x, train)
       skips.append(x)
-      x = TransitionDown(axis_name=ax, name=f"transdown{i}")(x, train)
-    x = DenseBlock(
-      self.bottleneck_layers, self.growth_rate, new_only=True, axis_name=ax, name="bottleneck"
-    )(x, train)
+      x = TransitionDown(**kw, name=f"transdown{i}")(x, train)
+    x = DenseBlock(self.bottleneck_layers, g, new_only=True, **kw, name="bottleneck")(x, train)
     last = len(self.up_blocks) - 1
     for i, n in enumerate(self.up_blocks):
-      x = TransitionUp(name=f"transup{i}")(x, skips[-1 - i])
-      x = DenseBlock(n, self.growth_rate, new_only=i != last, axis_name=ax, name=f"up{i}")(x, train)
-    x = Conv(self.feature_length, 1, name="finalconv")(x)
+      x = TransitionUp(self.conv_impl, name=f"transup{i}")(x, skips[-1 - i])
+      x = DenseBlock(n, g, new_only=i != last, **kw, name=f"up{i}")(x, train)
+    x = Conv(self.feature_length, 1, self.conv_impl, name="finalconv")(x)
     return ops.l2_normalize(x, axis=-1)
 
 
@@ -378,7 +388,7 @@ def _describe_batches(model, variables, images, batch_size, pad_mode) -> jax.Arr
 
 
 def model_from_config(config: dict[str, Any]) -> FCDenseNet:
-  """Build an `FCDenseNet` from `FCDenseNet.config()`-style keyword arguments."""
+  """Build an `FCDenseNet` from `FCDenseNet.config()`-style keyword arguments (and `conv_impl`)."""
   fields = {f.name for f in dataclasses.fields(FCDenseNet)} - {"parent", "name", "axis_name"}
   unknown = set(config) - fields
   if unknown:

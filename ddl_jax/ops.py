@@ -3,7 +3,8 @@
 Kept in one place so that the convolution implementation can be swapped without
 touching the model definition.
 
-Convolution implementations (`set_conv_impl`, `conv_impl`, env `DDL_JAX_CONV_IMPL`):
+Convolution implementations (`conv2d(..., impl=...)`; the network passes its
+`FCDenseNet.conv_impl` field, set by training from `config.model.conv_impl`):
 
 * `"xla"`: `lax.conv_general_dilated` and XLA's own gradient.
 * `"custom"`: the same forward convolution (on the explicitly padded input, which is kept
@@ -18,15 +19,13 @@ Convolution implementations (`set_conv_impl`, `conv_impl`, env `DDL_JAX_CONV_IMP
 * `"auto"` (default): `"custom"` when JAX's default backend is the CPU, `"xla"` otherwise
   (GPU/TPU convolution gradients are library calls there).
 
-The choice is read when a function is traced: switch it before `jax.jit` traces (or
-retraces) the code that calls `conv2d`.
+The choice is an argument, read when a function is traced: a model with another
+`conv_impl` is another (hashable) module, so a jitted function of it is traced anew.
 """
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import os
 
 import jax
 import jax.numpy as jnp
@@ -34,38 +33,6 @@ import jax.numpy as jnp
 _HI = jax.lax.Precision.HIGHEST
 _DN = ("NHWC", "HWIO", "NHWC")
 CONV_IMPLS = ("auto", "custom", "xla")
-_conv_impl = os.environ.get("DDL_JAX_CONV_IMPL", "auto").strip().lower() or "auto"
-if _conv_impl not in CONV_IMPLS:
-  raise ValueError(f"DDL_JAX_CONV_IMPL must be one of {CONV_IMPLS}, got {_conv_impl!r}")
-
-
-def set_conv_impl(impl: str) -> str:
-  """Select the convolution implementation (`"auto"`, `"custom"` or `"xla"`); returns the old one.
-
-  Takes effect for code traced afterwards (already-compiled `jax.jit` functions keep
-  the implementation they were traced with).
-  """
-  global _conv_impl
-  impl = str(impl).lower()
-  if impl not in CONV_IMPLS:
-    raise ValueError(f"conv impl must be one of {CONV_IMPLS}, got {impl!r}")
-  old, _conv_impl = _conv_impl, impl
-  return old
-
-
-def get_conv_impl() -> str:
-  """The current convolution implementation name."""
-  return _conv_impl
-
-
-@contextlib.contextmanager
-def conv_impl(impl: str):
-  """Context manager: `with ops.conv_impl("xla"): ...` (restores the previous choice)."""
-  old = set_conv_impl(impl)
-  try:
-    yield
-  finally:
-    set_conv_impl(old)
 
 
 # ----------------------------------------------------------------------------- convolution
@@ -213,9 +180,9 @@ def _match_vma(kernel, x):
   return jax.lax.pcast(kernel, missing, to="varying") if missing else kernel
 
 
-def resolve_conv_impl(impl: str | None = None) -> str:
-  """`"custom"` or `"xla"`: what `impl` (default: the global choice) means on the default backend."""
-  impl = _conv_impl if impl is None else str(impl).lower()
+def resolve_conv_impl(impl: str = "auto") -> str:
+  """`"custom"` or `"xla"`: what `impl` (`"auto"`, `"custom"` or `"xla"`) means on the default backend."""
+  impl = str(impl).lower()
   if impl not in CONV_IMPLS:
     raise ValueError(f"conv impl must be one of {CONV_IMPLS}, got {impl!r}")
   if impl == "auto":
@@ -224,7 +191,7 @@ def resolve_conv_impl(impl: str | None = None) -> str:
 
 
 def conv2d(
-  x: jax.Array, kernel: jax.Array, bias: jax.Array | None, padding: int, impl: str | None = None
+  x: jax.Array, kernel: jax.Array, bias: jax.Array | None, padding: int, impl: str = "auto"
 ) -> jax.Array:
   """Stride-1 2D convolution, NHWC.
 
@@ -233,7 +200,7 @@ def conv2d(
     kernel: `(kh, kw, Cin, Cout)` weights (HWIO).
     bias: `(Cout,)` or None.
     padding: symmetric zero padding in pixels (1 for 3x3 "same", 0 for 1x1).
-    impl: `"auto"`, `"custom"` or `"xla"`; default the global choice (`set_conv_impl`).
+    impl: `"auto"` (default), `"custom"` or `"xla"` (see the module docstring).
 
   Returns:
     `(B, H + 2p - kh + 1, W + 2p - kw + 1, Cout)`.

@@ -127,3 +127,34 @@ def write_png(path, image_rgb: np.ndarray) -> Path:
     raise OSError(f"could not write {path}")
   tmp.replace(path)
   return path
+
+
+def heatmap_figure(model, variables, batch: dict, rows: int = 2, scale: float = 20.0) -> np.ndarray:
+  """Paper Fig. 3 style panels (source, target, heatmap), one row per pair of a training batch.
+
+  For each of the first `rows` pairs of `batch` (the training batch format), the first
+  valid correspondence's source descriptor is compared with every target pixel
+  (`ddl_jax.losses.poi_heatmaps`) and drawn by `heatmap_panel`. Returns `(rows * H, 3W, 3)`
+  uint8 RGB.
+  """
+  import jax.numpy as jnp
+
+  from ddl_jax.losses import poi_heatmaps
+  from ddl_jax.model import describe
+
+  b = min(rows, batch["image_src"].shape[0])
+  imgs = np.concatenate([batch["image_src"][:b], batch["image_tgt"][:b]])
+  desc = describe(model, variables, imgs, batch_size=len(imgs))
+  out = []
+  for r in range(b):
+    s = int(np.argmax(batch["valid"][r])) if batch["valid"][r].any() else 0
+    ps, pt = batch["points_src"][r, s], batch["points_tgt"][r, s]
+    heat = poi_heatmaps(
+      desc[r : r + 1], desc[b + r : b + r + 1], jnp.asarray(ps[None, None], jnp.float32)
+    )
+    out.append(
+      heatmap_panel(
+        batch["image_src"][r], batch["image_tgt"][r], ps, pt, np.asarray(heat)[0, 0], scale=scale
+      )
+    )
+  return np.concatenate(out, axis=0)

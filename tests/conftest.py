@@ -4,6 +4,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ddl_jax.configs import TINY_MODEL
+
 # One persistent XLA compilation cache for the whole run (pytest-xdist workers and the
 # subprocesses tests start share it), so identical programs compile once.
 os.environ.setdefault(
@@ -47,14 +49,7 @@ def to_2d(l, width):
   return np.stack([l % width, l // width], -1).astype(np.float32)
 
 
-TINY = dict(
-  down_blocks=(1, 1),
-  up_blocks=(1, 1),
-  bottleneck_layers=1,
-  growth_rate=4,
-  first_conv_channels=8,
-  feature_length=16,
-)
+TINY = dict(TINY_MODEL)  # the tiny network (ddl_jax.configs.TINY_MODEL)
 
 
 @pytest.fixture(scope="session")

@@ -66,28 +66,39 @@ def test_custom_conv_float32_forward_and_gradients(case):
 
 
 def test_conv_impl_selection():
-  assert ops.get_conv_impl() in ops.CONV_IMPLS
+  """The convolution implementation is a field of the model, read when it is traced."""
+  import dataclasses
+
+  model = ddl_jax.FCDenseNet(**TINY)
+  assert model.conv_impl == "auto" and model.conv_impl in ops.CONV_IMPLS
   assert ops.resolve_conv_impl("auto") == ("custom" if jax.default_backend() == "cpu" else "xla")
-  old = ops.set_conv_impl("xla")
-  try:
-    assert ops.resolve_conv_impl() == "xla"
-    with ops.conv_impl("custom"):
-      assert ops.get_conv_impl() == "custom"
-    assert ops.get_conv_impl() == "xla"
-  finally:
-    ops.set_conv_impl(old)
+  assert ops.resolve_conv_impl("XLA") == "xla" and ops.resolve_conv_impl("custom") == "custom"
+  variables = ddl_jax.init_variables(model, seed=0)
+  x = jnp.zeros((1, 8, 8, 3), jnp.float32)
+
+  def traced(impl):
+    m = dataclasses.replace(model, conv_impl=impl)
+    return str(jax.make_jaxpr(lambda v, x: m.apply(v, x, train=False))(variables, x))
+
+  assert "custom_vjp" in traced("custom") and "custom_vjp" not in traced("xla")
+  assert dataclasses.replace(model, conv_impl="xla") != model  # another module: traced anew
+  assert model.config() == dataclasses.replace(model, conv_impl="xla").config()
   with pytest.raises(ValueError, match="conv impl"):
-    ops.set_conv_impl("cudnn")
+    ops.resolve_conv_impl("cudnn")
+  with pytest.raises(ValueError, match="conv impl"):
+    traced("cudnn")
 
 
 def _tiny_step_fn(model, impl):
+  import dataclasses
+
+  model = dataclasses.replace(model, conv_impl=impl)
   loss_core = ddl_jax.losses.relative_response_loss.core
 
   def loss_fn(params, batch_stats, images, ps, pt):
-    with ops.conv_impl(impl):
-      desc, new = model.apply(
-        {"params": params, "batch_stats": batch_stats}, images, train=True, mutable=["batch_stats"]
-      )
+    desc, new = model.apply(
+      {"params": params, "batch_stats": batch_stats}, images, train=True, mutable=["batch_stats"]
+    )
     b = ps.shape[0]
     ds, dt = desc[:b], desc[b:]
     loss = 0.5 * (loss_core(ds, dt, ps, pt) + loss_core(dt, ds, pt, ps))

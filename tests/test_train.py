@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -17,7 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "configs"))
 import default as default_config  # noqa: E402
 
+from ddl_jax import checkpoints, parallel  # noqa: E402
 from ddl_jax import train as T  # noqa: E402
+from ddl_jax.errors import ConfigError  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -56,7 +59,7 @@ def test_quick_config_end_to_end(quick_run):
   assert [l["step"] for l in lines if "train/loss" in l] == [2, 4, 6, 8]
   assert any("val/pck@5" in l for l in lines)
   assert list((wd / "tensorboard").glob("events.out.tfevents.*"))
-  model, variables = T.load_checkpoint_variables(wd)
+  model, variables = checkpoints.load_checkpoint_variables(wd)
   assert model.feature_length == 16
   np.testing.assert_array_equal(
     np.asarray(variables["params"]["finalconv"]["bias"]),
@@ -72,14 +75,14 @@ def _fixed_batches(synth_root, n=2):
 
 
 def test_overfits_a_fixed_small_set_of_pairs(synth_root):
-  c = quick_config(synth_root)  # same model/loss/optim config: reuses the compiled step
+  c = quick_config(synth_root)  # same model/loss/optim config: the compilation cache has it
   batches = _fixed_batches(synth_root)
-  mesh = T.make_mesh()
-  step = T.make_train_step(c, mesh)
-  state = T.replicate(T.create_train_state(c), mesh)
+  mesh = parallel.make_mesh()
+  step, _ = T.make_steps(c, mesh)
+  state = parallel.replicate(T.create_train_state(c), mesh)
   losses = []
   for k in range(24):
-    state, m = step(state, T.shard_batch(batches[k % 2], mesh))
+    state, m = step(state, parallel.shard_batch(batches[k % 2], mesh))
     losses.append(float(m["loss"]))
   first, last = np.mean(losses[:2]), np.mean(losses[-2:])
   assert last < 0.7 * first, losses
@@ -92,23 +95,23 @@ def test_nan_step_is_skipped_and_counted(synth_root):
   pipeline, so the test reuses the quick run's compiled step)."""
   c = quick_config(synth_root)
   batch = _fixed_batches(synth_root, 1)[0]
-  mesh = T.make_mesh()
-  step = T.make_train_step(c, mesh)
+  mesh = parallel.make_mesh()
+  step, _ = T.make_steps(c, mesh)
   clean = T.create_train_state(c)
   good_params = jax.device_get(clean.params)
   poisoned = jax.tree_util.tree_map(np.array, good_params)
   poisoned["finalconv"]["bias"][0] = np.nan
-  state = T.replicate(clean.replace(params=poisoned), mesh)
+  state = parallel.replicate(clean.replace(params=poisoned), mesh)
   before = jax.device_get((state.params, state.batch_stats, state.opt_state))
-  state, m = step(state, T.shard_batch(batch, mesh))
+  state, m = step(state, parallel.shard_batch(batch, mesh))
   assert int(m["skipped"]) == 1 and int(state.nan_skips) == 1 and not np.isfinite(float(m["loss"]))
   assert int(state.step) == 1
   after = jax.device_get((state.params, state.batch_stats, state.opt_state))
   for a, b in zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(after)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # NaN == NaN here
   # the same state with finite parameters again: the next step updates, the counter stays
-  state = state.replace(params=T.replicate(good_params, mesh))
-  state, m = step(state, T.shard_batch(batch, mesh))
+  state = state.replace(params=parallel.replicate(good_params, mesh))
+  state, m = step(state, parallel.shard_batch(batch, mesh))
   assert int(m["skipped"]) == 0 and int(state.nan_skips) == 1 and int(state.step) == 2
   assert np.isfinite(float(m["loss"]))
   assert any(
@@ -123,7 +126,7 @@ MULTI = textwrap.dedent("""
     import jax, numpy as np
     sys.path.insert(0, sys.argv[1])
     import default
-    from ddl_jax import train as T
+    from ddl_jax import parallel, train as T
     assert jax.device_count() == 4, jax.devices()
     batches = pickle.load(open(sys.argv[2], "rb"))
     c = default.get_config("quick")
@@ -131,11 +134,11 @@ MULTI = textwrap.dedent("""
     c.optim.lr_min, c.optim.lr_max = 1e-4, 1e-3  # the paper's range (quick uses 10x that)
     out = {}
     for n in (1, 4):
-      mesh = T.make_mesh(jax.devices()[:n])
-      step = T.make_train_step(c, mesh)
-      state = T.replicate(T.create_train_state(c), mesh)
+      mesh = parallel.make_mesh(jax.devices()[:n])
+      step, _ = T.make_steps(c, mesh)
+      state = parallel.replicate(T.create_train_state(c), mesh)
       for b in batches:
-        state, m = step(state, T.shard_batch(b, mesh))
+        state, m = step(state, parallel.shard_batch(b, mesh))
       out[n] = jax.device_get((state.params, state.batch_stats, float(m["loss"])))
     pickle.dump(out, open(sys.argv[3], "wb"))
 """)
@@ -251,7 +254,7 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
   assert all("done: step 8," in log for log in logs)
   assert "validation" in logs[0] and "validation" not in logs[1]
   assert (tmp_path / "data" / "synth_01000" / "meta.json").is_file()
-  _, v = T.load_checkpoint_variables(wd)
+  _, v = checkpoints.load_checkpoint_variables(wd)
   for a, b in zip(
     jax.tree_util.tree_leaves((ref["state"].params, ref["state"].batch_stats)),
     jax.tree_util.tree_leaves((v["params"], v["batch_stats"])),
@@ -273,7 +276,7 @@ def test_two_processes_equal_one_process(quick_run, tmp_path):
 
 
 def test_distributed_without_a_cluster_is_a_clear_error(tmp_path, monkeypatch):
-  for k in T._CLUSTER_ENV:
+  for k in parallel._CLUSTER_ENV:
     monkeypatch.delenv(k, raising=False)
   r = subprocess.run(
     [
@@ -293,10 +296,10 @@ def test_distributed_without_a_cluster_is_a_clear_error(tmp_path, monkeypatch):
   assert not (tmp_path / "w").exists()  # nothing written
   c = default_config.get_config("quick")
   c.distributed = "maybe"
-  with pytest.raises(T.ConfigError, match="config.distributed: 'maybe'; use auto, true or false"):
-    T.maybe_initialize_distributed(c)
+  with pytest.raises(ConfigError, match="config.distributed: 'maybe'; use auto, true or false"):
+    parallel.maybe_initialize_distributed(c)
   c.distributed = "auto"  # no cluster in the environment, no coordinator given: one process
-  assert T.maybe_initialize_distributed(c) is False
+  assert parallel.maybe_initialize_distributed(c) is False
 
 
 @pytest.mark.parametrize(
@@ -374,7 +377,10 @@ def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_p
   # resume with the reference run's schedule (num_steps 8, eval every 4)
   r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
   assert r.returncode == 0, r.stderr[-3000:]
-  model, v = T.load_checkpoint_variables(wd)
+  resumed = [line for line in r.stdout.splitlines() if "resuming" in line]
+  pattern = rf"resuming {re.escape(str(wd))} from step (\d+) \({re.escape(str(ck))}/\1\)"
+  assert len(resumed) == 1 and re.fullmatch(pattern, resumed[0]), r.stdout[-3000:]
+  model, v = checkpoints.load_checkpoint_variables(wd)
   # resumed from a checkpoint at step >= 4: must end at the reference run's final state
   latest = max(int(p.name) for p in ck.iterdir() if p.name.isdigit())
   if latest == 8:
@@ -385,6 +391,17 @@ def test_killed_run_resumes_to_identical_parameters(synth_root, quick_run, tmp_p
       np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
   else:  # killed after step 8 already: nothing left to resume; compare at that step
     pytest.fail(f"the run was killed too late (latest checkpoint {latest}); increase num_steps")
+  # the finished run run again: says so, trains nothing, reports the same final metrics
+  again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+  assert again.returncode == 0, again.stderr[-3000:]
+  assert f"{wd}: already complete (step 8, num_steps 8); last metrics: loss=" in again.stdout
+
+  def done(out):
+    return [line for line in out.splitlines() if line.startswith("done: ")]
+
+  assert done(again.stdout) == done(r.stdout) and len(done(r.stdout)) == 1, again.stdout
+  assert "final loss nan" not in done(again.stdout)[0] and "resuming" not in again.stdout
+  assert max(int(p.name) for p in ck.iterdir() if p.name.isdigit()) == 8
 
 
 @pytest.mark.parametrize(
@@ -408,11 +425,11 @@ def test_bad_config_fails_before_compile(synth_root, tmp_path, monkeypatch, key,
   if key == "data.tfds_data_dir":
     c.data.source = "tfds"
     match = "config.data.tfds_data_dir: '/nonexistent/x': no such directory"
-  monkeypatch.setattr(T, "make_train_step", lambda *a: pytest.fail("compiled despite bad config"))
+  monkeypatch.setattr(T, "make_steps", lambda *a: pytest.fail("compiled despite bad config"))
   monkeypatch.setattr(
     T, "create_train_state", lambda *a: pytest.fail("built state despite bad config")
   )
-  with pytest.raises(T.ConfigError, match=match.replace("(", r"\(").replace(")", r"\)")):
+  with pytest.raises(ConfigError, match=match.replace("(", r"\(").replace(")", r"\)")):
     T.train_and_evaluate(c, tmp_path)
   assert not list(tmp_path.iterdir())  # nothing written
 
@@ -421,7 +438,7 @@ def test_init_from_copies_a_trained_model_and_rejects_a_mismatched_one(
   synth_root, quick_run, tmp_path, monkeypatch
 ):
   ref_wd, _ = quick_run
-  _, ref = T.load_checkpoint_variables(ref_wd)
+  _, ref = checkpoints.load_checkpoint_variables(ref_wd)
   state = T.create_train_state(quick_config(synth_root, seed=7))
   new = T.init_from_model(state, str(ref_wd))
   for group in ("params", "batch_stats"):
@@ -438,11 +455,9 @@ def test_init_from_copies_a_trained_model_and_rejects_a_mismatched_one(
   # a model with another descriptor length: clear error, before anything is compiled
   c = quick_config(synth_root, init_from=str(ref_wd))
   c.model.feature_length = 8
-  monkeypatch.setattr(
-    T, "make_train_step", lambda *a: pytest.fail("compiled despite bad init_from")
-  )
+  monkeypatch.setattr(T, "make_steps", lambda *a: pytest.fail("compiled despite bad init_from"))
   with pytest.raises(
-    T.ConfigError, match=r"config.init_from: the params of .* do not fit config.model"
+    ConfigError, match=r"config.init_from: the params of .* do not fit config.model"
   ):
     T.train_and_evaluate(c, tmp_path / "wd")
 
@@ -472,7 +487,7 @@ def test_synthetic_extra_training_sequences(tmp_path, monkeypatch):
   assert scarcity[2000] == c.data.synthetic.texture_scarcity_min
   assert scarcity[2002] == c.data.synthetic.texture_scarcity_max
   c.data.synthetic.extra_seed0 = seed0 + 1  # overlaps the configured sequences
-  with pytest.raises(T.ConfigError, match="extra_seed0"):
+  with pytest.raises(ConfigError, match="extra_seed0"):
     inputs.synthetic_dirs(c, tmp_path)
 
 
@@ -481,8 +496,8 @@ def test_summary_writer_loads_without_torch_and_torch_still_imports(tmp_path):
   afterwards torch imports normally, and the writer writes an event file."""
   code = textwrap.dedent(f"""
       import sys
-      from ddl_jax.train import _summary_writer_class
-      W = _summary_writer_class()
+      from ddl_jax.summaries import summary_writer_class
+      W = summary_writer_class()
       assert "torch" not in sys.modules, "tensorboardX pulled in torch"
       w = W({str(tmp_path)!r})
       w.add_scalar("train/loss", 1.5, 1)
@@ -519,3 +534,81 @@ def test_synthetic_sequences_rendered_in_parallel_equal_serial(tmp_path):
   assert trees[0].keys() == trees[1].keys()
   different = [str(f) for f in trees[0] if trees[0][f] != trees[1][f]]
   assert not different, different
+
+
+def _train_cli(args, devices: int = 1, variant: str = "quick"):
+  """`python train.py --config=configs/default.py:VARIANT ARGS` on `devices` CPU devices."""
+  env = dict(
+    os.environ,
+    JAX_PLATFORMS="cpu",
+    XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+    + f" --xla_force_host_platform_device_count={devices}",
+  )
+  config = f"--config={ROOT / 'configs' / 'default.py'}:{variant}"
+  cmd = [sys.executable, str(ROOT / "train.py"), config, *args]
+  return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+
+
+def test_bad_config_variant_is_one_line(tmp_path):
+  r = _train_cli([f"--workdir={tmp_path / 'w'}"], variant="loss=foo")
+  assert r.returncode == 2, r.stderr[-3000:]
+  lines = r.stderr.strip().splitlines()
+  assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr[-3000:]
+  assert "config variant 'loss=foo': unknown loss" in lines[0] and "Traceback" not in r.stderr
+  r = subprocess.run(
+    [
+      sys.executable,
+      str(ROOT / "train.py"),
+      f"--config={tmp_path / 'nope.py'}",
+      f"--workdir={tmp_path / 'w'}",
+    ],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
+  assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr[-3000:]
+  assert "nope.py" in r.stderr and "Traceback" not in r.stderr
+  assert not (tmp_path / "w").exists()
+
+
+def test_batch_size_and_device_count(synth_root, tmp_path):
+  """On 2 devices: a training batch of 3 is a one-line error saying which sizes work; a
+  validation batch of 3 is padded to 4 (nothing to divide exactly there) and the run ends."""
+  common = [
+    f"--config.data.synthetic.out_dir={synth_root}",
+    "--config.progress=False",
+    "--config.image_every=0",
+  ]
+  r = _train_cli([f"--workdir={tmp_path / 'bad'}", "--config.data.batch_size=3", *common], 2)
+  assert r.returncode == 2, r.stderr[-3000:]
+  assert r.stderr.strip() == (
+    "error: config.data.batch_size: 3 is not a positive multiple of the 2 devices; "
+    "use a multiple of 2, e.g. 2 or 4"
+  ), r.stderr[-3000:]
+  assert not (tmp_path / "bad").exists()
+  wd = tmp_path / "ok"
+  args = ["--config.data.val_batch_size=3", "--config.num_steps=4", "--config.eval_every=4"]
+  r = _train_cli([f"--workdir={wd}", *args, *common], 2)
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "done: step 4," in r.stdout and "val pck@5=" in r.stdout, r.stdout[-3000:]
+  val = [json.loads(line) for line in (wd / "metrics.jsonl").read_text().splitlines()]
+  val = [line for line in val if "val/pck@5" in line]
+  assert len(val) == 1 and 0 <= val[0]["val/pck@5"] <= 1
+
+
+def test_pipeline_options_come_from_config_data():
+  """inputs.make_inputs builds the input pipeline's options from config.data itself."""
+  from ddl_jax.data.augment import AugmentConfig
+  from ddl_jax.data.pipeline import PipelineConfig
+
+  c = default_config.get_config("quick")
+  c.data.rim_band, c.data.rim_weight, c.data.zoom_prob, c.data.augment = 3.0, 2.0, 0.25, True
+  pc = PipelineConfig.from_config(c.data, batch_size=1)
+  assert pc.batch_size == 1 and pc.sampling_size == c.data.sampling_size == 10
+  assert pc.adjacent_range == tuple(c.data.adjacent_range) and isinstance(pc.adjacent_range, tuple)
+  assert (pc.rim_band, pc.rim_weight, pc.zoom_prob) == (3.0, 2.0, 0.25)
+  assert pc.augment == AugmentConfig() and pc.num_workers == 0
+  assert pc.min_common == PipelineConfig().min_common  # not in config.data: the default
+  c.data.augment = False
+  off = PipelineConfig.from_config(c.data)
+  assert off.augment is None and off.batch_size == c.data.batch_size == 2

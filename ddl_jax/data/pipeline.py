@@ -34,7 +34,7 @@ import grain
 import numpy as np
 
 from ddl_jax.data.augment import AugmentConfig, Augmenter
-from ddl_jax.data.colmap import SfmDataError, SfmSequence
+from ddl_jax.data.colmap import SfmSequence
 from ddl_jax.data.pairs import (
   EXAMPLE_KEYS,
   build_pair_list,
@@ -48,6 +48,7 @@ from ddl_jax.data.pairs import (
   zoom_about_centre,
   zoom_points,
 )
+from ddl_jax.errors import SequenceError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,13 +93,40 @@ class PipelineConfig:
   worker_buffer_size: int = 2
   read_threads: int = 2
 
+  @classmethod
+  def from_config(cls, data, **override) -> PipelineConfig:
+    """The options from a training config's `config.data` (a mapping, e.g. a ConfigDict).
+
+    Every field of this class that `data` has is taken from it, cast to the field's type;
+    `augment` may be a bool (`AugmentConfig()` or off) or a dict of `AugmentConfig` fields.
+    Fields `data` lacks keep their defaults; `override` (e.g. a per-host `batch_size`) wins.
+    """
+    kw = {}
+    for f in dataclasses.fields(cls):
+      if f.name not in data:
+        continue
+      v = data[f.name]
+      if f.name == "augment":
+        if isinstance(v, AugmentConfig) or v is None:
+          kw[f.name] = v
+        elif isinstance(v, bool):
+          kw[f.name] = AugmentConfig() if v else None
+        else:
+          kw[f.name] = AugmentConfig(**dict(v))
+      elif isinstance(f.default, tuple):
+        kw[f.name] = tuple(int(x) for x in v)
+      else:
+        kw[f.name] = type(f.default)(v)
+    kw.update(override)
+    return cls(**kw)
+
 
 def check_same_size(sequences: Sequence[SfmSequence]) -> tuple[int, int]:
-  """Common ``(H, W)`` of the sequences; raises :class:`SfmDataError` if they differ."""
+  """Common ``(H, W)`` of the sequences; raises :class:`SequenceError` if they differ."""
   sizes = {(s.height, s.width) for s in sequences}
   if len(sizes) != 1:
     detail = ", ".join(f"{s.name}: {s.height}x{s.width}" for s in sequences)
-    raise SfmDataError(
+    raise SequenceError(
       f"sequences have different frame sizes ({detail}); process them with "
       "ProcessingConfig(target_size=(H, W)) to batch them together"
     )
@@ -129,14 +157,14 @@ class PairExampleFn:
     self.augment = Augmenter(config.augment) if config.augment is not None else None
     self.height, self.width = check_same_size(self.sequences)
     if config.homography_prob > 0 and homography_fn is None:
-      raise SfmDataError("homography_prob > 0 needs a homography_fn")
+      raise SequenceError("homography_prob > 0 needs a homography_fn")
     if not (config.rim_band >= 0 and config.rim_weight > 0):
-      raise SfmDataError(
+      raise SequenceError(
         f"rim_band must be >= 0 and rim_weight > 0, got {config.rim_band!r} "
         f"and {config.rim_weight!r}"
       )
     if not (0 <= config.zoom_prob <= 1 and config.zoom_max >= 1):
-      raise SfmDataError(
+      raise SequenceError(
         f"zoom_prob must be in [0, 1] and zoom_max >= 1, got {config.zoom_prob!r} "
         f"and {config.zoom_max!r}"
       )
@@ -198,7 +226,7 @@ class HomographyPairs:
     sample_fn: Callable | None = None,
   ):
     if len(images) == 0:
-      raise SfmDataError("HomographyPairs needs at least one image")
+      raise SequenceError("HomographyPairs needs at least one image")
     self.images = list(images)
     self.height, self.width, self.sampling_size = int(height), int(width), int(sampling_size)
     self.sample_fn = sample_fn
@@ -218,7 +246,7 @@ def _default_shard(shard_index: int | None, shard_count: int | None) -> tuple[in
     shard_index = jax.process_index() if shard_index is None else shard_index
     shard_count = jax.process_count() if shard_count is None else shard_count
   if not 0 <= shard_index < shard_count:
-    raise SfmDataError(f"bad shard {shard_index} of {shard_count}")
+    raise SequenceError(f"bad shard {shard_index} of {shard_count}")
   return int(shard_index), int(shard_count)
 
 
@@ -246,13 +274,13 @@ def train_dataset(
   Returns:
     ``grain.MapDataset`` of example dicts (see CONVENTIONS.md, without the batch axis).
   Raises:
-    SfmDataError: no candidate pair, different frame sizes, bad shard.
+    SequenceError: no candidate pair, different frame sizes, bad shard.
   """
   if pairs is None:
     pairs = build_pair_list(sequences, config.adjacent_range, config.min_common)
   if len(pairs) == 0:
     names = ", ".join(s.name for s in sequences)
-    raise SfmDataError(
+    raise SequenceError(
       f"no frame pair with common points within adjacent_range "
       f"{config.adjacent_range} in sequences [{names}]"
     )
@@ -314,8 +342,3 @@ def train_loader(
       )
     )
   return it
-
-
-def validation_batches(val_pairs, batch_size: int, pad_last: bool = True):
-  """Convenience alias for :meth:`ddl_jax.data.pairs.ValidationPairs.batches`."""
-  return val_pairs.batches(batch_size, pad_last=pad_last)
