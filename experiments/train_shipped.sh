@@ -7,8 +7,7 @@ cd "$(dirname "$0")/.."
 RUNS=${1:-runs}
 DATA=${DATA:-$RUNS/synthetic_128x160}
 PHOTOS=${PHOTOS:-/usr/share/doc/opencv-doc/examples/data}   # Debian's opencv-doc photographs
-export DDL_JAX_CONV_IMPL=custom
-COMMON="--config.data.synthetic.out_dir=$DATA --config.data.homography_prob=0.2 --config.data.homography_photos=$PHOTOS --config.progress=False"
+COMMON="--config.model.conv_impl=custom --config.data.synthetic.out_dir=$DATA --config.data.homography_prob=0.2 --config.data.homography_photos=$PHOTOS --config.progress=False"
 # 1. RR: 500 steps (sequences seeds 1000-1011 train, 1012-1013 validation); its checkpoints at
 #    150 and 500 steps are the ablation's RR rows
 python train.py --config=configs/synthetic.py:cpu128 --workdir=$RUNS/rr --config.num_steps=500 $COMMON
