@@ -21,11 +21,11 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from ddl_jax import sequences
 from ddl_jax.errors import SequenceError
 
 FORMAT_VERSION = 1
 STAMP = "frames.json"
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,22 +73,24 @@ def _round(v: int, stride: int) -> int:
   return max(stride, int(round(v / stride)) * stride)
 
 
-def _natural_key(name: str):
-  return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
-
-
 def is_video(path: Path) -> bool:
   """True for a file that is not an image (OpenCV decides whether it reads it)."""
-  return path.is_file() and path.suffix.lower() not in IMAGE_EXTENSIONS
+  return path.is_file() and not sequences.is_image_name(path.name)
 
 
 def _folder_frames(folder: Path) -> list[Path]:
-  d = folder / "images" if (folder / "images").is_dir() else folder
-  files = [p for p in d.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
-  files = [p for p in files if p.name != "mask.png"]
-  if not files:
-    raise SequenceError(f"{folder}: no frames (image files in {d})")
-  return sorted(files, key=lambda p: _natural_key(p.name))
+  """A sequence folder's frames (`images/`, as `ddl_jax.sequences` lists them), else the
+  image files directly in `folder` (not its sub-folders; `mask.png` is the mask)."""
+  if (folder / sequences.IMAGES_DIR).is_dir():
+    return [folder / sequences.IMAGES_DIR / n for n in sequences.list_frames(folder)]
+  names = [
+    p.name
+    for p in folder.iterdir()
+    if p.is_file() and sequences.is_image_name(p.name) and p.name != sequences.MASK_FILE
+  ]
+  if not names:
+    raise SequenceError(f"{folder}: no frames (image files in {folder} or {folder}/images/)")
+  return [folder / n for n in sorted(names, key=sequences.natural_sort_key)]
 
 
 def iter_frames(path, every: int = 1, max_frames: int = 0) -> Iterator[np.ndarray]:
