@@ -612,3 +612,43 @@ def test_pipeline_options_come_from_config_data():
   c.data.augment = False
   off = PipelineConfig.from_config(c.data)
   assert off.augment is None and off.batch_size == c.data.batch_size == 2
+
+
+def test_load_workdir_specs_and_a_corrupt_training_checkpoint(quick_run, tmp_path):
+  """ddl_jax.load of a workdir: its best checkpoint, else its latest; WORKDIR@STEP; a training
+  checkpoint that cannot be read is a CheckpointError naming its folder."""
+  import shutil
+
+  import ddl_jax
+  from ddl_jax.errors import CheckpointError
+
+  ref_wd, out = quick_run
+
+  def same(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb) > 0
+    for x, y in zip(la, lb):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+  best = checkpoints.saved_steps(ref_wd / "checkpoints_best")
+  assert len(best) == 1
+  _, v = ddl_jax.load(str(ref_wd))
+  same(v, checkpoints.load_checkpoint_variables(ref_wd / "checkpoints_best")[1])
+  _, v4 = ddl_jax.load(f"{ref_wd}@4")
+  same(v4, checkpoints.load_checkpoint_variables(ref_wd, step=4)[1])
+  assert not np.array_equal(
+    np.asarray(v4["params"]["finalconv"]["bias"]), out["state"].params["finalconv"]["bias"]
+  )
+  with pytest.raises(CheckpointError, match=r"no checkpoint of step 5 \(steps: \[4, 8\]\)"):
+    ddl_jax.load(f"{ref_wd}@5")
+  wd = tmp_path / "w"
+  shutil.copytree(ref_wd, wd)
+  shutil.rmtree(wd / "checkpoints_best")  # no best checkpoint: the latest (step 8)
+  _, v8 = ddl_jax.load(str(wd))
+  same(v8, {"params": out["state"].params, "batch_stats": out["state"].batch_stats})
+  for p in (wd / "checkpoints" / "8" / "state").rglob("*"):
+    if p.is_file():
+      p.write_bytes(p.read_bytes()[:3])
+  where = re.escape(str(wd / "checkpoints" / "8"))
+  with pytest.raises(CheckpointError, match=rf"{where}: not a readable training checkpoint"):
+    ddl_jax.load(str(wd))
