@@ -1,6 +1,7 @@
-r"""Evaluate descriptors: thin entry point, flags -> ddl_jax.evaluation.
+r"""Evaluate descriptors: a thin command line around `ddl_jax.evaluation.evaluate`.
 
 python eval.py --config=configs/eval.py --config.task=sfm --config.sequences=SEQ --workdir=out
+python eval.py --config=configs/eval.py:sfm,video --config.sequences=SEQ --workdir=out
 """
 
 import sys
@@ -19,35 +20,15 @@ def main(argv):
 
   if not any(a.lstrip("-").startswith(("v=", "verbosity")) or a == "-v" for a in sys.argv[1:]):
     logging.set_verbosity(logging.WARNING)  # Orbax logs every file operation at INFO
-  from ddl_jax import evaluation as E
+  from ddl_jax.errors import DDLError
+  from ddl_jax.evaluation import evaluate, markdown_table
 
-  cfg, workdir = flags.FLAGS.config, flags.FLAGS.workdir
   try:
-    if cfg.task not in E.TASKS:
-      raise E.EvalError(f"config.task={cfg.task!r}: choose one of {sorted(E.TASKS)}")
-    seqs = [s.strip() for s in str(cfg.sequences).split(",") if s.strip()]
-    if not seqs:
-      raise E.EvalError("config.sequences: give one or more sequence folders (comma-separated)")
-    methods = [m.strip() for m in str(cfg.methods).split(",") if m.strip()] or None
-    kw = dict(cfg[cfg.task])
-    if cfg.task == "pck":
-      kw["seed"] = cfg.seed
-    if cfg.task == "sfm":
-      kw["seed"] = cfg.seed
-    model_spec = cfg.model
-    if cfg.shift_average and (methods is None or "ddl" in methods):
-      model_spec = E.describe_fns(["ddl"], cfg.model, shift_average=True)["ddl"]
-    res = E.TASKS[cfg.task](seqs, methods=methods, model_spec=model_spec, workdir=workdir, **kw)
-  except (E.EvalError, ValueError, FileNotFoundError, RuntimeError) as e:
+    res = evaluate(flags.FLAGS.config, flags.FLAGS.workdir)
+  except (DDLError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
-  E.write_results(
-    workdir,
-    cfg.task,
-    res,
-    extra={"model": cfg.model, "shift_average": bool(cfg.shift_average), "sequences": seqs},
-  )
-  print(E.markdown_table(cfg.task, res))
+  print(markdown_table(res["task"], res["methods"]))
 
 
 if __name__ == "__main__":

@@ -33,9 +33,8 @@ import _common as C  # noqa: E402
 def _prepare(a, work: Path) -> Path:
   """Render the sequence and write keypoints and pairs once (shared by every setting)."""
   from ddl_jax.data import synthetic
-  from ddl_jax.sfm.common import list_images
-  from ddl_jax.sfm.keypoints import extract_keypoints
-  from ddl_jax.sfm.pairs import make_pairs
+  from ddl_jax.sequences import list_images
+  from ddl_jax.sfm import KeypointConf, PairConf, extract_keypoints, make_pairs
 
   seq = synthetic.generate_sequence(
     work / "seq",
@@ -47,22 +46,22 @@ def _prepare(a, work: Path) -> Path:
     num_points=2000,
     overwrite=True,
   )
-  extract_keypoints(seq, work / "keypoints.h5", method="grid", grid_step=2, mask_margin=3)
-  make_pairs(list_images(seq), work / "pairs.txt", window=a.window, bidirectional=True)
+  extract_keypoints(seq, work / "keypoints.h5", KeypointConf(method="grid", grid_step=2))
+  make_pairs(list_images(seq), work / "pairs.txt", PairConf(window=a.window, bidirectional=True))
   return seq
 
 
 def _child(a):
   import numpy as np
 
-  from ddl_jax import evaluation as E
   from ddl_jax import matching
-  from ddl_jax.sfm.dense import match_dense
+  from ddl_jax.describers import describe_fns
+  from ddl_jax.sfm import MatchConf, match_dense
 
   work = Path(a.work)
   fixed = a.setting.startswith("fixed")
   bs = int(a.setting.split()[-1])
-  describe = E.describe_fns(["ddl"], a.model)["ddl"]
+  describe = describe_fns(["ddl"], a.model)["ddl"]
   t = {"matcher_s": 0.0, "computed_pairs": 0}
 
   def batched(da, db, pa, **kw):
@@ -84,9 +83,8 @@ def _child(a):
     work / "pairs.txt",
     out,
     describe_fn=describe,
+    conf=MatchConf(cycle_threshold=3.0, pair_batch_size=bs),
     match_batched_fn=batched,
-    cycle_threshold=3.0,
-    pair_batch_size=bs,
     descriptor_tag=a.model,
     overwrite=True,
   )

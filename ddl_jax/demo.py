@@ -3,8 +3,10 @@
 1. Renders a synthetic endoscopy sequence with a seed never used in training
    (`--seed`, default 5000; the shipped model trained on 1000-1013 and 2000-2035, development
    used 6000-6023) at the shipped model's 128x160.
-2. Runs `eval.py` for the three tasks (PCK, flow, SfM) with the shipped model
-   (`--model`, default `pretrained`) and the SIFT baselines.
+2. Evaluates the three tasks (PCK, flow, SfM; `ddl_jax.evaluation.evaluate`, what `eval.py`
+   runs) with the shipped model (`--model`, default `pretrained`) and the SIFT baselines; SfM
+   with the video settings (`ddl_jax.sfm.SfMConf.named("video")`). COLMAP's output goes to
+   each SfM run's colmap.log (`--verbose`: on the terminal).
 3. Prints the tables and writes `OUT/summary.md`, `OUT/{pck,flow,sfm}/results.{json,md}`
    and the figures (`pck/heatmaps.png`, `pck/matches.png`, `flow/flow.png`,
    `sfm/sfm/<seq>/<method>/points.ply`, `.../reprojection.png`).
@@ -15,24 +17,15 @@
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-TASK_FLAGS = {
-  "pck": ["--config.pck.interval=10", "--config.pck.max_pairs=60", "--config.pck.max_points=300"],
-  "flow": ["--config.flow.gaps=(1,3,6)", "--config.flow.num_sources=3", "--config.flow.step=2"],
-  "sfm": [
-    "--config.sfm.window=4",
-    "--config.sfm.ddl_window=3",
-    "--config.sfm.keypoints=grid",
-    "--config.sfm.grid_step=2",
-    "--config.sfm.bidirectional=True",
-  ],
+#: the demo's config per task: `ddl_jax.evaluation.get_config` variant, then changed values
+TASK_CONFIGS = {
+  "pck": ("pck", {"interval": 10, "max_pairs": 60, "max_points": 300}),
+  "flow": ("flow", {"gaps": (1, 3, 6), "num_sources": 3, "step": 2}),
+  "sfm": ("sfm,video", {}),
 }
 
 
@@ -60,24 +53,35 @@ def _sequence(out: Path, seed: int, frames: int, height: int, width: int) -> Pat
   )
 
 
-def _run_task(task: str, seq: Path, out: Path, model: str) -> dict:
+def task_config(task: str, seq: Path, model: str, verbose: bool = False):
+  """The evaluation config the demo runs for `task` on `seq`."""
+  from ddl_jax.errors import ConfigError
+  from ddl_jax.evaluation import get_config
+
+  if task not in TASK_CONFIGS:
+    raise ConfigError(f"--tasks: unknown task {task!r}; choose from {sorted(TASK_CONFIGS)}")
+  variant, changes = TASK_CONFIGS[task]
+  c = get_config(variant)
+  c.sequences, c.model, c.verbose = str(seq), model, verbose
+  for k, v in changes.items():
+    c[task][k] = v
+  return c
+
+
+def _run_task(task: str, seq: Path, out: Path, model: str, verbose: bool) -> dict:
+  from ddl_jax.evaluation import evaluate
+
   wd = out / task
-  cmd = [
-    sys.executable,
-    str(ROOT / "eval.py"),
-    f"--config={ROOT / 'configs' / 'eval.py'}",
-    f"--config.task={task}",
-    f"--config.sequences={seq}",
-    f"--config.model={model}",
-    f"--workdir={wd}",
-    *TASK_FLAGS[task],
-  ]
-  print(f"[demo] {task}: {' '.join(cmd[1:])}", flush=True)
+  c = task_config(task, seq, model, verbose)
+  changed = ", ".join(f"{task}.{k}={v}" for k, v in TASK_CONFIGS[task][1].items())
+  print(
+    f"[demo] {task}: evaluate(get_config({TASK_CONFIGS[task][0]!r})"
+    + (f" with {changed}" if changed else "")
+    + f") -> {wd}",
+    flush=True,
+  )
   t0 = time.perf_counter()
-  r = subprocess.run(cmd, cwd=ROOT)
-  if r.returncode != 0:
-    raise SystemExit(f"[demo] eval.py failed for task {task} (exit {r.returncode})")
-  res = json.loads((wd / "results.json").read_text())
+  res = evaluate(c, wd)
   res["seconds"] = round(time.perf_counter() - t0, 1)
   return res
 
@@ -90,10 +94,17 @@ def main(argv=None) -> int:
   p.add_argument("--frames", type=int, default=20)
   p.add_argument("--size", default="128x160", help="HxW of the held-out sequence")
   p.add_argument("--tasks", default="pck,flow,sfm")
+  p.add_argument(
+    "-v", "--verbose", action="store_true", help="COLMAP's output on the terminal (else colmap.log)"
+  )
   args = p.parse_args(argv)
-  if not (ROOT / "eval.py").is_file():
-    raise SystemExit("the demo runs eval.py from a source checkout; clone the repository")
+  from ddl_jax.errors import DDLError
   from ddl_jax.evaluation import markdown_table
+
+  tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+  bad = [t for t in tasks if t not in TASK_CONFIGS]
+  if bad:
+    p.error(f"--tasks: unknown task(s) {bad}; choose from {sorted(TASK_CONFIGS)}")
 
   h, w = (int(v) for v in args.size.lower().split("x"))
   out = args.out.absolute()
@@ -104,8 +115,12 @@ def main(argv=None) -> int:
     f"# ddl-jax demo\n\nHeld-out synthetic sequence `{seq.name}` ({args.frames} frames, "
     f"{h}x{w}), model `{args.model}`.\n"
   ]
-  for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
-    res = _run_task(task, seq, out, args.model)
+  for task in tasks:
+    try:
+      res = _run_task(task, seq, out, args.model, args.verbose)
+    except (DDLError, FileNotFoundError) as e:
+      print(f"error: {e}", file=sys.stderr)
+      return 2
     parts.append(f"\n## {task} ({res['seconds']} s)\n\n" + markdown_table(task, res["methods"]))
   total = time.perf_counter() - t0
   parts.append(

@@ -140,7 +140,7 @@ def main(argv=None):
   args = p.parse_args(argv)
   from ddl_jax import demo, matching
   from ddl_jax.evaluation import describe_fns
-  from ddl_jax.sfm.pipeline import run_sfm
+  from ddl_jax.sfm import SfMConf, run_sfm
 
   seeds = [int(s) for s in args.seeds.split(",")]
   height, width = (int(v) for v in args.size.lower().split("x"))
@@ -199,16 +199,16 @@ def main(argv=None):
             seq,
             out,
             method="dense",
+            conf=SfMConf.from_flat(kw),
             describe_fn=fns["ddl"],
             descriptor_tag=fns["ddl"].descriptor_tag + lagtag,
-            **kw,
           )
         else:
           kw.pop("subpixel", None)
           kw.pop("bidirectional", None)
           kw.pop("cycle_threshold", None)
           kw.pop("target_mask_margin", None)
-          st = run_sfm(seq, out, method=m, colmap_preset="paper_dog", **kw)
+          st = run_sfm(seq, out, m, SfMConf.from_flat({**kw, "colmap_preset": "paper_dog"}))
         try:
           names, errs, short = consecutive_rotations(seq, out / "sparse")
           rel = f"{np.median(errs):.2f} | {max(errs):.2f} | {np.mean(short):+.3f}"

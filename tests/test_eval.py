@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sfm_toy import oracle_describe_fn
 
 from ddl_jax import evaluation as E
 from ddl_jax.data import synthetic
-from ddl_jax.sfm.toy import oracle_describe_fn
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -124,30 +124,68 @@ def test_eval_cli_bad_input_is_a_clear_error(tmp_path):
   assert r.returncode == 2 and "do not apply to task 'flow'" in r.stderr
 
 
-def test_unknown_model_spec(tmp_path):
-  with pytest.raises(E.EvalError, match="no such file"):
-    E.load_any_model(str(tmp_path / "nope.pt"))
+def _eval_cli(*args, timeout=300):
+  return subprocess.run(
+    [sys.executable, str(ROOT / "eval.py"), f"--config={ROOT / 'configs' / 'eval.py'}", *args],
+    capture_output=True,
+    text=True,
+    timeout=timeout,
+  )
 
 
-def test_model_spec_msgpack_written_by_save_pretrained(tmp_path):
-  import jax
-  from conftest import TINY
+def test_pck_on_frames_only_says_it_needs_a_reconstruction(seq, tmp_path):
+  """A folder of frames (no sparse/0, no ground truth): one line naming what PCK needs."""
+  import shutil
 
-  import ddl_jax
-  from ddl_jax.pretrained import save_pretrained
+  frames = tmp_path / "frames"
+  shutil.copytree(seq / "images", frames / "images")
+  r = _eval_cli(
+    "--config.task=pck",
+    f"--config.sequences={frames}",
+    "--config.methods=sift",
+    f"--workdir={tmp_path / 'out'}",
+  )
+  assert r.returncode == 2, r.stderr[-2000:]
+  err = [line for line in r.stderr.splitlines() if line.strip()]
+  assert len(err) == 1 and err[0].startswith("error: "), r.stderr[-2000:]
+  assert "PCK needs a reconstruction (sparse/0) or ground truth" in err[0] and str(frames) in err[0]
+  assert not (tmp_path / "out" / "results.json").exists()
 
-  model = ddl_jax.FCDenseNet(**TINY)
-  v = ddl_jax.init_variables(model, seed=4)
-  f = save_pretrained(model, v, "run7", {"note": "test"}, directory=tmp_path)
-  m2, v2 = E.load_any_model(str(f))
-  assert m2.config() == model.config()
-  a, b = jax.tree_util.tree_leaves(v), jax.tree_util.tree_leaves(v2)
-  assert len(a) == len(b) > 0
-  for x, y in zip(a, b):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-  (tmp_path / "run7.json").unlink()
-  with pytest.raises(E.EvalError, match="run7.json not found"):
-    E.load_any_model(str(f))
+
+def test_evaluate_is_the_cli_as_a_library_call(seq, tmp_path):
+  """evaluate(config, workdir) writes results.json and returns what it holds; its config comes
+  from the package (configs/eval.py is a thin copy) and names the SfM settings by conf."""
+  import importlib.util
+
+  from ddl_jax.errors import ConfigError
+  from ddl_jax.sfm import SfMConf
+
+  spec = importlib.util.spec_from_file_location("eval_cfg", ROOT / "configs" / "eval.py")
+  cfg_file = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(cfg_file)
+  assert cfg_file.get_config("flow").to_dict() == E.get_config("flow").to_dict()
+  c = E.get_config("pck")
+  c.sequences, c.methods = str(seq), "sift"
+  c.pck.interval, c.pck.max_pairs, c.pck.max_points = 2, 3, 50
+  res = E.evaluate(c, tmp_path / "out")
+  assert res == json.loads((tmp_path / "out" / "results.json").read_text())
+  assert res["task"] == "pck" and res["sequences"] == [str(seq)]
+  assert 0.0 <= res["methods"]["sift"]["pck@5"] <= 1.0
+  bad = E.get_config("pck")
+  bad.task, bad.sequences = "nope", str(seq)
+  with pytest.raises(E.EvalError, match="config.task='nope'"):
+    E.evaluate(bad, tmp_path / "bad")
+  assert not (tmp_path / "bad").exists()
+  # the paper protocol stays the default; "video" is the one set of video settings
+  paper, video = E.get_config("sfm").sfm, E.get_config("sfm,video").sfm
+  assert paper.window == 30 and paper.keypoints == "dog" and paper.ddl_window == 0
+  assert (video.window, video.ddl_window, video.keypoints, video.grid_step) == (4, 3, "grid", 2)
+  assert video.bidirectional and not paper.bidirectional
+  assert E.method_conf(dict(video), "ddl") == SfMConf.named("video", "dense")
+  assert E.method_conf(dict(video), "sift") == SfMConf.named("video", "sift")
+  assert E.method_conf(dict(paper), "ddl") == SfMConf.named("paper", "dense")
+  with pytest.raises(ConfigError, match="variant 'nope'"):
+    E.get_config("sfm,nope")
 
 
 def test_descriptor_tag_follows_the_weights_behind_a_name(tmp_path):
@@ -227,7 +265,7 @@ def test_sfm_task_ddl_window_is_ddl_only(seq, tmp_path):
 def test_sfm_task_runs_colmap_sift_as_colmap_does(seq, tmp_path):
   """COLMAP's own baseline keeps COLMAP's pixel thresholds and at least its sequential overlap."""
   res = E.sfm_task([seq], methods=["colmap_sift", "sift"], workdir=tmp_path, window=3)
-  from ddl_jax.sfm import mapping_info
+  from ddl_jax.sfm.mapping import mapping_info
 
   for m in ("colmap_sift", "sift"):  # mapper runs as recorded (> 1: no model at seed 0, retried)
     info = mapping_info(tmp_path / "sfm" / Path(seq).name / m)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -12,13 +13,18 @@ import h5py
 import numpy as np
 import pycolmap
 import pytest
+from sfm_toy import numpy_dense_match, oracle_describe_fn, world_points, write_toy_sequence
 
-from ddl_jax import sfm
+from ddl_jax import describers, sfm
+from ddl_jax.errors import ConfigError, SequenceError
+from ddl_jax.sequences import list_images, load_ground_truth, load_image, load_mask
+from ddl_jax.sfm import DatabaseConf, KeypointConf, MatchConf, PairConf, SfMConf
 from ddl_jax.sfm import keypoints as kp_mod
-from ddl_jax.sfm.toy import oracle_describe_fn, write_toy_sequence
 
 os.environ.setdefault("DDL_SFM_NO_PROGRESS", "1")
 THREADS = 2
+#: the oracle runs' options: the paper's DoG keypoints (800 per frame), every pair <= 30 apart
+ORACLE_CONF = SfMConf(keypoints=KeypointConf(method="dog", max_keypoints=800), num_threads=THREADS)
 
 
 @pytest.fixture(scope="module")
@@ -36,14 +42,10 @@ def oracle_run(toy_seq, tmp_path_factory):
     toy_seq,
     out,
     method="dense",
+    conf=ORACLE_CONF,
     describe_fn=oracle_describe_fn(toy_seq),
-    match_fn=sfm.numpy_dense_match,
+    match_fn=numpy_dense_match,
     descriptor_tag="oracle",
-    keypoints="dog",
-    max_keypoints=800,
-    window=30,
-    seed=0,
-    num_threads=THREADS,
   )
   stats["_wall"] = time.perf_counter() - t0
   return out, stats
@@ -51,7 +53,7 @@ def oracle_run(toy_seq, tmp_path_factory):
 
 def _tracks_from_db(db_path):
   """Union-find over (image_id, keypoint) nodes of a database's matches -> distinct images per track."""
-  db = sfm.open_database(db_path)
+  db = sfm.database.open_database(db_path)
   parent = {}
 
   def find(a):
@@ -101,6 +103,7 @@ def test_oracle_dense_sfm_registers_all_frames(oracle_run):
   ):
     assert saved[key] == pytest.approx(st[key])
   assert len(sfm.evaluate.read_ply_xyz(out / "points.ply")) == st["points"]
+  assert SfMConf(**saved["conf"]) == ORACLE_CONF  # the options, recorded by stage
   # COLMAP's pixel thresholds scaled to the 128 px frames (128 / 640 of the defaults)
   assert saved["params"]["threshold_scale"] == "auto"
   assert saved["params"]["mapper_options"]["mapper.abs_pose_max_error"] == pytest.approx(
@@ -138,14 +141,10 @@ def test_rerun_skips_finished_stages(oracle_run, toy_seq, monkeypatch):
     toy_seq,
     out,
     method="dense",
+    conf=ORACLE_CONF,
     describe_fn=boom,
     match_fn=boom,
     descriptor_tag="oracle",
-    keypoints="dog",
-    max_keypoints=800,
-    window=30,
-    seed=0,
-    num_threads=THREADS,
   )
   assert {f: (out / f).stat().st_mtime_ns for f in files} == mtimes
   assert st2["registered"] == st["registered"] and st2["points"] == st["points"]
@@ -153,40 +152,38 @@ def test_rerun_skips_finished_stages(oracle_run, toy_seq, monkeypatch):
 
 def test_changed_parameters_recompute(tmp_path):
   names = [f"{i:08d}.png" for i in range(6)]
-  p = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
-  assert len(sfm.read_pairs(p, names)) == 5 + 4
-  sfm.make_pairs(names, tmp_path / "pairs.txt", window=1)
-  assert sfm.read_pairs(p, names) == [(i, i + 1) for i in range(5)]
+  p = sfm.make_pairs(names, tmp_path / "pairs.txt", PairConf(window=2))
+  assert len(sfm.pairs.read_pairs(p, names)) == 5 + 4
+  sfm.make_pairs(names, tmp_path / "pairs.txt", PairConf(window=1))
+  assert sfm.pairs.read_pairs(p, names) == [(i, i + 1) for i in range(5)]
 
 
 # ----------------------------------------------------------------------------- keypoints
 
 
 def test_dog_paper_parameters():
-  s = sfm.opencv_sift(**sfm.DOG_PARAMS)
+  s = sfm.keypoints.opencv_sift(**sfm.keypoints.DOG_PARAMS)
   assert s.getNOctaveLayers() == 8
   assert s.getContrastThreshold() == pytest.approx(5e-5 * 8)  # OpenCV divides by the layers
   assert s.getEdgeThreshold() == 100 and s.getSigma() == pytest.approx(1.1)
 
 
 def test_dog_dedup_and_mask(toy_seq):
-  img = sfm.common.load_image(toy_seq, "00000000.png")
-  mask = sfm.load_mask(toy_seq, img.shape[:2], margin=3)
-  assert (
-    mask.sum() < sfm.load_mask(toy_seq, img.shape[:2]).sum() < mask.size
-  )  # circular FOV, eroded
-  raw = sfm.opencv_sift().detect(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
+  img = load_image(toy_seq, "00000000.png")
+  mask = load_mask(toy_seq, img.shape[:2], margin=3)
+  assert mask.sum() < load_mask(toy_seq, img.shape[:2]).sum() < mask.size  # circular FOV, eroded
+  raw = sfm.keypoints.opencv_sift().detect(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
   raw_pts = np.array([k.pt for k in raw], np.float32)
   n_unique = len(np.unique(raw_pts, axis=0))
   assert n_unique < 0.95 * len(raw_pts)  # OpenCV repeats locations (one per orientation)
-  feats = sfm.detect_dog(img, mask)
+  feats = sfm.keypoints.detect_dog(img, mask)
   pts = feats["keypoints"]
   assert len(pts) > 200
   assert len(np.unique(pts, axis=0)) == len(pts)
   ix, iy = np.rint(pts).astype(int).T
   assert mask[iy, ix].all()
   assert len(pts) <= n_unique
-  grid = sfm.grid_keypoints(mask, step=4)
+  grid = sfm.keypoints.grid_keypoints(mask, step=4)
   gx, gy = grid.astype(int).T
   assert mask[gy, gx].all() and np.all(gx % 4 == 2) and np.all(gy % 4 == 2)
 
@@ -194,7 +191,7 @@ def test_dog_dedup_and_mask(toy_seq):
 def test_keypoint_file_layout(oracle_run):
   out, _ = oracle_run
   with h5py.File(out / "keypoints.h5", "r") as f:
-    assert f.attrs[sfm.common.FORMAT_KEY] == sfm.FORMAT_VERSION
+    assert f.attrs[sfm.common.FORMAT_KEY] == sfm.common.FORMAT_VERSION
     g = f["00000000.png"]
     assert g["keypoints"].shape[1] == 2 and g["keypoints"].dtype == np.float32
     assert len(g["keypoints"]) <= 800
@@ -205,20 +202,26 @@ def test_keypoint_file_layout(oracle_run):
 
 def test_quantised_keypoints_chain_tracks(toy_seq, tmp_path):
   """With consecutive pairs only, tracks longer than 2 views need merged (de-duplicated) keypoints."""
-  names = sfm.list_images(toy_seq)
-  kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="dog", max_keypoints=600)
-  pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=1)
+  names = list_images(toy_seq)
+  kp = sfm.extract_keypoints(
+    toy_seq, tmp_path / "kp.h5", KeypointConf(method="dog", max_keypoints=600)
+  )
+  pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", PairConf(window=1))
   raw = sfm.match_dense(
     toy_seq,
     kp,
     pairs,
     tmp_path / "raw.h5",
     describe_fn=oracle_describe_fn(toy_seq),
-    match_fn=sfm.numpy_dense_match,
+    match_fn=numpy_dense_match,
     descriptor_tag="oracle",
   )
-  db_q = sfm.build_database(toy_seq, kp, raw, tmp_path / "q" / "database.db", quantize=True)
-  db_f = sfm.build_database(toy_seq, kp, raw, tmp_path / "f" / "database.db", merge=False)
+  db_q = sfm.build_database(
+    toy_seq, kp, raw, tmp_path / "q" / "database.db", conf=DatabaseConf(quantize=True)
+  )
+  db_f = sfm.build_database(
+    toy_seq, kp, raw, tmp_path / "f" / "database.db", conf=DatabaseConf(merge=False)
+  )
   spans_q, spans_f = _tracks_from_db(db_q), _tracks_from_db(db_f)
   assert max(spans_f) == 2  # without de-duplication a track is one pair's match
   assert max(spans_q) >= 4 and sum(s > 2 for s in spans_q) > 50
@@ -231,13 +234,13 @@ def test_quantised_keypoints_chain_tracks(toy_seq, tmp_path):
 def test_merge_points_and_one_to_one():
   a = np.array([[1.2, 2.9], [5.0, 5.0]])
   b = np.array([[1.0, 3.0], [7.4, 0.2], [5.4, 4.6]])
-  kps, (ia, ib) = sfm.merge_points([a, b], (10, 10), quantize=True)
+  kps, (ia, ib) = sfm.database.merge_points([a, b], (10, 10), quantize=True)
   assert kps.tolist() == [[7, 0], [1, 3], [5, 5]]
   assert ia.tolist() == [1, 2] and ib.tolist() == [1, 0, 2]
   i0 = np.array([0, 1, 2, 3, 3])
   i1 = np.array([5, 5, 6, 7, 8])
   sc = np.array([0.5, 0.9, 0.1, 0.3, 0.4])
-  keep = sfm.one_to_one(i0, i1, sc)
+  keep = sfm.database.one_to_one(i0, i1, sc)
   assert keep.tolist() == [
     1,
     2,
@@ -247,7 +250,7 @@ def test_merge_points_and_one_to_one():
 
 def test_database_many_to_one_removed(oracle_run):
   out, _ = oracle_run
-  db = sfm.open_database(out / "database.db")
+  db = sfm.database.open_database(out / "database.db")
   try:
     ids = [im.image_id for im in db.read_all_images()]
     checked = 0
@@ -268,8 +271,8 @@ def test_hloc_layout(oracle_run):
   out, _ = oracle_run
   names = [f"{i:08d}.png" for i in range(8)]
   with h5py.File(out / "features.h5", "r") as ff, h5py.File(out / "matches.h5", "r") as mf:
-    assert ff.attrs[sfm.common.FORMAT_KEY] == sfm.FORMAT_VERSION
-    assert mf.attrs[sfm.common.FORMAT_KEY] == sfm.FORMAT_VERSION
+    assert ff.attrs[sfm.common.FORMAT_KEY] == sfm.common.FORMAT_VERSION
+    assert mf.attrs[sfm.common.FORMAT_KEY] == sfm.common.FORMAT_VERSION
     kps = {}
     for n in names:
       k = ff[n]["keypoints"]
@@ -280,7 +283,7 @@ def test_hloc_layout(oracle_run):
     assert m0.shape == (len(kps[names[0]]),) and np.issubdtype(m0.dtype, np.integer)
     assert s0.shape == m0.shape and np.issubdtype(s0.dtype, np.floating)
     assert (m0 == -1).any() and (m0 >= 0).any() and m0.max() < len(kps[names[3]])
-  db = sfm.open_database(out / "database.db")
+  db = sfm.database.open_database(out / "database.db")
   try:
     image = db.read_image_with_name(names[0])
     other = db.read_image_with_name(names[3])
@@ -298,31 +301,31 @@ def test_hloc_layout(oracle_run):
 def test_corrupt_database_error_names_file(tmp_path):
   bad = tmp_path / "database.db"
   bad.write_bytes(b"this is not sqlite" * 10)
-  with pytest.raises(sfm.SfMInputError, match="database.db"):
+  with pytest.raises(SequenceError, match="database.db"):
     sfm.verify_database(bad)
-  with pytest.raises(sfm.SfMInputError, match="corrupt"):
+  with pytest.raises(SequenceError, match="corrupt"):
     sfm.run_mapping(bad, tmp_path, tmp_path / "out")
-  with pytest.raises(sfm.SfMInputError, match="does not exist"):
-    sfm.open_database(tmp_path / "missing.db")
+  with pytest.raises(SequenceError, match="does not exist"):
+    sfm.database.open_database(tmp_path / "missing.db")
 
 
 def test_missing_frames_error_names_input(toy_seq, tmp_path):
   seq = tmp_path / "seq"
   shutil.copytree(toy_seq, seq)
   (seq / "images" / "00000003.png").unlink()
-  with pytest.raises(sfm.SfMInputError, match=r"00000003\.png") as err:
-    sfm.list_images(seq)
+  with pytest.raises(SequenceError, match=r"00000003\.png") as err:
+    list_images(seq)
   assert str(seq / "images") in str(err.value)
-  with pytest.raises(sfm.SfMInputError, match=r"00000003\.png"):
+  with pytest.raises(SequenceError, match=r"00000003\.png"):
     sfm.run_sfm(seq, tmp_path / "out", method="sift")
   # accepting gaps still catches frames that ground_truth.npz lists
-  with pytest.raises(sfm.SfMInputError, match="ground_truth.npz"):
-    sfm.list_images(seq, allow_gaps=True)
+  with pytest.raises(SequenceError, match="ground_truth.npz"):
+    list_images(seq, allow_gaps=True)
   (seq / "images" / "00000002.png").write_bytes(b"garbage")
-  with pytest.raises(sfm.SfMInputError, match=r"00000002\.png"):
-    sfm.common.load_image(seq, "00000002.png")
-  with pytest.raises(sfm.SfMInputError, match="no images"):
-    sfm.list_images(tmp_path / "nowhere")
+  with pytest.raises(SequenceError, match=r"00000002\.png"):
+    load_image(seq, "00000002.png")
+  with pytest.raises(SequenceError, match="no images"):
+    list_images(tmp_path / "nowhere")
 
 
 # ----------------------------------------------------------------------------- matching pieces
@@ -337,8 +340,8 @@ def test_adaptive_search_beyond_window(tmp_path):
     cv2.imwrite(
       str(seq / "images" / f"{i:08d}.png"), rng.integers(0, 255, (16, 16, 3), dtype=np.uint8)
     )
-  names = sfm.list_images(seq)
-  lookup = {sfm.common.load_image(seq, n).tobytes(): i for i, n in enumerate(names)}
+  names = list_images(seq)
+  lookup = {load_image(seq, n).tobytes(): i for i, n in enumerate(names)}
   calls = []
 
   def describe(images):
@@ -361,24 +364,24 @@ def test_adaptive_search_beyond_window(tmp_path):
       score=np.ones(n, np.float32),
     )
 
-  kp = sfm.extract_keypoints(seq, tmp_path / "kp.h5", method="grid", grid_step=1, mask_margin=0)
-  pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
+  kp = sfm.extract_keypoints(
+    seq, tmp_path / "kp.h5", KeypointConf(method="grid", grid_step=1, mask_margin=0)
+  )
+  pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", PairConf(window=2))
   raw = sfm.match_dense(
     seq,
     kp,
     pairs,
     tmp_path / "raw.h5",
     describe_fn=describe,
+    conf=MatchConf(adaptive=True, pair_batch_size=2, point_bucket=0),
     match_fn=match,
-    adaptive=True,
-    pair_batch_size=2,
-    point_bucket=0,
     descriptor_tag="fake",
   )
-  got = {(r["name0"], r["name1"]) for r in sfm.read_raw_matches(raw)}
+  got = {(r["name0"], r["name1"]) for r in sfm.dense.read_raw_matches(raw)}
   assert {n1 for n0, n1 in got if n0 == names[0]} == {names[1], names[2], names[3]}
   assert (names[0], names[4]) not in got and (names[0], names[5]) not in got
-  for r in sfm.read_raw_matches(raw):
+  for r in sfm.dense.read_raw_matches(raw):
     assert (
       len(r["points0"])
       == r["n_valid"]
@@ -391,10 +394,8 @@ def test_adaptive_search_beyond_window(tmp_path):
     pairs,
     tmp_path / "raw.h5",
     describe_fn=describe,
+    conf=MatchConf(adaptive=True, pair_batch_size=2, point_bucket=0),
     match_fn=match,
-    adaptive=True,
-    pair_batch_size=2,
-    point_bucket=0,
     descriptor_tag="fake",
   )
   assert len(calls) == n_calls  # skipped
@@ -407,7 +408,7 @@ def test_descriptor_cache_is_bounded():
     described.extend(int(im[0, 0, 0]) for im in images)
     return images.astype(np.float32)
 
-  cache = sfm.DescriptorCache(
+  cache = describers.DescriptorCache(
     describe, lambda k: np.full((2, 2, 3), k, np.uint8), num_frames=10, capacity=3, batch_size=2
   )
   for i in range(10):
@@ -425,10 +426,10 @@ def test_numpy_matcher_agrees_with_ddl_jax(toy_seq):
   if not hasattr(ddl_jax, "dense_match_batched"):
     pytest.skip("ddl_jax.dense_match_batched not available")
   desc = oracle_describe_fn(toy_seq)(
-    np.stack([sfm.common.load_image(toy_seq, n) for n in ("00000000.png", "00000002.png")])
+    np.stack([load_image(toy_seq, n) for n in ("00000000.png", "00000002.png")])
   )
-  pts = sfm.grid_keypoints(np.ones((96, 128), bool), 8).astype(np.int32)
-  ref = sfm.numpy_dense_match(desc[0], desc[1], pts, cycle_threshold=3.0)
+  pts = sfm.keypoints.grid_keypoints(np.ones((96, 128), bool), 8).astype(np.int32)
+  ref = numpy_dense_match(desc[0], desc[1], pts, cycle_threshold=3.0)
   got = ddl_jax.dense_match_batched(
     jnp.asarray(desc[:1]), jnp.asarray(desc[1:]), pts[None], cycle_threshold=3.0
   )
@@ -442,17 +443,17 @@ def test_match_dense_with_default_jax_matcher(toy_seq, tmp_path):
   import jax.numpy as jnp
 
   oracle = oracle_describe_fn(toy_seq)
-  names = sfm.list_images(toy_seq)
-  kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="grid", grid_step=8)
-  pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
+  names = list_images(toy_seq)
+  kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", KeypointConf(method="grid", grid_step=8))
+  pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", PairConf(window=2))
   raw_jax = sfm.match_dense(
     toy_seq,
     kp,
     pairs,
     tmp_path / "jax.h5",
     describe_fn=lambda im: jnp.asarray(oracle(im)),
+    conf=MatchConf(pair_batch_size=2),
     descriptor_tag="oracle",
-    pair_batch_size=2,
   )
   raw_np = sfm.match_dense(
     toy_seq,
@@ -460,11 +461,11 @@ def test_match_dense_with_default_jax_matcher(toy_seq, tmp_path):
     pairs,
     tmp_path / "np.h5",
     describe_fn=oracle,
-    match_fn=sfm.numpy_dense_match,
+    match_fn=numpy_dense_match,
     descriptor_tag="oracle",
   )
-  a = {(r["name0"], r["name1"]): r for r in sfm.read_raw_matches(raw_jax)}
-  b = {(r["name0"], r["name1"]): r for r in sfm.read_raw_matches(raw_np)}
+  a = {(r["name0"], r["name1"]): r for r in sfm.dense.read_raw_matches(raw_jax)}
+  b = {(r["name0"], r["name1"]): r for r in sfm.dense.read_raw_matches(raw_np)}
   assert a.keys() == b.keys() and len(a) == 13
   for k in a:
     assert len(a[k]["points0"]) > 0.5 * a[k]["n_query"]
@@ -476,9 +477,7 @@ def test_match_dense_with_default_jax_matcher(toy_seq, tmp_path):
 
 
 def test_sift_baseline_registers(toy_seq, tmp_path):
-  st = sfm.run_sfm(
-    toy_seq, tmp_path / "sift", method="sift", window=30, num_threads=THREADS, export=False
-  )
+  st = sfm.run_sfm(toy_seq, tmp_path / "sift", "sift", SfMConf(num_threads=THREADS), export=False)
   assert st["registered"] == 8 and st["points"] > 300
   assert st["rotation_error_deg_rotation_aligned"] < 1.0
 
@@ -488,16 +487,14 @@ def test_a_new_video_without_reconstruction_or_ground_truth(toy_seq, tmp_path):
   are estimated, every frame registers, and no pose error is reported."""
   video = tmp_path / "video"
   shutil.copytree(os.path.join(toy_seq, "images"), video / "images")
-  st = sfm.run_sfm(
-    video, tmp_path / "out", method="sift", window=30, num_threads=THREADS, export=False
-  )
+  st = sfm.run_sfm(video, tmp_path / "out", "sift", SfMConf(num_threads=THREADS), export=False)
   assert st["registered"] == 8 and st["points"] > 300
   assert st.get("rotation_error_deg") is None and st.get("translation_error") is None
 
 
 def test_colmap_sift_baseline_registers(toy_seq, tmp_path):
   st = sfm.run_sfm(
-    toy_seq, tmp_path / "colmap", method="colmap_sift", window=30, num_threads=THREADS, export=False
+    toy_seq, tmp_path / "colmap", "colmap_sift", SfMConf(num_threads=THREADS), export=False
   )
   assert st["database"]["keypoints"] > 0
   assert st["registered"] >= 6 and st["points"] > 50
@@ -537,17 +534,17 @@ def test_dense_sift_descriptors():
   img_a = np.repeat(tex[:, :320, None], 3, 2)
   img_b = np.repeat(tex[:, 3:323, None], 3, 2)  # b(x) = a(x + 3)
   t0 = time.perf_counter()
-  da = sfm.dense_sift_descriptors(img_a)
+  da = describers.dense_sift_descriptors(img_a)
   elapsed = time.perf_counter() - t0
-  db = sfm.dense_sift_descriptors(img_b)
+  db = describers.dense_sift_descriptors(img_b)
   assert da.shape == (256, 320, 128) and da.dtype == np.float32
   np.testing.assert_allclose(np.linalg.norm(da, axis=-1), 1.0, atol=1e-4)
   assert elapsed < 2.0
-  pts = sfm.grid_keypoints(np.pad(np.ones((216, 280), bool), 20), 10).astype(np.int32)
-  res = sfm.numpy_dense_match(da, db, pts)
+  pts = sfm.keypoints.grid_keypoints(np.pad(np.ones((216, 280), bool), 20), 10).astype(np.int32)
+  res = numpy_dense_match(da, db, pts)
   ok = res["valid"] & np.all(res["points_b"] == pts - np.array([3, 0]), axis=1)
   assert ok.mean() > 0.8
-  coarse = sfm.dense_sift_descriptors(img_a, step=4)
+  coarse = describers.dense_sift_descriptors(img_a, step=4)
   assert coarse.shape == (256, 320, 128)
   np.testing.assert_allclose(np.linalg.norm(coarse, axis=-1), 1.0, atol=1e-4)
 
@@ -560,9 +557,9 @@ def test_umeyama_and_pose_errors(toy_seq):
   src = rng.standard_normal((10, 3))
   rot = cv2.Rodrigues(np.array([0.3, -0.2, 0.5]))[0]
   dst = 2.5 * src @ rot.T + np.array([1.0, -2.0, 0.5])
-  s, r, t = sfm.umeyama(src, dst)
+  s, r, t = sfm.evaluate.umeyama(src, dst)
   assert s == pytest.approx(2.5) and np.allclose(r, rot) and np.allclose(t, [1.0, -2.0, 0.5])
-  gt = sfm.load_ground_truth(toy_seq)
+  gt = load_ground_truth(toy_seq)
   # a similarity-transformed copy of the ground truth has zero error
   est = {}
   for n, p in zip(gt["names"], gt["cam_from_world"]):
@@ -571,7 +568,7 @@ def test_umeyama_and_pose_errors(toy_seq):
     est[n] = np.concatenate(
       [rc @ rot.T, (2.5 * tc - rc @ rot.T @ np.array([1.0, -2.0, 0.5]))[:, None]], 1
     )
-  e = sfm.pose_errors(est, gt["names"], gt["cam_from_world"])
+  e = sfm.evaluate.pose_errors(est, gt["names"], gt["cam_from_world"])
   assert e["rotation_error_deg"] < 1e-6 and e["translation_error"] < 1e-6
   assert e["alignment_scale"] == pytest.approx(1 / 2.5)
   rec = pycolmap.Reconstruction(toy_seq / "sparse" / "0")
@@ -582,10 +579,10 @@ def test_umeyama_and_pose_errors(toy_seq):
 
 
 def test_known_camera_conventions(toy_seq):
-  gt = sfm.load_ground_truth(toy_seq)
-  cam = sfm.known_camera(toy_seq, (96, 128), "ground_truth")
+  gt = load_ground_truth(toy_seq)
+  cam = sfm.common.known_camera(toy_seq, (96, 128), "ground_truth")
   assert cam.principal_point_x == pytest.approx(gt["K"][0, 2] + 0.5)
-  cam2 = sfm.known_camera(toy_seq, (96, 128), "sparse")
+  cam2 = sfm.common.known_camera(toy_seq, (96, 128), "sparse")
   np.testing.assert_allclose(cam.params, cam2.params)
 
 
@@ -599,12 +596,8 @@ def test_run_sfm_with_model_and_variables(toy_seq, tmp_path, request):
     toy_seq,
     tmp_path / "model",
     method="dense",
-    model=model,
-    variables=variables,
-    keypoints="grid",
-    grid_step=8,
-    window=2,
-    num_threads=THREADS,
+    conf=SfMConf.from_flat(dict(keypoints="grid", grid_step=8, window=2, num_threads=THREADS)),
+    describe_fn=describers.model_describe_fn(model, variables),
     export=False,
     descriptor_tag="tiny-random",
   )
@@ -615,8 +608,6 @@ def test_run_sfm_with_model_and_variables(toy_seq, tmp_path, request):
 
 def _project(seq_dir, i, j, points):
   """Ground-truth location in frame j of frame i's pixels `points` (N, 2) int (x, y)."""
-  from ddl_jax.sfm.toy import world_points
-
   gt = np.load(os.path.join(seq_dir, "ground_truth.npz"))
   world, _ = world_points(seq_dir, i)
   xyz = world[points[:, 1], points[:, 0]]
@@ -627,11 +618,11 @@ def _project(seq_dir, i, j, points):
 
 def _oracle_stage_inputs(seq, tmp_path, **keypoint_kwargs):
   """(names, keypoints file, pairs file (window 2), match_dense kwargs with the oracle descriptors)."""
-  names = sfm.list_images(seq)
-  kp = sfm.extract_keypoints(seq, tmp_path / "kp.h5", **keypoint_kwargs)
-  pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", window=2)
+  names = list_images(seq)
+  kp = sfm.extract_keypoints(seq, tmp_path / "kp.h5", KeypointConf(**keypoint_kwargs))
+  pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", PairConf(window=2))
   kw = dict(
-    describe_fn=oracle_describe_fn(seq), match_fn=sfm.numpy_dense_match, descriptor_tag="oracle"
+    describe_fn=oracle_describe_fn(seq), match_fn=numpy_dense_match, descriptor_tag="oracle"
   )
   return names, kp, pairs, kw
 
@@ -639,12 +630,14 @@ def _oracle_stage_inputs(seq, tmp_path, **keypoint_kwargs):
 def test_subpixel_dense_targets_are_closer_to_the_truth(toy_seq, tmp_path):
   names, kp, pairs, kw = _oracle_stage_inputs(toy_seq, tmp_path, method="dog", max_keypoints=600)
   raw_i = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "int.h5", **kw)
-  raw_s = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "sub.h5", subpixel=True, **kw)
+  raw_s = sfm.match_dense(
+    toy_seq, kp, pairs, tmp_path / "sub.h5", conf=MatchConf(subpixel=True), **kw
+  )
   with h5py.File(raw_s, "r") as f:
     assert bool(f.attrs["subpixel"])
   err_i, err_s = [], []
-  ri = {(r["name0"], r["name1"]): r for r in sfm.read_raw_matches(raw_i)}
-  for r in sfm.read_raw_matches(raw_s):
+  ri = {(r["name0"], r["name1"]): r for r in sfm.dense.read_raw_matches(raw_i)}
+  for r in sfm.dense.read_raw_matches(raw_s):
     a = ri[(r["name0"], r["name1"])]
     np.testing.assert_array_equal(a["points0"], r["points0"])  # same kept matches
     assert r["points1"].dtype == np.float32 and a["points1"].dtype == np.int32
@@ -668,7 +661,9 @@ def test_target_mask_margin_drops_matches_near_the_rim(toy_seq, tmp_path):
   """target_mask_margin=M keeps exactly the margin-0 matches whose target is >= M px inside the FOV."""
   _, kp, pairs, kw = _oracle_stage_inputs(toy_seq, tmp_path, method="grid", grid_step=3)
   raw_0 = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "m0.h5", **kw)
-  raw_m = sfm.match_dense(toy_seq, kp, pairs, tmp_path / "m8.h5", target_mask_margin=8, **kw)
+  raw_m = sfm.match_dense(
+    toy_seq, kp, pairs, tmp_path / "m8.h5", conf=MatchConf(target_mask_margin=8), **kw
+  )
   # distance of every pixel to the nearest pixel outside the mask, brute force (independent of cv2.erode)
   mask = cv2.imread(str(toy_seq / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
   h, w = mask.shape
@@ -684,9 +679,9 @@ def test_target_mask_margin_drops_matches_near_the_rim(toy_seq, tmp_path):
   dist[inside[:, 0], inside[:, 1]] = np.sqrt(
     np.min(((inside[:, None] - edge[None]) ** 2).sum(-1), axis=1)
   )
-  full = {(r["name0"], r["name1"]): r for r in sfm.read_raw_matches(raw_0)}
+  full = {(r["name0"], r["name1"]): r for r in sfm.dense.read_raw_matches(raw_0)}
   dropped = kept = 0
-  for r in sfm.read_raw_matches(raw_m):
+  for r in sfm.dense.read_raw_matches(raw_m):
     a = full[(r["name0"], r["name1"])]
     d_a = dist[a["points1"][:, 1], a["points1"][:, 0]]
     d_m = dist[r["points1"][:, 1], r["points1"][:, 0]]
@@ -702,16 +697,20 @@ def test_target_mask_margin_drops_matches_near_the_rim(toy_seq, tmp_path):
     kept += len(got)
   assert dropped > 100 and kept > 1000
   with pytest.raises(ValueError, match="target_mask_margin"):
-    sfm.match_dense(toy_seq, kp, pairs, tmp_path / "neg.h5", target_mask_margin=-1, **kw)
+    sfm.match_dense(
+      toy_seq, kp, pairs, tmp_path / "neg.h5", conf=MatchConf(target_mask_margin=-1), **kw
+    )
   with pytest.raises(ValueError, match="target_mask_margin applies to the dense methods"):
-    sfm.run_sfm(toy_seq, tmp_path / "sift", method="sift", target_mask_margin=8)
+    sfm.run_sfm(
+      toy_seq, tmp_path / "sift", "sift", SfMConf(matching=MatchConf(target_mask_margin=8))
+    )
   assert not (tmp_path / "sift").exists()
 
 
 def test_merge_points_average():
   a = np.array([[2.0, 3.0], [6.0, 1.0]])
   b = np.array([[2.3, 3.2], [1.9, 2.7], [8.6, 8.9]])
-  kps, (ia, ib) = sfm.merge_points([a, b], (10, 10), quantize=True, average=True)
+  kps, (ia, ib) = sfm.database.merge_points([a, b], (10, 10), quantize=True, average=True)
   np.testing.assert_allclose(
     kps, [[6, 1], [(2 + 2.3 + 1.9) / 3, (3 + 3.2 + 2.7) / 3], [8.6, 8.9]], rtol=1e-6
   )
@@ -719,7 +718,7 @@ def test_merge_points_average():
 
 
 def test_pixel_thresholds_scale_colmaps_defaults():
-  ver, mapping = sfm.pixel_thresholds((1080, 1920))
+  ver, mapping = sfm.mapping.pixel_thresholds((1080, 1920))
   tv, inc = pycolmap.TwoViewGeometryOptions(), pycolmap.IncrementalPipelineOptions()
 
   def get(obj, key):
@@ -731,42 +730,44 @@ def test_pixel_thresholds_scale_colmaps_defaults():
     assert value == pytest.approx(get(tv, key))
   for key, value in mapping.items():
     assert value == pytest.approx(get(inc, key))
-  ver, mapping = sfm.pixel_thresholds((128, 160))
+  ver, mapping = sfm.mapping.pixel_thresholds((128, 160))
   assert ver == {"ransac.max_error": pytest.approx(get(tv, "ransac.max_error") / 4)}
   assert mapping["mapper.abs_pose_max_error"] == pytest.approx(
     get(inc, "mapper.abs_pose_max_error") / 4
   )
-  assert sfm.pixel_thresholds((128, 160), "colmap") == ({}, {})
-  assert sfm.pixel_thresholds((128, 160), 0.5)[0]["ransac.max_error"] == pytest.approx(
+  assert sfm.mapping.pixel_thresholds((128, 160), "colmap") == ({}, {})
+  assert sfm.mapping.pixel_thresholds((128, 160), 0.5)[0]["ransac.max_error"] == pytest.approx(
     get(tv, "ransac.max_error") / 2
   )
   with pytest.raises(ValueError, match="scale"):
-    sfm.pixel_thresholds((128, 160), -1)
+    sfm.mapping.pixel_thresholds((128, 160), -1)
   # every override names a real option
-  sfm.mapper_options(overrides=mapping)
+  sfm.mapping.mapper_options(overrides=mapping)
   sfm.mapping.two_view_options(overrides=ver)
 
 
 def test_bidirectional_pairs_merge_into_one_database_pair(toy_seq, tmp_path):
-  names = sfm.list_images(toy_seq)
-  fwd = sfm.read_pairs(sfm.make_pairs(names, tmp_path / "f.txt", window=2), names)
-  both = sfm.read_pairs(
-    sfm.make_pairs(names, tmp_path / "b.txt", window=2, bidirectional=True), names
+  names = list_images(toy_seq)
+  fwd = sfm.pairs.read_pairs(sfm.make_pairs(names, tmp_path / "f.txt", PairConf(window=2)), names)
+  both = sfm.pairs.read_pairs(
+    sfm.make_pairs(names, tmp_path / "b.txt", PairConf(window=2, bidirectional=True)), names
   )
   assert sorted(both) == sorted(fwd + [(j, i) for i, j in fwd]) and len(fwd) == 13
-  kp = sfm.extract_keypoints(toy_seq, tmp_path / "kp.h5", method="dog", max_keypoints=300)
+  kp = sfm.extract_keypoints(
+    toy_seq, tmp_path / "kp.h5", KeypointConf(method="dog", max_keypoints=300)
+  )
   raw = sfm.match_dense(
     toy_seq,
     kp,
     tmp_path / "b.txt",
     tmp_path / "raw.h5",
     describe_fn=oracle_describe_fn(toy_seq),
-    match_fn=sfm.numpy_dense_match,
+    match_fn=numpy_dense_match,
     descriptor_tag="oracle",
   )
-  assert len(sfm.read_raw_matches(raw)) == 26
+  assert len(sfm.dense.read_raw_matches(raw)) == 26
   db = sfm.build_database(toy_seq, kp, raw, tmp_path / "db" / "database.db")
-  summary = sfm.database_summary(db)
+  summary = sfm.database.database_summary(db)
   assert summary["matched_pairs"] == 13  # both directions of a pair: one COLMAP pair
 
 
@@ -778,23 +779,29 @@ def test_global_pixel_thresholds_are_glomaps_defaults_scaled():
       obj = getattr(obj, part)
     return obj
 
-  ver, mapping = sfm.pixel_thresholds((1080, 1920), mapper="global")
-  assert ver == sfm.pixel_thresholds((1080, 1920))[0]  # verification does not depend on the mapper
+  ver, mapping = sfm.mapping.pixel_thresholds((1080, 1920), mapper="global")
+  assert (
+    ver == sfm.mapping.pixel_thresholds((1080, 1920))[0]
+  )  # verification does not depend on the mapper
   assert mapping and all(value == pytest.approx(get(glob, key)) for key, value in mapping.items())
-  _, small = sfm.pixel_thresholds((128, 160), mapper="global")
+  _, small = sfm.mapping.pixel_thresholds((128, 160), mapper="global")
   assert small["mapper.retriangulation.merge_max_reproj_error"] == pytest.approx(
     get(glob, "mapper.retriangulation.merge_max_reproj_error") / 4
   )
-  opts = sfm.global_mapper_options(seed=3, num_threads=2, fix_intrinsics=True, overrides=small)
+  opts = sfm.mapping.global_mapper_options(
+    seed=3, num_threads=2, fix_intrinsics=True, overrides=small
+  )
   assert opts.mapper.retriangulation.complete_max_reproj_error == pytest.approx(
     get(glob, "mapper.retriangulation.complete_max_reproj_error") / 4
   )
   assert not opts.mapper.bundle_adjustment.refine_focal_length and opts.mapper.random_seed == 3
   assert not opts.mapper.global_positioning.use_gpu
   with pytest.raises(ValueError, match="no option"):
-    sfm.global_mapper_options(overrides={"mapper.init_max_error": 1.0})  # an incremental-only key
+    sfm.mapping.global_mapper_options(
+      overrides={"mapper.init_max_error": 1.0}
+    )  # an incremental-only key
   with pytest.raises(ValueError, match="mapper"):
-    sfm.pixel_thresholds((128, 160), mapper="hierarchical")
+    sfm.mapping.pixel_thresholds((128, 160), mapper="hierarchical")
 
 
 def test_global_mapper_reuses_matches_and_recovers_poses(
@@ -810,19 +817,12 @@ def test_global_mapper_reuses_matches_and_recovers_poses(
   for name in ("incremental_mapping", "geometric_verification"):
     monkeypatch.setattr(pycolmap, name, boom)
   monkeypatch.setattr(kp_mod, "detect_dog", boom)
-  kw = dict(
-    method="dense",
-    descriptor_tag="oracle",
-    keypoints="dog",
-    max_keypoints=800,
-    window=30,
-    seed=0,
-    num_threads=THREADS,
-  )
+  kw = dict(method="dense", descriptor_tag="oracle", describe_fn=boom, match_fn=boom)
+  glob = ORACLE_CONF.replace(mapping=dict(mapper="global"))
   with pytest.raises(ValueError, match="mapper"):
-    sfm.run_sfm(toy_seq, out, describe_fn=boom, match_fn=boom, mapper="glomap", **kw)
+    sfm.run_sfm(toy_seq, out, conf=ORACLE_CONF.replace(mapping=dict(mapper="glomap")), **kw)
   # only the mapping stage reruns (matching, database and verification are stamped on disk)
-  g = sfm.run_sfm(toy_seq, out, describe_fn=boom, match_fn=boom, mapper="global", **kw)
+  g = sfm.run_sfm(toy_seq, out, conf=glob, **kw)
   assert g["registered"] == g["total"] == 8
   assert g["points"] > 0.5 * st["points"]
   assert g["rotation_error_deg_rotation_aligned"] < 0.5
@@ -833,12 +833,10 @@ def test_global_mapper_reuses_matches_and_recovers_poses(
     "mapper.retriangulation.merge_max_reproj_error"
   ] == pytest.approx(15.0 * 128 / 640)
   done = (out / "mapping.done").stat().st_mtime_ns
-  g2 = sfm.run_sfm(toy_seq, out, describe_fn=boom, match_fn=boom, mapper="global", **kw)  # skipped
+  g2 = sfm.run_sfm(toy_seq, out, conf=glob, **kw)  # skipped
   assert (out / "mapping.done").stat().st_mtime_ns == done and g2["points"] == g["points"]
   monkeypatch.undo()
-  inc = sfm.run_sfm(
-    toy_seq, out, describe_fn=boom, match_fn=boom, **kw
-  )  # back to incremental: remaps
+  inc = sfm.run_sfm(toy_seq, out, conf=ORACLE_CONF, **kw)  # back to incremental: remaps
   assert (out / "mapping.done").stat().st_mtime_ns != done
   assert inc["points"] == st["points"] and inc["registered"] == 8
 
@@ -863,39 +861,33 @@ def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(
   kw = dict(
     method="dense",
     describe_fn=oracle_describe_fn(toy_seq),
-    match_fn=sfm.numpy_dense_match,
+    match_fn=numpy_dense_match,
     descriptor_tag="oracle",
-    keypoints="dog",
-    max_keypoints=800,
-    window=30,
-    num_threads=THREADS,
   )
+
+  def conf(seed, retries, **mapping):
+    return ORACLE_CONF.replace(seed=seed, mapping=dict(retries=retries, **mapping))
+
   out = tmp_path / "out"
   shutil.copytree(src, out)
   monkeypatch.setattr(pycolmap, "incremental_mapping", fails_first(1))
-  r = sfm.run_sfm(toy_seq, out, seed=3, mapping_retries=2, **kw)
+  r = sfm.run_sfm(toy_seq, out, conf=conf(3, 2), **kw)
   assert seeds == [(3, 3), (4, 4)]
   assert r["registered"] == 8 and r["mapping_seed"] == 4 and r["mapping_attempts"] == 2
-  info = sfm.mapping_info(out)
+  info = sfm.mapping.mapping_info(out)
   assert info["seed_used"] == 4 and info["attempts"] == 2 and info["registered"] == 8
   assert json.loads((out / "stats.json").read_text())["params"]["mapping_retries"] == 2
 
   seeds.clear()  # never a model: seeds 3, 4, 5, then no model (and no stale sparse/ left behind)
   monkeypatch.setattr(pycolmap, "incremental_mapping", fails_first(99))
   r = sfm.run_sfm(
-    toy_seq,
-    out,
-    seed=3,
-    mapping_retries=2,
-    overwrite=False,
-    mapper_options={"min_model_size": 3},
-    **kw,
+    toy_seq, out, conf=conf(3, 2, mapper_options={"min_model_size": 3}), overwrite=False, **kw
   )
   assert [s for s, _ in seeds] == [3, 4, 5]
   assert r["registered"] == 0 and r["mapping_attempts"] == 3 and not (out / "sparse").exists()
 
   seeds.clear()  # retries=0: one run, as COLMAP alone
-  sfm.run_sfm(toy_seq, out, seed=3, mapping_retries=0, **kw)
+  sfm.run_sfm(toy_seq, out, conf=conf(3, 0), **kw)
   assert [s for s, _ in seeds] == [3]
   with pytest.raises(ValueError, match="retries"):
     sfm.run_mapping(out / "database.db", toy_seq / "images", out, retries=-1)
@@ -910,3 +902,74 @@ def test_a_short_last_pair_batch_is_padded_to_the_next_power_of_two():
   for bad in (0, 5):
     with pytest.raises(ValueError, match="batch"):
       batch_bucket(bad, 4)
+
+
+def test_colmap_output_goes_to_the_log_unless_verbose(oracle_run, toy_seq, tmp_path, capfd):
+  """COLMAP's own (glog) lines land in OUT/colmap.log, not on the terminal; verbose shows them."""
+  src, _ = oracle_run
+  out = tmp_path / "out"
+  shutil.copytree(src, out)
+  db, images = out / "database.db", toy_seq / "images"
+  log = out / "colmap.log"
+  before = log.read_text() if log.exists() else ""
+  capfd.readouterr()
+  sfm.run_mapping(db, images, out, num_threads=THREADS, overwrite=True)
+  quiet = capfd.readouterr()
+  added = log.read_text()[len(before) :]
+  assert "--- incremental mapping, seed 0" in added
+  assert any(line[:1] in "IWE" and ".cc:" in line for line in added.splitlines())
+  assert ".cc:" not in quiet.err + quiet.out
+  size = log.stat().st_size
+  sfm.run_mapping(db, images, out, num_threads=THREADS, overwrite=True, verbose=True)
+  loud = capfd.readouterr()
+  assert ".cc:" in loud.err and log.stat().st_size == size
+
+
+def test_mapper_progress_counts_the_images_of_the_model_being_built():
+  """The bar shows the current model's registered images: never above the frame count, and a
+  second model (after one was given up) starts again at its initial pair."""
+  import io
+
+  from tqdm import tqdm
+
+  from ddl_jax.sfm.mapping import _ModelProgress
+
+  bar = tqdm(total=15, file=io.StringIO(), disable=False)
+  shown = _ModelProgress(bar)
+  shown.initial_pair()
+  for _ in range(9):
+    shown.next_image()
+  assert bar.n == 11
+  shown.initial_pair()  # the first model was discarded: a new one starts
+  for _ in range(20):
+    shown.next_image()
+  assert bar.n == 15 and shown.models == 2
+  bar.close()
+
+
+def test_confs_are_frozen_replaceable_and_checked():
+  conf = SfMConf.named("video")
+  assert conf == sfm.CONFS["video"] and conf.keypoints.method == "grid"
+  assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (3, True, 2)
+  sift = SfMConf.named("video", "sift")
+  assert sift.pairs.window == 4 and sift.keypoints.method == "dog" and not sift.pairs.bidirectional
+  assert SfMConf.named("paper") == SfMConf.paper() and SfMConf.paper().pairs.window == 30
+  with pytest.raises(dataclasses.FrozenInstanceError):
+    conf.seed = 1
+  c2 = conf.replace(seed=3, pairs=dict(window=5))
+  assert c2.seed == 3 and c2.pairs == PairConf(window=5, bidirectional=True)
+  assert SfMConf.from_flat({"window": 5, "bidirectional": True, "keypoints": "grid"}) == (
+    SfMConf(keypoints=KeypointConf(method="grid"), pairs=PairConf(5, True))
+  )
+  assert SfMConf.from_flat(conf.flat()) == conf
+  assert SfMConf(**conf.to_dict()) == conf  # the stats.json record rebuilds it
+  for bad, match in (
+    (dict(window=0), "pairs.window"),
+    (dict(keypoints="sift"), "keypoints.method"),
+    (dict(mapper="glomap"), "mapper"),
+    (dict(windw=3), "unknown SfM option"),
+  ):
+    with pytest.raises(ConfigError, match=match):
+      SfMConf.from_flat(bad)
+  with pytest.raises(ConfigError, match="SfM conf 'fast'"):
+    SfMConf.named("fast")

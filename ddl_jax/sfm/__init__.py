@@ -3,111 +3,58 @@
 Stages (each returns the Path it wrote and skips work already on disk):
   extract_keypoints -> make_pairs -> match_dense | match_sift -> build_database
   -> verify_database -> run_mapping -> reconstruction_stats; `run_sfm` runs them all.
+
+    from ddl_jax import sfm
+    from ddl_jax.describers import describe_fns
+    ddl = describe_fns(["ddl"], "pretrained")["ddl"]
+    stats = sfm.run_sfm("SEQ", "OUT", "dense", sfm.SfMConf.named("video"), describe_fn=ddl)
+
+Options: `SfMConf` (per-stage confs, `ddl_jax.sfm.conf`). Errors in the input:
+`SequenceError` naming the file or folder. The stage modules (`keypoints`, `pairs`, `dense`,
+`sift`, `database`, `mapping`, `evaluate`) hold the helpers.
 """
 
-from .common import (
-  FORMAT_VERSION,
-  SfMInputError,
-  known_camera,
-  list_images,
-  load_ground_truth,
-  load_mask,
+from ddl_jax.errors import SequenceError
+
+from .conf import (
+  CONFS,
+  METHODS,
+  ColmapSiftConf,
+  DatabaseConf,
+  KeypointConf,
+  MappingConf,
+  MatchConf,
+  PairConf,
+  SfMConf,
 )
-from .database import (
-  build_database,
-  check_database,
-  database_summary,
-  merge_points,
-  one_to_one,
-  open_database,
-)
-from .dense import (
-  DescriptorCache,
-  match_dense,
-  numpy_dense_match,
-  numpy_dense_match_batched,
-  read_raw_matches,
-)
-from .evaluate import (
-  camera_poses,
-  export_ply,
-  pose_errors,
-  reconstruction_stats,
-  save_reprojection_overlay,
-  umeyama,
-)
-from .keypoints import DOG_PARAMS, detect_dog, extract_keypoints, grid_keypoints, opencv_sift
-from .mapping import (
-  MAPPERS,
-  global_mapper_options,
-  largest_model,
-  load_model,
-  mapper_options,
-  mapping_info,
-  pixel_thresholds,
-  run_mapping,
-  verify_database,
-)
-from .pairs import AdaptiveSearch, make_pairs, read_pairs, temporal_pairs
-from .pipeline import METHODS, model_describe_fn, run_sfm
-from .sift import (
-  colmap_sift_database,
-  dense_sift_describe_fn,
-  dense_sift_descriptors,
-  match_sift,
-  mutual_nn,
-  sift_descriptors,
-)
+from .database import build_database
+from .dense import match_dense
+from .evaluate import reconstruction_stats
+from .keypoints import extract_keypoints
+from .mapping import run_mapping, verify_database
+from .pairs import make_pairs
+from .pipeline import run_sfm
+from .sift import colmap_sift_database, match_sift
 
 __all__ = [
-  "FORMAT_VERSION",
-  "SfMInputError",
-  "known_camera",
-  "list_images",
-  "load_ground_truth",
-  "load_mask",
-  "build_database",
-  "check_database",
-  "database_summary",
-  "merge_points",
-  "one_to_one",
-  "open_database",
-  "DescriptorCache",
-  "match_dense",
-  "numpy_dense_match",
-  "numpy_dense_match_batched",
-  "read_raw_matches",
-  "camera_poses",
-  "export_ply",
-  "pose_errors",
-  "reconstruction_stats",
-  "save_reprojection_overlay",
-  "umeyama",
-  "DOG_PARAMS",
-  "detect_dog",
-  "extract_keypoints",
-  "grid_keypoints",
-  "opencv_sift",
-  "MAPPERS",
-  "global_mapper_options",
-  "largest_model",
-  "load_model",
-  "mapper_options",
-  "pixel_thresholds",
-  "run_mapping",
-  "verify_database",
-  "mapping_info",
-  "AdaptiveSearch",
-  "make_pairs",
-  "read_pairs",
-  "temporal_pairs",
-  "METHODS",
-  "model_describe_fn",
   "run_sfm",
-  "colmap_sift_database",
-  "dense_sift_describe_fn",
-  "dense_sift_descriptors",
+  "extract_keypoints",
+  "make_pairs",
+  "match_dense",
   "match_sift",
-  "mutual_nn",
-  "sift_descriptors",
+  "colmap_sift_database",
+  "build_database",
+  "verify_database",
+  "run_mapping",
+  "reconstruction_stats",
+  "SfMConf",
+  "KeypointConf",
+  "PairConf",
+  "MatchConf",
+  "DatabaseConf",
+  "MappingConf",
+  "ColmapSiftConf",
+  "CONFS",
+  "METHODS",
+  "SequenceError",
 ]

@@ -24,28 +24,28 @@ hloc-compatible files (h5py):
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from ddl_jax.errors import SequenceError
+from ddl_jax.sequences import image_size, list_images
+
 from .common import (
   FORMAT_KEY,
   FORMAT_VERSION,
-  SfMInputError,
   default_camera,
-  image_size,
   is_done,
-  list_images,
   logger,
   pair_key,
-  progress,
   remove_output,
   write_stamp,
 )
+from .conf import DatabaseConf
 from .dense import read_raw_matches, upstream_params
+from .output import bar
 
 STAGE = "database"
 
@@ -160,20 +160,22 @@ def build_database(
   features_path=None,
   hloc_matches_path=None,
   camera=None,
-  quantize: bool | None = None,
-  merge: bool = True,
-  min_matches: int = 0,
+  conf: DatabaseConf | None = None,
   allow_gaps: bool = False,
   overwrite: bool = False,
+  progress: bool = True,
 ) -> Path:
   """Stage 4: COLMAP database + hloc features/matches files from the raw matches.
 
   camera: pycolmap.Camera with known intrinsics (COLMAP convention; its
-  has_prior_focal_length is kept) or None (SIMPLE_RADIAL guess). quantize: default True
-  for dense raw matches, False for SIFT (subpixel keypoints stay as detected). Pairs with
-  fewer than `min_matches` one-to-one matches are not written. Written atomically (temp
-  file, then rename); skips when done. Returns db_path.
+  has_prior_focal_length is kept) or None (SIMPLE_RADIAL guess). conf (`DatabaseConf`):
+  quantize (None: True for dense raw matches, False for SIFT, whose subpixel keypoints stay
+  as detected), merge, min_matches (pairs with fewer one-to-one matches are not written;
+  `conf.intrinsics` is for `run_sfm`, which resolves it to `camera`). Written atomically
+  (temp file, then rename); skips when done. Returns db_path.
   """
+  conf = conf or DatabaseConf()
+  quantize, merge, min_matches = conf.quantize, conf.merge, conf.min_matches
   seq, db_path = Path(seq_dir), Path(db_path)
   features_path = Path(features_path or db_path.with_name("features.h5"))
   hloc_matches_path = Path(hloc_matches_path or db_path.with_name("matches.h5"))
@@ -212,7 +214,7 @@ def build_database(
   index = {n: k for k, n in enumerate(names)}
   for r in raw:
     if r["name0"] not in index or r["name1"] not in index:
-      raise SfMInputError(
+      raise SequenceError(
         f"matches file {raw_matches_path} has pair {r['name0']} {r['name1']} "
         f"not in {seq / 'images'}"
       )
@@ -221,7 +223,7 @@ def build_database(
   with h5py.File(keypoints_path, "r") as kf:
     for n in names:
       if n not in kf:
-        raise SfMInputError(f"keypoints file {keypoints_path} has no image {n}")
+        raise SequenceError(f"keypoints file {keypoints_path} has no image {n}")
       kp = kf[n]["keypoints"][()]
       # sub-pixel dense targets: a source keypoint was matched from its pixel centre
       sets[n].append(np.rint(kp) if subpixel and quantize else kp)
@@ -231,7 +233,7 @@ def build_database(
     sets[r["name0"]].append(r["points0"])
     sets[r["name1"]].append(r["points1"])
   keypoints, indices = {}, {}
-  for n in progress(names, desc="database: keypoints"):
+  for n in bar(progress, names, desc="database: keypoints", unit="frame"):
     keypoints[n], indices[n] = merge_points(sets[n], shape, quantize, merge, average=subpixel)
   # per unordered pair: index pairs, merged over both directions, made one-to-one
   per_pair: dict[tuple[str, str], list] = {}
@@ -244,8 +246,8 @@ def build_database(
     per_pair.setdefault((a, b), []).append((i0, i1, sc))
   matches, scores = {}, {}
   n_removed = 0
-  for key in progress(
-    sorted(per_pair, key=lambda k: (index[k[0]], index[k[1]])), desc="database: matches"
+  for key in bar(
+    progress, sorted(per_pair, key=lambda k: (index[k[0]], index[k[1]])), desc="database: matches"
   ):
     i0 = np.concatenate([p[0] for p in per_pair[key]])
     i1 = np.concatenate([p[1] for p in per_pair[key]])
@@ -327,16 +329,16 @@ def _query_ro(db_path: Path, sql_list: list[str], all_rows: bool = False) -> lis
 
 
 def check_database(db_path) -> Path:
-  """Validate an existing COLMAP database read-only; SfMInputError naming it if missing/corrupt."""
+  """Validate an existing COLMAP database read-only; SequenceError naming it if missing/corrupt."""
   import sqlite3
 
   db_path = Path(db_path)
   if not db_path.is_file():
-    raise SfMInputError(f"COLMAP database {db_path} does not exist")
+    raise SequenceError(f"COLMAP database {db_path} does not exist")
   with open(db_path, "rb") as fh:
     head = fh.read(16)
   if head != b"SQLite format 3\x00":
-    raise SfMInputError(f"COLMAP database {db_path} is corrupt (not an SQLite file)")
+    raise SequenceError(f"COLMAP database {db_path} is corrupt (not an SQLite file)")
   try:
     ok, rows = _query_ro(
       db_path,
@@ -346,12 +348,12 @@ def check_database(db_path) -> Path:
     ok = ok[0][0]
     tables = {r[0] for r in rows}
   except sqlite3.Error as exc:
-    raise SfMInputError(f"COLMAP database {db_path} is corrupt or unreadable: {exc}") from exc
+    raise SequenceError(f"COLMAP database {db_path} is corrupt or unreadable: {exc}") from exc
   if ok != "ok":
-    raise SfMInputError(f"COLMAP database {db_path} is corrupt: {ok}")
+    raise SequenceError(f"COLMAP database {db_path} is corrupt: {ok}")
   missing = [t for t in _REQUIRED_TABLES if t not in tables]
   if missing:
-    raise SfMInputError(f"{db_path} is not a COLMAP database (no table {', '.join(missing)})")
+    raise SequenceError(f"{db_path} is not a COLMAP database (no table {', '.join(missing)})")
   return db_path
 
 
@@ -363,7 +365,7 @@ def open_database(db_path):
   try:
     return pycolmap.Database.open(db_path)
   except Exception as exc:  # noqa: BLE001
-    raise SfMInputError(f"COLMAP database {db_path} is corrupt or unreadable: {exc}") from exc
+    raise SequenceError(f"COLMAP database {db_path} is corrupt or unreadable: {exc}") from exc
 
 
 def database_summary(db_path) -> dict:
@@ -383,15 +385,3 @@ def database_summary(db_path) -> dict:
   )
   keys = ("images", "keypoints", "matched_pairs", "matches", "verified_pairs", "inlier_matches")
   return {k: int(v) for k, v in zip(keys, vals)}
-
-
-def read_hloc_pair(matches_path, name0: str, name1: str):
-  """(matches0 (K0,) int32, scores (K0,) float32) of one pair of an hloc matches file."""
-  with h5py.File(matches_path, "r") as f:
-    g = f[pair_key(name0, name1)]
-    return g["matches0"][()], g["matching_scores0"][()]
-
-
-def dump_json(path, obj) -> None:
-  """Small JSON writer used by the pipeline."""
-  Path(path).write_text(json.dumps(obj, indent=1, default=str))

@@ -4,7 +4,7 @@ For each pair (i, j) the source keypoints of frame i (rounded to the pixel, uniq
 matched into frame j's dense descriptor map by `match_fn` (the `ddl_jax.dense_match`
 signature) or, batched over several target frames, by `match_batched_fn`
 (`ddl_jax.dense_match_batched`). Descriptors are computed once per frame by `describe_fn`
-and kept in a small LRU (`DescriptorCache`) that spans the temporal window, stored as
+and kept in a small LRU (`ddl_jax.describers.DescriptorCache`) that spans the temporal window, stored as
 float16 by default (numpy or device arrays alike).
 
 Raw matches file (HDF5, "dense_matches.h5"; also written by the SIFT baseline): one group
@@ -21,178 +21,39 @@ Only kept matches are stored (cycle-consistent and landing inside the target mas
 from __future__ import annotations
 
 import json
-import sys
-from collections import OrderedDict
 from pathlib import Path
 from typing import Callable
 
 import h5py
 import numpy as np
 
+from ddl_jax.describers import DescriptorCache, stack
+from ddl_jax.errors import SequenceError
+from ddl_jax.sequences import image_size, list_images, load_image, load_mask
+
 from .common import (
   FORMAT_KEY,
   FORMAT_VERSION,
-  SfMInputError,
-  image_size,
   is_done,
-  list_images,
-  load_image,
-  load_mask,
   logger,
   pair_key,
   params_digest,
-  progress,
   remove_output,
   stamp_path,
   write_stamp,
 )
+from .conf import MatchConf
+from .output import bar
 from .pairs import AdaptiveSearch, read_pairs
 
 STAGE = "dense_matches"
 
 
-# ----------------------------------------------------------------------------- reference matcher
-
-
-def numpy_dense_match(
-  desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_size: int = 1024
-) -> dict:
-  """Reference (numpy) cycle-consistent dense matching with the `ddl_jax.dense_match` API.
-
-  desc_a, desc_b (H, W, C) unit-norm descriptors; points_a (N, 2) (x, y) in image a.
-  Each source descriptor's best response in b (argmax of the dot product heat map) is the
-  match; that target descriptor's best response back in a must land strictly closer than
-  `cycle_threshold` px to the source point (as ddl_jax.dense_match). Returns dict points_b (N, 2) int32 (x, y),
-  valid (N,) bool, cycle_error (N,) float32 px, score (N,) float32 (best response).
-  """
-  desc_a = np.asarray(desc_a, np.float32)
-  desc_b = np.asarray(desc_b, np.float32)
-  h, w, c = desc_a.shape
-  pa = np.rint(np.asarray(points_a, np.float64)).astype(np.int64).reshape(-1, 2)
-  pa[:, 0] = np.clip(pa[:, 0], 0, w - 1)
-  pa[:, 1] = np.clip(pa[:, 1], 0, h - 1)
-  flat_a = desc_a.reshape(-1, c)
-  flat_b = desc_b.reshape(-1, c)
-  fa = flat_a[pa[:, 1] * w + pa[:, 0]]
-  n = len(pa)
-  lb = np.zeros(n, np.int64)
-  la = np.zeros(n, np.int64)
-  score = np.zeros(n, np.float32)
-  for s in range(0, n, chunk_size):
-    sim = fa[s : s + chunk_size] @ flat_b.T  # (n_c, H*W)
-    lb[s : s + chunk_size] = np.argmax(sim, axis=1)
-    score[s : s + chunk_size] = sim[np.arange(len(sim)), lb[s : s + chunk_size]]
-    back = flat_b[lb[s : s + chunk_size]] @ flat_a.T
-    la[s : s + chunk_size] = np.argmax(back, axis=1)
-  pb = np.stack([lb % w, lb // w], 1).astype(np.int32)
-  back_xy = np.stack([la % w, la // w], 1)
-  err = np.hypot(*(back_xy - pa).T).astype(np.float32)
-  return dict(points_b=pb, valid=err < cycle_threshold, cycle_error=err, score=score)
-
-
-def numpy_dense_match_batched(
-  desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_size: int = 1024
-) -> dict:
-  """`numpy_dense_match` over a leading pair axis P: (P,H,W,C), (P,H,W,C), (P,N,2)."""
-  outs = [
-    numpy_dense_match(a, b, p, cycle_threshold, chunk_size)
-    for a, b, p in zip(desc_a, desc_b, points_a)
-  ]
-  return {k: np.stack([o[k] for o in outs]) for k in outs[0]}
-
-
 def default_match_fns():
-  """(dense_match, dense_match_batched) of ddl_jax (imported lazily)."""
-  try:
-    import ddl_jax
+  """(dense_match, dense_match_batched) of ddl_jax.matching (imported on first use: jax)."""
+  from ddl_jax import matching
 
-    single = getattr(ddl_jax, "dense_match", None)
-    batched = getattr(ddl_jax, "dense_match_batched", None)
-    if single is None or batched is None:
-      from ddl_jax import matching
-
-      single, batched = matching.dense_match, matching.dense_match_batched
-    return single, batched
-  except (ImportError, AttributeError) as exc:
-    raise ImportError(
-      "ddl_jax.dense_match(_batched) is not available; pass match_fn=... "
-      "(e.g. ddl_jax.sfm.numpy_dense_match)"
-    ) from exc
-
-
-# ----------------------------------------------------------------------------- descriptor cache
-
-
-def _is_jax(x) -> bool:
-  if "jax" not in sys.modules:
-    return False
-  import jax
-
-  return isinstance(x, jax.Array)
-
-
-def _stack(arrays: list):
-  if _is_jax(arrays[0]):
-    import jax.numpy as jnp
-
-    return jnp.stack(arrays)
-  return np.stack(arrays)
-
-
-class DescriptorCache:
-  """LRU of per-frame descriptor maps (H, W, C), computed in batches by `describe_fn`.
-
-  describe_fn(images (B, H, W, 3) uint8) -> (B, H, W, C); `load(i)` gives frame i's image.
-  Arrays are kept as returned (numpy, or jax arrays on their device) in `dtype`.
-  `calls` counts describe_fn calls, `described` the frames described.
-  """
-
-  def __init__(
-    self,
-    describe_fn: Callable,
-    load: Callable[[int], np.ndarray],
-    num_frames: int,
-    capacity: int,
-    batch_size: int = 4,
-    dtype="float16",
-  ):
-    self.describe_fn, self.load, self.num_frames = describe_fn, load, num_frames
-    self.capacity = max(int(capacity), batch_size, 1)
-    self.batch_size = max(int(batch_size), 1)
-    self.dtype = np.dtype(dtype) if dtype is not None else None
-    self._data: OrderedDict[int, object] = OrderedDict()
-    self.calls = 0
-    self.described = 0
-
-  def __contains__(self, i: int) -> bool:
-    return i in self._data
-
-  def get(self, i: int):
-    """Descriptor map of frame i; describes i and the next missing frames on a miss."""
-    if i not in self._data:
-      todo = [k for k in range(i, self.num_frames) if k not in self._data][: self.batch_size]
-      images = np.stack([self.load(k) for k in todo])
-      desc = self.describe_fn(images)
-      self.calls += 1
-      if tuple(desc.shape[:3]) != images.shape[:3]:
-        raise ValueError(
-          f"describe_fn returned shape {tuple(desc.shape)} for images "
-          f"{images.shape}; expected (B, H, W, C)"
-        )
-      for b, k in enumerate(todo):
-        d = desc[b]
-        if self.dtype is not None and d.dtype != self.dtype:
-          d = d.astype(self.dtype)
-        self._data[k] = d
-        self.described += 1
-      while len(self._data) > self.capacity:
-        oldest = next(iter(self._data))
-        if oldest == i:
-          self._data.move_to_end(i)
-          continue
-        self._data.popitem(last=False)
-    self._data.move_to_end(i)
-    return self._data[i]
+  return matching.dense_match, matching.dense_match_batched
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -240,7 +101,7 @@ def read_raw_matches(path) -> list[dict]:
   try:
     f = h5py.File(path, "r")
   except OSError as exc:
-    raise SfMInputError(f"cannot open matches file {path}: {exc}") from exc
+    raise SequenceError(f"cannot open matches file {path}: {exc}") from exc
   with f:
 
     def visit(_, obj):
@@ -292,46 +153,40 @@ def match_dense(
   pairs_path,
   out_path,
   describe_fn: Callable,
+  conf: MatchConf | None = None,
   match_fn: Callable | None = None,
   match_batched_fn: Callable | None = None,
-  cycle_threshold: float = 3.0,
-  pair_batch_size: int = 2,
-  describe_batch_size: int = 4,
-  cache_size: int | None = None,
-  storage_dtype="float16",
-  match_dtype=None,
-  adaptive: bool = False,
-  adaptive_max_extra: int = 30,
-  point_bucket: int = 512,
-  match_kwargs: dict | None = None,
   descriptor_tag: str | None = None,
-  subpixel: bool = False,
-  target_mask_margin: int = 0,
   allow_gaps: bool = False,
   overwrite: bool = False,
+  progress: bool = True,
 ) -> Path:
   """Stage 3: dense matches of every pair -> raw matches HDF5 (layout in the module docs).
 
   describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C) float32; match_fn: dense_match API;
   match_batched_fn: dense_match_batched API (used when given, or when neither is given:
-  ddl_jax's). Source frames are processed in order; each batch matches one source frame
-  into up to `pair_batch_size` targets (a shorter last batch padded to the next power of
-  two, `batch_bucket`, and the points to a `point_bucket` multiple, so jitted matchers
-  compile once per shape and little is matched twice; the default 2 was the fastest of
-  1, 2 and 4 in `benchmarks/pair_batching.py`, and the matches do not depend on it). `adaptive=True` extends each
-  source frame's pairs past the window (`AdaptiveSearch`). `descriptor_tag` names the
-  descriptor (e.g. the checkpoint) in the stamp, so a new model recomputes. Resumes a
-  half-written file pair by pair; skips when done. Descriptors are passed to the matcher
-  in `storage_dtype` unless `match_dtype` is given (ddl_jax.dense_match casts to its
-  compute dtype inside the jitted program; the numpy reference casts to float32).
+  ddl_jax's). `descriptor_tag` names the descriptor (e.g. the checkpoint) in the stamp, so
+  a new model recomputes. Resumes a half-written file pair by pair; skips when done.
+
+  The options are `conf` (`MatchConf`). Source frames are processed in order; each batch
+  matches one source frame into up to `pair_batch_size` targets (a shorter last batch padded
+  to the next power of two, `batch_bucket`, and the points to a `point_bucket` multiple, so
+  jitted matchers compile once per shape and little is matched twice; the default 2 was the
+  fastest of 1, 2 and 4 in `benchmarks/pair_batching.py`, and the matches do not depend on
+  it). `adaptive=True` extends each source frame's pairs past the window (`AdaptiveSearch`).
+  Descriptors are passed to the matcher in `storage_dtype` unless `match_dtype` is given
+  (ddl_jax.dense_match casts to its compute dtype inside the jitted program).
   subpixel=True refines each kept target to sub-pixel precision (a parabola through the
   source descriptor's responses around it, `ddl_jax.matching.refine_subpixel`) and
   stores points1 as float32. `target_mask_margin` > 0 drops matches whose target lies within
   that many px of the field-of-view rim (mask.png eroded; 0: anywhere inside the mask).
   """
+  conf = conf or MatchConf()
+  cycle_threshold, subpixel, adaptive = conf.cycle_threshold, conf.subpixel, conf.adaptive
+  adaptive_max_extra, target_mask_margin = conf.adaptive_max_extra, conf.target_mask_margin
+  pair_batch_size, describe_batch_size = conf.pair_batch_size, conf.describe_batch_size
+  point_bucket, match_dtype, match_kwargs = conf.point_bucket, conf.match_dtype, conf.match_kwargs
   seq, out_path = Path(seq_dir), Path(out_path)
-  if target_mask_margin < 0:
-    raise ValueError(f"target_mask_margin must be >= 0, got {target_mask_margin}")
   names = list_images(seq, allow_gaps=allow_gaps)
   if describe_fn is None:
     raise ValueError("match_dense needs describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)")
@@ -347,7 +202,7 @@ def match_dense(
     adaptive=adaptive,
     adaptive_max_extra=adaptive_max_extra if adaptive else None,
     descriptor=tag,
-    match_kwargs=match_kwargs or {},
+    match_kwargs=dict(match_kwargs or {}),
     keypoints=upstream_params(keypoints_path),
     pairs=[list(p) for p in pairs],
   )
@@ -365,7 +220,7 @@ def match_dense(
     queries = {}
     for i, name in enumerate(names):
       if name not in kf:
-        raise SfMInputError(f"keypoints file {keypoints_path} has no image {name}")
+        raise SequenceError(f"keypoints file {keypoints_path} has no image {name}")
       queries[i] = source_points(kf[name]["keypoints"][()], shape)
   by_source: dict[int, list[int]] = {}
   for i, j in pairs:
@@ -375,9 +230,9 @@ def match_dense(
     describe_fn,
     lambda k: load_image(seq, names[k]),
     len(names),
-    capacity=cache_size or span + pair_batch_size + describe_batch_size + 1,
+    capacity=conf.cache_size or span + pair_batch_size + describe_batch_size + 1,
     batch_size=describe_batch_size,
-    dtype=storage_dtype,
+    dtype=conf.storage_dtype,
   )
   kw = dict(match_kwargs or {})
   kw["cycle_threshold"] = cycle_threshold
@@ -397,8 +252,8 @@ def match_dense(
     if match_batched_fn is not None:
       p = len(targets)
       full = descs_b + [descs_b[-1]] * (batch_bucket(p, pair_batch_size) - p)
-      stack_b = _stack(full)
-      stack_a = _stack([desc_a] * len(full))
+      stack_b = stack(full)
+      stack_a = stack([desc_a] * len(full))
       res = match_batched_fn(
         stack_a, stack_b, np.broadcast_to(padded, (len(full),) + padded.shape), **kw
       )
@@ -452,7 +307,7 @@ def match_dense(
   f.attrs["subpixel"] = bool(subpixel)
   n_pairs = 0
   try:
-    bar = progress(total=len(pairs), desc="dense matching", unit="pair")
+    pbar = bar(progress, total=len(pairs), desc="dense matching", unit="pair")
     for i in sorted(by_source):
       targets = by_source[i]
       search = AdaptiveSearch(adaptive_max_extra)
@@ -461,7 +316,7 @@ def match_dense(
         key = pair_key(names[i], names[j])
         if key in f:
           search.add(float(f[key].attrs["inlier_ratio"]))
-          bar.update(1)
+          pbar.update(1)
         else:
           todo.append(j)
       for s in range(0, len(todo), pair_batch_size):
@@ -470,7 +325,7 @@ def match_dense(
           data, attrs = keep(i, res)
           _write_pair(f, names[i], names[j], data, attrs)
           search.add(attrs["inlier_ratio"])
-          bar.update(1)
+          pbar.update(1)
       n_pairs += len(targets)
       if adaptive and targets:
         j = max(targets) + 1
@@ -499,7 +354,7 @@ def match_dense(
               _write_pair(f, names[i], names[k], data, attrs)
             n_pairs += 1
           j += pair_batch_size
-    bar.close()
+    pbar.close()
     f.attrs["described_frames"] = cache.described
   finally:
     f.close()

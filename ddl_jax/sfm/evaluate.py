@@ -15,7 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .common import SfMInputError, load_image
+from ddl_jax.errors import SequenceError
+from ddl_jax.sequences import load_image
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True):
@@ -205,10 +206,10 @@ def save_reprojection_overlay(
   Coordinates drawn in our convention (COLMAP's minus 0.5). Small images are upscaled.
   """
   if rec is None:
-    raise SfMInputError("no reconstruction to draw")
+    raise SequenceError("no reconstruction to draw")
   img = rec.find_image_with_name(image_name)
   if img is None or not img.has_pose:
-    raise SfMInputError(f"image {image_name} is not registered in the reconstruction")
+    raise SequenceError(f"image {image_name} is not registered in the reconstruction")
   rgb = load_image(seq_dir, image_name)
   h, w = rgb.shape[:2]
   scale = scale or max(1, int(np.ceil(640 / max(h, w))))

@@ -28,20 +28,19 @@ import cv2
 import h5py
 import numpy as np
 
+from ddl_jax.errors import SequenceError
+from ddl_jax.sequences import image_size, list_images, load_image, load_mask
+
 from .common import (
   FORMAT_KEY,
   FORMAT_VERSION,
-  SfMInputError,
-  image_size,
   is_done,
-  list_images,
-  load_image,
-  load_mask,
   params_digest,
-  progress,
   remove_output,
   write_stamp,
 )
+from .conf import KeypointConf
+from .output import bar
 
 STAGE = "keypoints"
 
@@ -146,42 +145,39 @@ def read_keypoints(path, name: str) -> dict:
   """One image's group of a keypoints file as a dict of arrays."""
   with h5py.File(path, "r") as f:
     if name not in f:
-      raise SfMInputError(f"keypoints file {path} has no image {name}")
+      raise SequenceError(f"keypoints file {path} has no image {name}")
     return {k: v[()] for k, v in f[name].items()}
 
 
 def extract_keypoints(
   seq_dir,
   out_path,
-  method: str = "dog",
-  grid_step: int = 4,
-  mask_margin: int = 3,
-  max_keypoints: int | None = None,
-  dog_params: dict | None = None,
+  conf: KeypointConf | None = None,
   allow_gaps: bool = False,
   overwrite: bool = False,
+  progress: bool = True,
 ) -> Path:
   """Stage 1: keypoints of every frame -> HDF5 file (layout in the module docstring).
 
-  method 'dog' (paper) or 'grid' (every `grid_step` px, "extremely dense"). Points lie
-  inside mask.png eroded by `mask_margin` px. Skips work when `out_path` exists with the
-  same parameters; a half-written file is resumed image by image.
+  conf.method 'dog' (paper) or 'grid' (every `conf.grid_step` px, "extremely dense"). Points
+  lie inside mask.png eroded by `conf.mask_margin` px. Skips work when `out_path` exists with
+  the same parameters; a half-written file is resumed image by image. Returns out_path.
   """
-  if method not in ("dog", "grid"):
-    raise ValueError(f"keypoint method must be 'dog' or 'grid', got {method!r}")
+  conf = conf or KeypointConf()
+  method, grid_step, dog_params = conf.method, conf.grid_step, conf.dog_params
   seq, out_path = Path(seq_dir), Path(out_path)
   names = list_images(seq, allow_gaps=allow_gaps)
   params = dict(
     method=method,
     grid_step=grid_step if method == "grid" else None,
-    mask_margin=mask_margin,
-    max_keypoints=max_keypoints,
+    mask_margin=conf.mask_margin,
+    max_keypoints=conf.max_keypoints,
     dog=({**DOG_PARAMS, **(dog_params or {})} if method == "dog" else None),
     names=names,
   )
   if is_done(out_path, STAGE, params, overwrite):
     return out_path
-  mask = load_mask(seq, image_size(seq, names), margin=mask_margin)
+  mask = load_mask(seq, image_size(seq, names), margin=conf.mask_margin)
   partial = out_path.with_name(out_path.name + ".partial")
   mode = "a"
   if partial.exists():
@@ -199,17 +195,17 @@ def extract_keypoints(
     f.attrs["params_sha1"] = params_digest(params)  # full params: the .meta.json stamp
     f.attrs["dog"] = json.dumps(params["dog"]) if params["dog"] else ""
     f.attrs["grid_step"] = grid_step if method == "grid" else 0
-    for name in progress(names, desc=f"keypoints ({method})"):
+    for name in bar(progress, names, desc=f"keypoints ({method})", unit="frame"):
       if name in f:
         continue
       if method == "dog":
         image = load_image(seq, name)
         if image.shape[:2] != mask.shape:
-          raise SfMInputError(
+          raise SequenceError(
             f"image {seq / 'images' / name} is {image.shape[1]}x{image.shape[0]}, "
             f"the sequence's frames are {mask.shape[1]}x{mask.shape[0]}"
           )
-        feats = detect_dog(image, mask, max_keypoints, **(dog_params or {}))
+        feats = detect_dog(image, mask, conf.max_keypoints, **(dog_params or {}))
       else:
         pts = grid_keypoints(mask, grid_step)
         z = np.zeros(len(pts), np.float32)

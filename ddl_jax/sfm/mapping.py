@@ -23,23 +23,23 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
+
+from ddl_jax.errors import SequenceError
+from ddl_jax.sequences import read_sparse_model
 
 from .common import (
   FORMAT_KEY,
-  SfMInputError,
-  colmap_log_level,
   is_done,
   logger,
-  progress,
-  read_sparse_model,
   remove_output,
   stamp_path,
   write_stamp,
 )
+from .conf import MAPPERS
 from .database import check_database, database_summary, open_database
 from .dense import upstream_params
+from .output import LOG_NAME, bar, colmap_output
 
 #: COLMAP's default pixel thresholds: option -> default, per options object
 COLMAP_PIXEL_THRESHOLDS = {
@@ -58,8 +58,6 @@ COLMAP_PIXEL_THRESHOLDS = {
     "mapper.bundle_adjustment.ceres.loss_function_scale": 1.0,
   },
 }
-#: mapping engines of `run_mapping`
-MAPPERS = ("incremental", "global")
 #: image size (longest side, px) from which COLMAP's pixel thresholds are used unchanged
 REFERENCE_SIZE = 640
 
@@ -123,11 +121,15 @@ def verify_database(
   options: dict | None = None,
   verbose: bool = False,
   overwrite: bool = False,
+  progress: bool = True,
+  log_file=None,
 ) -> Path:
   """Stage 5a: geometric verification of all matched pairs in db_path (in place).
 
   Writes db_path.verified as the done-marker (with its stamp). Existing two-view
-  geometries are cleared first. SfMInputError naming the file if the database is corrupt.
+  geometries are cleared first. SequenceError naming the file if the database is corrupt.
+  COLMAP's output goes to `log_file` (default: colmap.log next to the database) unless
+  `verbose`.
   """
   import pycolmap
 
@@ -145,15 +147,16 @@ def verify_database(
   pycolmap.set_random_seed(seed)
   vopts = pycolmap.GeometricVerifierOptions()
   vopts.num_threads = num_threads
-  bar = progress(total=1, desc="geometric verification")
-  with colmap_log_level(verbose):
+  log_file = log_file or db_path.parent / LOG_NAME
+  with colmap_output(log_file, verbose, "geometric verification") as term:
+    pbar = bar(progress, total=1, desc="geometric verification", file=term)
     pycolmap.geometric_verification(
       db_path,
       verifier_options=vopts,
       two_view_geometry_options=two_view_options(seed, num_threads, options),
     )
-  bar.update(1)
-  bar.close()
+    pbar.update(1)
+    pbar.close()
   summary = database_summary(db_path)
   stats = {k: summary[k] for k in ("verified_pairs", "inlier_matches", "matched_pairs")}
   marker.write_text(str(stats) + "\n")
@@ -221,6 +224,27 @@ def largest_model(models: dict):
   return k, models[k]
 
 
+class _ModelProgress:
+  """The incremental mapper's bar: images registered in the model it is building (a new
+  model, after one is given up or finished, starts again at its initial pair)."""
+
+  def __init__(self, pbar):
+    self.bar, self.models = pbar, 0
+
+  def initial_pair(self):
+    self.models += 1
+    self._show(2)
+
+  def next_image(self):
+    self._show(self.bar.n + 1)
+
+  def _show(self, n: int):
+    self.bar.n = min(n, self.bar.total)
+    if self.models > 1:
+      self.bar.set_postfix_str(f"model {self.models}", refresh=False)
+    self.bar.refresh()
+
+
 def _map_once(
   mapper,
   db_path,
@@ -232,30 +256,33 @@ def _map_once(
   options,
   num_images,
   verbose,
+  progress,
+  log_file,
 ):
   """One run of COLMAP's mapper with `seed` into models_dir: {index: Reconstruction}."""
   import pycolmap
 
   pycolmap.set_random_seed(seed)
-  if mapper == "global":
-    opts = global_mapper_options(seed, num_threads, fix_intrinsics, options)
-    bar = progress(total=1, desc=f"global mapping (seed {seed})")
-    with colmap_log_level(verbose):
+  with colmap_output(log_file, verbose, f"{mapper} mapping, seed {seed}") as term:
+    if mapper == "global":
+      opts = global_mapper_options(seed, num_threads, fix_intrinsics, options)
+      pbar = bar(progress, total=1, desc=f"global mapping (seed {seed})", file=term)
       models = pycolmap.global_mapping(db_path, Path(image_dir), models_dir, opts)
-    bar.update(1)
-  else:
-    opts = mapper_options(seed, num_threads, fix_intrinsics, options)
-    bar = progress(total=num_images, desc=f"incremental mapping (seed {seed})", unit="img")
-    with colmap_log_level(verbose):
+      pbar.update(1)
+    else:
+      opts = mapper_options(seed, num_threads, fix_intrinsics, options)
+      desc = f"incremental mapping (seed {seed}): images in model"
+      pbar = bar(progress, total=num_images, desc=desc, unit="img", file=term)
+      shown = _ModelProgress(pbar)
       models = pycolmap.incremental_mapping(
         db_path,
         Path(image_dir),
         models_dir,
         opts,
-        initial_image_pair_callback=lambda: bar.update(2),
-        next_image_callback=lambda: bar.update(1),
+        initial_image_pair_callback=shown.initial_pair,
+        next_image_callback=shown.next_image,
       )
-  bar.close()
+    pbar.close()
   return models
 
 
@@ -271,6 +298,8 @@ def run_mapping(
   overwrite: bool = False,
   mapper: str = "incremental",
   retries: int = 0,
+  progress: bool = True,
+  log_file=None,
 ) -> Path:
   """Stage 5b: incremental or global mapping; returns OUT/sparse (largest model; may be absent if none).
 
@@ -279,9 +308,10 @@ def run_mapping(
   GlobalPipelineOptions (mapper="global"). retries: when the mapper returns no model at
   all (e.g. it finds no initial pair), run it again with seed+1, ..., seed+retries and
   keep the first attempt that returns any model; attempts are never compared.
-  OUT/mapping.done's stamp records `seed_used` and `attempts` (`mapping_info`). Progress
-  bar counts registered images (incremental) or the one global run. Skips when
-  OUT/sparse's stamp matches.
+  OUT/mapping.done's stamp records `seed_used` and `attempts` (`mapping_info`). The progress
+  bar counts the images registered in the model being built (incremental) or the one global
+  run. COLMAP's output goes to `log_file` (default OUT/colmap.log) unless `verbose`. Skips when OUT/sparse's stamp
+  matches.
   """
   _check_mapper(mapper)
   if int(retries) != retries or retries < 0:
@@ -324,6 +354,8 @@ def run_mapping(
       options,
       num_images,
       verbose,
+      progress,
+      log_file or out_dir / LOG_NAME,
     )
     if models:
       break
@@ -366,7 +398,7 @@ def mapping_info(out_dir) -> dict:
   try:
     meta = json.loads(sp.read_text())
   except (OSError, ValueError) as e:
-    raise SfMInputError(f"no readable mapping stamp {sp}: {e}") from e
+    raise SequenceError(f"no readable mapping stamp {sp}: {e}") from e
   return {k: v for k, v in meta.items() if k not in (FORMAT_KEY, "stage", "params")}
 
 
@@ -376,14 +408,5 @@ def load_model(model_dir):
   if not model_dir.exists():
     return None
   if not any(model_dir.iterdir()):
-    raise SfMInputError(f"COLMAP model folder {model_dir} is empty")
+    raise SequenceError(f"COLMAP model folder {model_dir} is empty")
   return read_sparse_model(model_dir)
-
-
-def copy_model(src, dst) -> Path:
-  """Copy a model folder (e.g. for exports)."""
-  dst = Path(dst)
-  if dst.exists():
-    shutil.rmtree(dst)
-  shutil.copytree(src, dst)
-  return dst

@@ -10,7 +10,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .common import SfMInputError, is_done, progress, write_stamp
+from ddl_jax.errors import SequenceError
+
+from .common import is_done, write_stamp
+from .conf import PairConf
 
 STAGE = "pairs"
 
@@ -19,11 +22,7 @@ def temporal_pairs(num_frames: int, window: int = 30) -> list[tuple[int, int]]:
   """All (i, j) with 0 < j - i <= window, sorted by i then j."""
   if window < 1:
     raise ValueError(f"window must be >= 1, got {window}")
-  return [
-    (i, j)
-    for i in progress(range(num_frames), desc="pairs")
-    for j in range(i + 1, min(num_frames, i + window + 1))
-  ]
+  return [(i, j) for i in range(num_frames) for j in range(i + 1, min(num_frames, i + window + 1))]
 
 
 def write_pairs(path, names: list[str], pairs: list[tuple[int, int]]) -> Path:
@@ -45,19 +44,22 @@ def read_pairs(path, names: list[str]) -> list[tuple[int, int]]:
       continue
     parts = line.split()
     if len(parts) < 2 or parts[0] not in index or parts[1] not in index:
-      raise SfMInputError(f"pairs file {path} line {lineno}: unknown image in {line!r}")
+      raise SequenceError(f"pairs file {path} line {lineno}: unknown image in {line!r}")
     out.append((index[parts[0]], index[parts[1]]))
   return out
 
 
 def make_pairs(
-  names: list[str], out_path, window: int = 30, bidirectional: bool = False, overwrite: bool = False
+  names: list[str], out_path, conf: PairConf | None = None, overwrite: bool = False
 ) -> Path:
-  """Stage 2: write the in-window pairs of the frames `names` to `out_path` (skips if done).
+  """Stage 2: write the pairs of the frames `names` at most `conf.window` apart to
+  `out_path` (skips if done); returns out_path.
 
-  bidirectional=True also lists each pair reversed (j, i), so the dense matcher matches
+  conf.bidirectional also lists each pair reversed (j, i), so the dense matcher matches
   the later frame's keypoints back into the earlier frame too.
   """
+  conf = conf or PairConf()
+  window, bidirectional = conf.window, conf.bidirectional
   params = dict(window=window, names=list(names))
   if bidirectional:  # only when on, so earlier outputs stay valid
     params["bidirectional"] = True

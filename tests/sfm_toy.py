@@ -1,4 +1,5 @@
-"""A tiny, fast, fully known test scene for the SfM pipeline (and an oracle descriptor).
+"""Test helpers of the SfM pipeline: a tiny, fully known scene, an oracle descriptor and a
+numpy reference of the dense matcher.
 
 The scene is the inside of a textured box (4 walls + back wall) seen by a pinhole camera
 moving sideways while looking at the back wall. Every pixel hits a surface, so depth is
@@ -9,6 +10,9 @@ sparse/0, meta.json).
 `oracle_describe_fn(seq_dir)` returns a `describe_fn` whose descriptors are unit-norm
 sinusoidal codes of the ground-truth world point seen at each pixel, so plain
 nearest-neighbour dense matching of them gives ground-truth correspondences.
+
+`numpy_dense_match(_batched)`: the cycle-consistent dense matcher in numpy, with the API of
+`ddl_jax.dense_match(_batched)` (a reference for it, and a matcher without jax).
 """
 
 from __future__ import annotations
@@ -158,7 +162,7 @@ def write_toy_sequence(
   (out / "sparse" / "0").mkdir(parents=True, exist_ok=True)
   rec.write(out / "sparse" / "0")
   meta = dict(
-    generator="ddl_jax.sfm.toy",
+    generator="tests/sfm_toy.py",
     format_version=TOY_FORMAT_VERSION,
     seed=seed,
     frames=frames,
@@ -224,3 +228,53 @@ def oracle_describe_fn(seq_dir):
     return np.stack(out)
 
   return describe
+
+
+# ----------------------------------------------------------------------------- reference matcher
+
+
+def numpy_dense_match(
+  desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_size: int = 1024
+) -> dict:
+  """Reference (numpy) cycle-consistent dense matching with the `ddl_jax.dense_match` API.
+
+  desc_a, desc_b (H, W, C) unit-norm descriptors; points_a (N, 2) (x, y) in image a.
+  Each source descriptor's best response in b (argmax of the dot product heat map) is the
+  match; that target descriptor's best response back in a must land strictly closer than
+  `cycle_threshold` px to the source point (as ddl_jax.dense_match). Returns dict points_b (N, 2) int32 (x, y),
+  valid (N,) bool, cycle_error (N,) float32 px, score (N,) float32 (best response).
+  """
+  desc_a = np.asarray(desc_a, np.float32)
+  desc_b = np.asarray(desc_b, np.float32)
+  h, w, c = desc_a.shape
+  pa = np.rint(np.asarray(points_a, np.float64)).astype(np.int64).reshape(-1, 2)
+  pa[:, 0] = np.clip(pa[:, 0], 0, w - 1)
+  pa[:, 1] = np.clip(pa[:, 1], 0, h - 1)
+  flat_a = desc_a.reshape(-1, c)
+  flat_b = desc_b.reshape(-1, c)
+  fa = flat_a[pa[:, 1] * w + pa[:, 0]]
+  n = len(pa)
+  lb = np.zeros(n, np.int64)
+  la = np.zeros(n, np.int64)
+  score = np.zeros(n, np.float32)
+  for s in range(0, n, chunk_size):
+    sim = fa[s : s + chunk_size] @ flat_b.T  # (n_c, H*W)
+    lb[s : s + chunk_size] = np.argmax(sim, axis=1)
+    score[s : s + chunk_size] = sim[np.arange(len(sim)), lb[s : s + chunk_size]]
+    back = flat_b[lb[s : s + chunk_size]] @ flat_a.T
+    la[s : s + chunk_size] = np.argmax(back, axis=1)
+  pb = np.stack([lb % w, lb // w], 1).astype(np.int32)
+  back_xy = np.stack([la % w, la // w], 1)
+  err = np.hypot(*(back_xy - pa).T).astype(np.float32)
+  return dict(points_b=pb, valid=err < cycle_threshold, cycle_error=err, score=score)
+
+
+def numpy_dense_match_batched(
+  desc_a, desc_b, points_a, cycle_threshold: float = 3.0, chunk_size: int = 1024
+) -> dict:
+  """`numpy_dense_match` over a leading pair axis P: (P,H,W,C), (P,H,W,C), (P,N,2)."""
+  outs = [
+    numpy_dense_match(a, b, p, cycle_threshold, chunk_size)
+    for a, b, p in zip(desc_a, desc_b, points_a)
+  ]
+  return {k: np.stack([o[k] for o in outs]) for k in outs[0]}

@@ -1,0 +1,346 @@
+"""SfM options, one small frozen dataclass per stage (in the style of hloc's confs).
+
+    conf = SfMConf()                                   # run_sfm's defaults
+    conf = SfMConf.named("video")                      # the settings for a video (dense method)
+    conf = dataclasses.replace(conf, seed=3)
+    conf = conf.replace(pairs=dict(window=5))          # a stage's fields, by name
+    conf = SfMConf.from_flat({"window": 5, "keypoints": "grid", "grid_step": 2})
+
+`SfMConf` groups `KeypointConf`, `PairConf`, `MatchConf`, `DatabaseConf`, `MappingConf` and
+`ColmapSiftConf` (COLMAP's own SIFT pipeline, method 'colmap_sift'), plus the seed, the thread
+count and whether frames may have gaps. Every conf checks its values when it is made
+(ConfigError naming the field). `SfMConf.to_dict()` is what `run_sfm` records in stats.json.
+
+Named confs (`CONFS`, `SfMConf.named(name, method)`):
+
+* `"paper"`: the paper's protocol, the evaluation's default (`eval.py --config.task=sfm`):
+  DoG keypoints, every pair at most 30 frames apart, COLMAP's SIFT with the paper's DoG settings.
+* `"video"`: what works best on short endoscopy videos (the demo's settings): a 2-px grid of
+  source points, pairs at most 3 frames apart for the dense methods (4 for SIFT), each pair
+  matched in both directions.
+
+Flat names (`SfMConf.from_flat`, `SfMConf.flat`): every stage field by its own name, except
+`keypoints` (KeypointConf.method), `mapping_retries` (MappingConf.retries) and
+`colmap_matcher` / `colmap_preset` / `colmap_extraction` (ColmapSiftConf.matcher / preset /
+extraction); `seed`, `num_threads`, `allow_gaps` for the top level.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from ddl_jax.errors import ConfigError
+
+#: mapping engines of `run_mapping`
+MAPPERS = ("incremental", "global")
+#: methods of `run_sfm`
+METHODS = ("dense", "dense_sift", "sift", "colmap_sift")
+
+
+def _check(ok: bool, name: str, value, what: str) -> None:
+  if not ok:
+    raise ConfigError(f"{name} must be {what}, got {value!r}")
+
+
+def _is_int(v) -> bool:
+  return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_int(name: str, value, lowest: int) -> None:
+  _check(_is_int(value) and value >= lowest, name, value, f"an integer >= {lowest}")
+
+
+@dataclass(frozen=True)
+class KeypointConf:
+  """Stage 1 (`extract_keypoints`): source points of every frame.
+
+  method: "dog" (the paper's DoG detector) or "grid" (every `grid_step` px); mask_margin:
+  points at least that many px inside mask.png; max_keypoints: the strongest DoG keypoints
+  per frame (None: all); dog_params: overrides of `keypoints.DOG_PARAMS`.
+  """
+
+  method: str = "dog"
+  grid_step: int = 4
+  mask_margin: int = 3
+  max_keypoints: int | None = None
+  dog_params: Mapping[str, float] | None = None
+
+  def __post_init__(self):
+    _check(self.method in ("dog", "grid"), "keypoints.method", self.method, "'dog' or 'grid'")
+    _check_int("keypoints.grid_step", self.grid_step, 1)
+    _check_int("keypoints.mask_margin", self.mask_margin, 0)
+    _check(
+      self.max_keypoints is None or (_is_int(self.max_keypoints) and self.max_keypoints > 0),
+      "keypoints.max_keypoints",
+      self.max_keypoints,
+      "None or an integer > 0",
+    )
+
+
+@dataclass(frozen=True)
+class PairConf:
+  """Stage 2 (`make_pairs`): every pair of frames at most `window` apart; bidirectional:
+  each pair also reversed (the dense methods then match the later frame's points back)."""
+
+  window: int = 30
+  bidirectional: bool = False
+
+  def __post_init__(self):
+    _check_int("pairs.window", self.window, 1)
+
+
+@dataclass(frozen=True)
+class MatchConf:
+  """Stage 3 (`match_dense`, `match_sift`): matching of the pairs.
+
+  Dense: cycle_threshold (px, strict) of the cycle-consistency check; subpixel: targets
+  refined to sub-pixel precision; target_mask_margin: drop matches whose target lies within
+  that many px of the field-of-view rim; adaptive (+ adaptive_max_extra): the authors'
+  search for further frames beyond the window. Speed and memory only (the matches do not
+  depend on them): pair_batch_size, describe_batch_size, storage_dtype, match_dtype,
+  point_bucket, cache_size; match_kwargs go to the matcher (e.g. {'compute_dtype':
+  'bfloat16'}). SIFT: sift_ratio (Lowe's ratio test on top of the mutual nearest neighbour).
+  """
+
+  cycle_threshold: float = 3.0
+  subpixel: bool = False
+  target_mask_margin: int = 0
+  adaptive: bool = False
+  adaptive_max_extra: int = 30
+  pair_batch_size: int = 2
+  describe_batch_size: int = 4
+  storage_dtype: str | None = "float16"
+  match_dtype: str | None = None
+  point_bucket: int = 512
+  cache_size: int | None = None
+  match_kwargs: Mapping[str, Any] | None = None
+  sift_ratio: float | None = None
+
+  def __post_init__(self):
+    _check(self.cycle_threshold > 0, "matching.cycle_threshold", self.cycle_threshold, "> 0")
+    _check_int("target_mask_margin", self.target_mask_margin, 0)
+    _check_int("matching.adaptive_max_extra", self.adaptive_max_extra, 0)
+    _check_int("matching.pair_batch_size", self.pair_batch_size, 1)
+    _check_int("matching.describe_batch_size", self.describe_batch_size, 1)
+    _check_int("matching.point_bucket", self.point_bucket, 0)
+
+
+@dataclass(frozen=True)
+class DatabaseConf:
+  """Stage 4 (`build_database`): the COLMAP database from the matches.
+
+  intrinsics: 'auto' (ground_truth.npz's K, else sparse/0's camera), 'ground_truth',
+  'sparse' or 'none' (estimated); quantize: merge keypoints per pixel (None: for dense
+  matches, not for SIFT); merge=False keeps every match's points apart (ablation);
+  min_matches: pairs with fewer one-to-one matches are left out.
+  """
+
+  intrinsics: str = "auto"
+  quantize: bool | None = None
+  merge: bool = True
+  min_matches: int = 0
+
+  def __post_init__(self):
+    _check(
+      self.intrinsics in ("auto", "ground_truth", "sparse", "none"),
+      "database.intrinsics",
+      self.intrinsics,
+      "'auto', 'ground_truth', 'sparse' or 'none'",
+    )
+
+
+@dataclass(frozen=True)
+class MappingConf:
+  """Stage 5 (`verify_database`, `run_mapping`): geometric verification and COLMAP's mapper.
+
+  mapper: "incremental" or "global" (GLOMAP); threshold_scale: COLMAP's pixel thresholds
+  scaled to the image size ("auto"), by a number, or unchanged ("colmap"; see
+  `mapping.pixel_thresholds`); retries: when the mapper makes no model, run it again with
+  seed+1, ... (at most that many times); refine_intrinsics: refine known intrinsics too;
+  mapper_options / verification_options: dotted-name overrides of pycolmap's
+  IncrementalPipelineOptions (GlobalPipelineOptions) / TwoViewGeometryOptions, which win
+  over the scaled thresholds (e.g. {'mapper.init_min_tri_angle': 8.0}).
+  """
+
+  mapper: str = "incremental"
+  threshold_scale: str | float | None = "auto"
+  retries: int = 2
+  refine_intrinsics: bool = False
+  mapper_options: Mapping[str, Any] | None = None
+  verification_options: Mapping[str, Any] | None = None
+
+  def __post_init__(self):
+    _check(self.mapper in MAPPERS, "mapper", self.mapper, f"one of {MAPPERS}")
+    _check_int("mapping retries", self.retries, 0)
+    s = self.threshold_scale
+    _check(
+      s in (None, "auto", "colmap") or (not isinstance(s, (str, bool)) and s > 0),
+      "threshold_scale",
+      s,
+      "'auto', 'colmap' or a number > 0",
+    )
+
+
+@dataclass(frozen=True)
+class ColmapSiftConf:
+  """Method 'colmap_sift': COLMAP's own SIFT extraction, matching and verification.
+
+  matcher: 'sequential' (overlap = the pair window) or 'exhaustive'; preset: 'default'
+  (COLMAP's SIFT settings) or 'paper_dog' (the paper's DoG settings); extraction:
+  dotted-name overrides of FeatureExtractionOptions (e.g. {'sift.peak_threshold': 1e-3}).
+  """
+
+  matcher: str = "sequential"
+  preset: str = "default"
+  max_num_features: int = 8192
+  extraction: Mapping[str, Any] | None = None
+
+  def __post_init__(self):
+    _check(
+      self.matcher in ("sequential", "exhaustive"),
+      "colmap_sift.matcher",
+      self.matcher,
+      "'sequential' or 'exhaustive'",
+    )
+    _check(
+      self.preset in ("default", "paper_dog"),
+      "colmap_sift.preset",
+      self.preset,
+      "'default' or 'paper_dog'",
+    )
+
+
+_STAGES = {
+  "keypoints": KeypointConf,
+  "pairs": PairConf,
+  "matching": MatchConf,
+  "database": DatabaseConf,
+  "mapping": MappingConf,
+  "colmap_sift": ColmapSiftConf,
+}
+#: flat names that differ from the field's own: flat name -> (stage, field)
+_RENAMED = {
+  "keypoints": ("keypoints", "method"),
+  "mapping_retries": ("mapping", "retries"),
+  "colmap_matcher": ("colmap_sift", "matcher"),
+  "colmap_preset": ("colmap_sift", "preset"),
+  "colmap_extraction": ("colmap_sift", "extraction"),
+}
+_TOP = ("seed", "num_threads", "allow_gaps")
+_NAMED = ("paper", "video")
+
+
+def _flat_names() -> dict[str, tuple[str | None, str]]:
+  """flat name -> (stage or None for the top level, field)."""
+  renamed = {v: k for k, v in _RENAMED.items()}
+  out: dict[str, tuple[str | None, str]] = {k: (None, k) for k in _TOP}
+  for stage, cls in _STAGES.items():
+    for f in dataclasses.fields(cls):
+      out[renamed.get((stage, f.name), f.name)] = (stage, f.name)
+  return out
+
+
+@dataclass(frozen=True)
+class SfMConf:
+  """Every option of `run_sfm`, by stage; the defaults are `run_sfm`'s (see the module docs).
+
+  seed: RANSAC, mapper and COLMAP's SIFT; num_threads: COLMAP's; allow_gaps: accept
+  numbered frames with gaps (a subsampled sequence).
+  """
+
+  keypoints: KeypointConf = field(default_factory=KeypointConf)
+  pairs: PairConf = field(default_factory=PairConf)
+  matching: MatchConf = field(default_factory=MatchConf)
+  database: DatabaseConf = field(default_factory=DatabaseConf)
+  mapping: MappingConf = field(default_factory=MappingConf)
+  colmap_sift: ColmapSiftConf = field(default_factory=ColmapSiftConf)
+  seed: int = 0
+  num_threads: int = 2
+  allow_gaps: bool = False
+
+  def __post_init__(self):
+    for stage, cls in _STAGES.items():
+      v = getattr(self, stage)
+      if isinstance(v, Mapping):  # a dict of the stage's fields
+        object.__setattr__(self, stage, _make(cls, v, stage))
+      elif not isinstance(v, cls):
+        raise ConfigError(f"SfMConf.{stage} must be a {cls.__name__} or a dict, got {v!r}")
+    _check(_is_int(self.seed), "seed", self.seed, "an integer")
+    _check_int("num_threads", self.num_threads, 1)
+
+  def replace(self, **changes) -> SfMConf:
+    """A copy with some fields changed; a stage given as a dict changes only those fields."""
+    for stage, v in list(changes.items()):
+      if stage in _STAGES and isinstance(v, Mapping):
+        changes[stage] = _make(_STAGES[stage], v, stage, base=getattr(self, stage))
+    return dataclasses.replace(self, **changes)
+
+  def to_dict(self) -> dict:
+    """Nested plain dict (by stage), as recorded in stats.json."""
+    return dataclasses.asdict(self)
+
+  def flat(self) -> dict:
+    """Every option by its flat name (see the module docs)."""
+    return {
+      k: getattr(self, f) if stage is None else getattr(getattr(self, stage), f)
+      for k, (stage, f) in _flat_names().items()
+    }
+
+  @classmethod
+  def from_flat(cls, options: Mapping[str, Any], base: SfMConf | None = None) -> SfMConf:
+    """`base` (default `SfMConf()`) with the options given by flat name (e.g. `window`,
+    `keypoints`, `grid_step`, `mapping_retries`: `run_sfm`'s former keyword arguments)."""
+    names = _flat_names()
+    bad = sorted(k for k in options if k not in names)
+    if bad:
+      raise ConfigError(f"unknown SfM option(s) {bad}; known: {sorted(names)}")
+    base = base or cls()
+    top, stages = {}, {}
+    for k, v in options.items():
+      stage, f = names[k]
+      if stage is None:
+        top[f] = v
+      else:
+        stages.setdefault(stage, {})[f] = v
+    return base.replace(**top, **stages)
+
+  @classmethod
+  def named(cls, name: str, method: str = "dense") -> SfMConf:
+    """The named conf `name` (`CONFS`) for `method` (its pair window may depend on it)."""
+    if name not in _NAMED:
+      raise ConfigError(f"SfM conf {name!r}: choose one of {sorted(_NAMED)}")
+    if method not in METHODS:
+      raise ConfigError(f"method must be one of {METHODS}, got {method!r}")
+    return getattr(cls, name)(method)
+
+  @classmethod
+  def paper(cls, method: str = "dense") -> SfMConf:
+    """The paper's protocol (the evaluation's default): run_sfm's defaults, and COLMAP's
+    SIFT with the paper's DoG settings (its defaults find almost no features on
+    texture-scarce frames)."""
+    return cls(colmap_sift=ColmapSiftConf(preset="paper_dog"))
+
+  @classmethod
+  def video(cls, method: str = "dense") -> SfMConf:
+    """Short endoscopy videos (the demo's settings): a 2-px grid of source points, pairs at
+    most 3 frames apart (dense methods) or 4 (SIFT, which keeps its DoG keypoints and one
+    direction), each dense pair matched in both directions."""
+    if method in ("dense", "dense_sift"):
+      return cls.paper(method).replace(
+        keypoints=dict(method="grid", grid_step=2), pairs=dict(window=3, bidirectional=True)
+      )
+    return cls.paper(method).replace(pairs=dict(window=4))
+
+
+def _make(cls, values: Mapping[str, Any], stage: str, base=None):
+  names = {f.name for f in dataclasses.fields(cls)}
+  bad = sorted(k for k in values if k not in names)
+  if bad:
+    raise ConfigError(f"{stage}: unknown option(s) {bad}; {cls.__name__} has {sorted(names)}")
+  return dataclasses.replace(base, **values) if base is not None else cls(**values)
+
+
+#: the named confs of the dense method (`SfMConf.named(name, method)` for another method)
+CONFS = {"paper": SfMConf.paper(), "video": SfMConf.video()}
