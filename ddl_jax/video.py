@@ -208,7 +208,7 @@ def extract_frames(input_path, out_dir, conf: FrameConf = FrameConf(), progress=
   src, out = Path(input_path), Path(out_dir)
   if not src.exists():
     raise SequenceError(f"{src}: no such video file or frames folder")
-  want = _stamp(src, conf)
+  want = json.loads(json.dumps(_stamp(src, conf)))  # as it reads back (tuples as lists)
   if (out / STAMP).is_file():
     try:
       have = json.loads((out / STAMP).read_text())
@@ -221,7 +221,7 @@ def extract_frames(input_path, out_dir, conf: FrameConf = FrameConf(), progress=
   try:
     (tmp / "images").mkdir()
     total = frame_count(src, conf.every, conf.max_frames)
-    bar = tqdm(total=total, desc="frames", unit="frame", disable=not progress)
+    bar = tqdm(total=total, desc="frames", unit="frame", disable=not progress, leave=False)
     size, first_shape, kept = conf.size, None, []
     for k, img in enumerate(iter_frames(src, conf.every, conf.max_frames)):
       if first_shape is None:

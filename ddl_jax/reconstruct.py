@@ -1,0 +1,234 @@
+r"""Reconstruct a video (or a folder of frames) in one command: dense matches -> COLMAP model.
+
+  python -m ddl_jax.reconstruct INPUT OUT [--model SPEC] [--every K] [--max-frames N]
+                                [--size HxW] [--mask auto|none|PATH] [-v]
+
+INPUT: a video file OpenCV reads (mp4, avi, mov, ...) or a folder of frames. OUT gets:
+
+  frames/          the frames taken (images/, mask.png when there is a field of view)
+  sparse/0/        the COLMAP model (cameras, images, points3D .bin)
+  points.ply       its 3D points, coloured
+  reprojection.png one frame with the model's points reprojected into it
+  summary.json     frames, registered, points, track length, reprojection error, seconds
+                   per stage, the model's weights digest
+  colmap.log       COLMAP's own messages (shown in the terminal with -v)
+  sfm/             the pipeline's stage files (keypoints, matches, database; rerun skips them)
+
+Rerunning the same command skips finished stages. Bad input gets one line naming it and
+exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from ddl_jax.errors import DDLError, SequenceError
+
+FORMAT_VERSION = 1
+
+
+def _trained_area(spec: str) -> int | None:
+  """Pixels per frame the model was trained at, when its metadata says (shipped models)."""
+  if spec != "pretrained":
+    return None
+  from ddl_jax.pretrained import info
+
+  data = info().get("training_config", {}).get("data", {})
+  h, w = data.get("image_height"), data.get("image_width")
+  if not (h and w):
+    synth = data.get("synthetic", {})
+    h, w = synth.get("height"), synth.get("width")
+  return int(h) * int(w) if h and w else None
+
+
+def _frame_conf(args, stride: int):
+  from ddl_jax import video
+
+  size = video.parse_size(args.size)
+  conf = video.FrameConf(
+    every=args.every, max_frames=args.max_frames, size=size, mask=args.mask, stride=stride
+  )
+  conf.check()
+  if size is None:  # the model's training resolution (aspect kept), or the input's own
+    src = Path(args.input)
+    if not src.exists():
+      raise SequenceError(f"{src}: no such video file or frames folder")
+    first = next(video.iter_frames(src, 1, 1))
+    size = video.default_size(first.shape[:2], stride, _trained_area(args.model))
+    conf = video.FrameConf(
+      every=args.every, max_frames=args.max_frames, size=size, mask=args.mask, stride=stride
+    )
+  return conf
+
+
+def _copy_outputs(stats: dict, sfm_dir: Path, out: Path) -> dict:
+  """OUT/sparse/0, OUT/points.ply and OUT/reprojection.png from the pipeline's folder."""
+  paths = {}
+  src_model = sfm_dir / "sparse"
+  if src_model.is_dir() and any(src_model.iterdir()):
+    dst = out / "sparse" / "0"
+    tmp = out / "sparse" / ".0.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src_model, tmp)
+    shutil.rmtree(dst, ignore_errors=True)
+    tmp.rename(dst)
+    paths["sparse"] = str(dst)
+  for key, name in (("ply", "points.ply"), ("overlay", "reprojection.png")):
+    if stats.get(key) and Path(stats[key]).is_file():
+      shutil.copyfile(stats[key], out / name)
+      paths[key] = str(out / name)
+  return paths
+
+
+def reconstruct(
+  input_path,
+  out_dir,
+  model: str = "pretrained",
+  frames=None,
+  sfm_conf=None,
+  verbose: bool = False,
+  progress: bool = True,
+) -> dict:
+  """Frames -> dense SfM -> `OUT/summary.json`; returns the summary dict.
+
+  `frames`: a `ddl_jax.video.FrameConf` (None: every frame at the input's size rounded to
+  the network stride). `sfm_conf`: a `ddl_jax.sfm.SfMConf` (None: `SfMConf.named("video")`).
+  SequenceError / CheckpointError naming the input on bad input; SequenceError when COLMAP
+  registers no view (summary.json is written all the same).
+  """
+  from ddl_jax import checkpoints, describers, video
+  from ddl_jax.sfm import SfMConf, run_sfm
+
+  out = Path(out_dir).absolute()
+  loaded = checkpoints.load(model)  # a bad model spec fails before any work
+  stride = 2 ** len(loaded[0].down_blocks)
+  frames = frames or video.FrameConf(stride=stride)
+  timings = {}
+  t0 = time.perf_counter()
+  out.mkdir(parents=True, exist_ok=True)
+  frames_dir = out / "frames"
+  before = (frames_dir / video.STAMP).read_text() if (frames_dir / video.STAMP).is_file() else None
+  video.extract_frames(input_path, frames_dir, frames, progress=progress)
+  if (frames_dir / video.STAMP).read_text() != before and (out / "sfm").exists():
+    shutil.rmtree(out / "sfm")  # other frames: the stage files no longer apply
+  timings["frames"] = round(time.perf_counter() - t0, 3)
+  describe_fn = describers.model_describe_fn(*loaded, name=model)
+  stats = run_sfm(
+    frames_dir,
+    out / "sfm",
+    method="dense",
+    conf=sfm_conf or SfMConf.named("video"),
+    describe_fn=describe_fn,
+    log_file=out / "colmap.log",
+    verbose=verbose,
+    progress=progress,
+  )
+  timings.update(stats.get("timings", {}))
+  paths = _copy_outputs(stats, out / "sfm", out)
+  summary = {
+    "format_version": FORMAT_VERSION,
+    "input": str(Path(input_path).absolute()),
+    "model": model,
+    "model_digest": getattr(describe_fn, "descriptor_tag", "").rsplit("#", 1)[-1],
+    "frames": int(stats["total"]),
+    "size": json.loads((frames_dir / video.STAMP).read_text())["size"],
+    "registered": int(stats["registered"]),
+    "points": int(stats["points"]),
+    "track_length": stats.get("track_length"),
+    "mean_reprojection_error": stats.get("mean_reprojection_error"),
+    "seconds": timings,
+    "total_seconds": round(time.perf_counter() - t0, 1),
+    "paths": {"frames": str(frames_dir), **paths, "colmap_log": str(out / "colmap.log")},
+  }
+  tmp = out / ".summary.json.tmp"
+  tmp.write_text(json.dumps(summary, indent=1))
+  tmp.replace(out / "summary.json")
+  if not summary["registered"]:
+    raise SequenceError(
+      f"{input_path}: COLMAP registered no view of the {summary['frames']} frames "
+      f"(see {out / 'colmap.log'}); try more frames with more camera motion (--every)"
+    )
+  return summary
+
+
+def format_summary(s: dict) -> str:
+  """The lines printed at the end of a run."""
+  p = s["paths"]
+  err = s.get("mean_reprojection_error")
+  lines = [
+    f"registered {s['registered']}/{s['frames']} frames ({s['size'][0]}x{s['size'][1]}), "
+    f"{s['points']} points, mean track length {s['track_length'] or 0:.2f}, "
+    f"mean reprojection error {err if err is None else f'{err:.2f}'} px, {s['total_seconds']:.0f} s",
+  ]
+  for key, label in (
+    ("sparse", "COLMAP model"),
+    ("ply", "point cloud"),
+    ("overlay", "reprojection"),
+    ("colmap_log", "COLMAP log"),
+  ):
+    if key in p:
+      lines.append(f"  {label + ':':<14} {p[key]}")
+  lines.append(f"  {'summary:':<14} {Path(p['frames']).parent / 'summary.json'}")
+  return "\n".join(lines)
+
+
+def _sfm_conf(args):
+  from ddl_jax.sfm import SfMConf
+
+  conf = SfMConf.named("video")
+  if args.grid_step is not None:
+    conf = conf.replace(keypoints=dict(grid_step=args.grid_step))
+  if args.window is not None:
+    conf = conf.replace(pairs=dict(window=args.window))
+  return conf
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(
+    prog="python -m ddl_jax.reconstruct", description=__doc__.split("\n\n")[0]
+  )
+  p.add_argument("input", help="video file (mp4, avi, ...) or folder of frames")
+  p.add_argument("out", help="output folder")
+  p.add_argument("--model", default="pretrained", help="model spec (default: the shipped model)")
+  p.add_argument("--every", type=int, default=1, help="take every K-th frame")
+  p.add_argument("--max-frames", type=int, default=0, help="at most N frames (0: all)")
+  p.add_argument(
+    "--size",
+    default=None,
+    help="HxW of the frames (default: the model's training resolution with the input's aspect "
+    "ratio, or the input size; multiples of the network stride)",
+  )
+  p.add_argument("--mask", default="auto", help="auto (find a dark border), none, or a mask image")
+  p.add_argument(
+    "--grid-step",
+    type=int,
+    default=None,
+    help="px between source points (default 2; larger is faster and sparser)",
+  )
+  p.add_argument(
+    "--window", type=int, default=None, help="match frames at most this many apart (default 3)"
+  )
+  p.add_argument("-v", "--verbose", action="store_true", help="show COLMAP's messages")
+  args = p.parse_args(argv)
+  try:
+    from ddl_jax import checkpoints
+
+    model, _ = checkpoints.load(args.model)
+    conf = _frame_conf(args, 2 ** len(model.down_blocks))
+    summary = reconstruct(
+      args.input, args.out, args.model, conf, _sfm_conf(args), verbose=args.verbose
+    )
+  except (DDLError, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(format_summary(summary))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

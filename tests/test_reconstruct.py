@@ -1,0 +1,81 @@
+"""`python -m ddl_jax.reconstruct`: a video in, a COLMAP model out; resume; errors naming the input."""
+
+import json
+import re
+
+import cv2
+import pytest
+
+from ddl_jax import reconstruct
+
+
+@pytest.fixture(scope="module")
+def synth_video(tmp_path_factory):
+  """A development synthetic endoscopy sequence (never an evaluation seed) as an MJPG video."""
+  from ddl_jax.data import synthetic
+
+  root = tmp_path_factory.mktemp("rec")
+  seq = synthetic.generate_sequence(
+    root / "seq", seed=6002, frames=8, height=96, width=128, num_points=200
+  )
+  frames = sorted((seq / "images").iterdir())
+  vw = cv2.VideoWriter(str(root / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 96))
+  for f in frames:
+    vw.write(cv2.imread(str(f)))
+  vw.release()
+  return root / "video.avi"
+
+
+def _lines(text):
+  """The lines a terminal keeps: what is left of each line after its carriage-return redraws
+  (progress bars that close with `leave=False` leave nothing)."""
+  return [ln.split("\r")[-1] for ln in text.split("\n") if ln.split("\r")[-1].strip()]
+
+
+def test_video_to_model_and_resume(synth_video, tmp_path, capfd):
+  out = tmp_path / "out"
+  argv = [str(synth_video), str(out), "--grid-step", "4"]
+  assert reconstruct.main(argv) == 0
+  captured = capfd.readouterr()
+  summary = json.loads((out / "summary.json").read_text())
+  assert summary["frames"] == 8 and summary["size"] == [96, 128]
+  assert summary["registered"] >= 0.9 * summary["frames"], summary
+  assert summary["points"] > 100 and summary["track_length"] > 2
+  assert len(summary["model_digest"]) == 16
+  for name in ("cameras.bin", "images.bin", "points3D.bin"):
+    assert (out / "sparse" / "0" / name).is_file()
+  assert (out / "points.ply").read_bytes().startswith(b"ply")
+  assert cv2.imread(str(out / "reprojection.png")) is not None
+  assert (out / "frames" / "mask.png").is_file()  # the synthetic endoscope's field of view
+  assert (out / "colmap.log").is_file()
+  # quiet: COLMAP's solver messages are in the log, not on the terminal; the paths come last
+  assert "Linear solver" not in captured.err and "Discarding" not in captured.err
+  lines = _lines(captured.out)
+  assert len(_lines(captured.out + captured.err)) <= 40
+  assert re.match(rf"registered {summary['registered']}/8 frames", lines[0])
+  assert lines[-1].endswith(str(out / "summary.json"))
+  assert any(str(out / "sparse" / "0") in ln for ln in lines)
+  # rerun: every stage is skipped (the stage files are not rewritten), same result
+  stage_files = [out / "sfm" / "dense_matches.h5", out / "frames" / "images" / "00000000.png"]
+  mtimes = [p.stat().st_mtime_ns for p in stage_files]
+  assert reconstruct.main(argv) == 0
+  assert [p.stat().st_mtime_ns for p in stage_files] == mtimes
+  again = json.loads((out / "summary.json").read_text())
+  assert (again["registered"], again["points"]) == (summary["registered"], summary["points"])
+
+
+def test_errors_are_one_line_naming_the_input(synth_video, tmp_path, capfd):
+  bad_model = tmp_path / "broken.msgpack"
+  bad_model.write_bytes(b"\x85\xa6params")
+  (tmp_path / "broken.json").write_text('{"format_version": 1, "model": {}}')
+  cases = [
+    ([str(tmp_path / "none.mp4"), str(tmp_path / "o1")], r"none\.mp4: no such video file"),
+    ([str(synth_video), str(tmp_path / "o2"), "--size", "100x64"], r"--size 100x64"),
+    ([str(synth_video), str(tmp_path / "o3"), "--model", str(bad_model)], r"broken\.msgpack"),
+    ([str(synth_video), str(tmp_path / "o4"), "--every", "0"], r"--every must be >= 1"),
+  ]
+  for argv, pattern in cases:
+    assert reconstruct.main(argv) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and re.search(pattern, err[0]), err
+  assert not any((tmp_path / f"o{k}").exists() for k in range(1, 5))  # nothing written
