@@ -9,7 +9,7 @@ without importing it.
 """
 
 import importlib
-import zlib  # noqa: F401  (load libz before pycolmap can: see ddl_jax/sfm/common.py)
+import zlib  # noqa: F401  (load libz before pycolmap can: see ddl_jax/sequences.py)
 
 __version__ = "0.1.0"
 

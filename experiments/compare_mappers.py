@@ -32,7 +32,7 @@ def main(argv=None):
     help="pixel-threshold scale for the global mapper: auto, colmap or a number (default: the run's)",
   )
   args = p.parse_args(argv)
-  from ddl_jax.sfm.common import image_size, list_images, load_ground_truth
+  from ddl_jax.sequences import image_size, list_images, load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
   from ddl_jax.sfm.mapping import load_model, pixel_thresholds, run_mapping
 

@@ -64,7 +64,7 @@ def main(argv=None):
   p.add_argument("sfm_out", type=Path)
   p.add_argument("--runs", type=int, default=3)
   args = p.parse_args(argv)
-  from ddl_jax.sfm.common import list_images, load_ground_truth
+  from ddl_jax.sequences import list_images, load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
   from ddl_jax.sfm.mapping import load_model, run_mapping
 

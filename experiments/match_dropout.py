@@ -99,7 +99,7 @@ def main(argv=None):
 
 def _draw_errors(seq: Path, run: Path, fraction: float, draws: int) -> np.ndarray:
   """(1 + draws,) rotation errors (deg; NaN: no model): the run's own, then one per dropout draw."""
-  from ddl_jax.sfm.common import image_size, list_images, load_ground_truth
+  from ddl_jax.sequences import image_size, list_images, load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
   from ddl_jax.sfm.mapping import load_model, pixel_thresholds, run_mapping
 

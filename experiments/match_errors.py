@@ -43,7 +43,7 @@ def main(argv=None):
   from ddl_jax.data import synthetic
   from ddl_jax.evaluation import describe_fns
   from ddl_jax.matching import refine_subpixel
-  from ddl_jax.sfm.common import list_images, load_image
+  from ddl_jax.sequences import list_images, load_image
   from ddl_jax.sfm.keypoints import DOG_PARAMS, opencv_sift
 
   names = list_images(args.seq)

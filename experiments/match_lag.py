@@ -82,7 +82,7 @@ def main(argv=None):
   from ddl_jax.data import synthetic
   from ddl_jax.data.pairs import rim_distance
   from ddl_jax.evaluation import describe_fns
-  from ddl_jax.sfm.common import list_images, load_image, load_mask
+  from ddl_jax.sequences import list_images, load_image, load_mask
   from ddl_jax.sfm.keypoints import grid_keypoints
 
   methods = args.methods.split(",")

@@ -29,7 +29,7 @@ def main(argv=None):
   import ddl_jax
   from ddl_jax.data import synthetic
   from ddl_jax.evaluation import describe_fns
-  from ddl_jax.sfm.common import list_images, load_image, load_mask
+  from ddl_jax.sequences import list_images, load_image, load_mask
   from ddl_jax.sfm.keypoints import grid_keypoints
 
   describe = describe_fns(["ddl"], args.model, shift_average=args.shift_average)["ddl"]

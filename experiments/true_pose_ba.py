@@ -70,8 +70,8 @@ def main(argv=None):
   args = p.parse_args(argv)
   import pycolmap
 
+  from ddl_jax.sequences import image_size, list_images, load_ground_truth
   from ddl_jax.sfm import evaluate as ev
-  from ddl_jax.sfm.common import image_size, list_images, load_ground_truth
   from ddl_jax.sfm.mapping import mapper_options, pixel_thresholds
 
   pairs = sequence_runs(args)

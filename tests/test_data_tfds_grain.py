@@ -10,9 +10,10 @@ from data_helpers import expected_observations, make_sequence
 
 from ddl_jax.data import build
 from ddl_jax.data.augment import AugmentConfig
-from ddl_jax.data.colmap import SfmDataError, load_sequence, load_sequences
+from ddl_jax.data.colmap import load_sequence, load_sequences
 from ddl_jax.data.pipeline import PipelineConfig, train_dataset, train_loader
 from ddl_jax.data.tfds_sfm_pairs import load_tfds_sequences
+from ddl_jax.errors import SequenceError
 
 flags.FLAGS.mark_as_parsed()  # grain worker processes need parsed absl flags
 
@@ -91,7 +92,7 @@ def test_tfds_round_trip(built):
     for k in range(seq.num_frames):
       np.testing.assert_array_equal(seq.image(k), gts[seq.name]["images"][k])
     assert seq.meta == ref.meta
-  with pytest.raises(SfmDataError, match="split"):
+  with pytest.raises(SequenceError, match="split"):
     load_tfds_sequences(root / "out", "test")
   # the same build again is reused; the same config name with other options is refused
   assert (
@@ -107,7 +108,7 @@ def test_tfds_round_trip(built):
     )
     == 0
   )
-  with pytest.raises(SfmDataError, match="other options"):
+  with pytest.raises(SequenceError, match="other options"):
     build.main(
       ["--manual_dir", str(root / "seqs"), "--data_dir", str(root / "out"), "--downsample", "2"]
     )
@@ -211,7 +212,7 @@ def test_per_host_sharding(memory_seqs):
   for k in range(6):
     assert_batches_equal([s0[k]], [full[2 * k]])
     assert_batches_equal([s1[k]], [full[2 * k + 1]])
-  with pytest.raises(SfmDataError, match="shard"):
+  with pytest.raises(SequenceError, match="shard"):
     train_dataset(memory_seqs, cfg, seed=3, shard_index=2, shard_count=2)
 
 
@@ -248,21 +249,21 @@ def test_homography_mixing(memory_seqs):
 
   cfg1 = dataclasses.replace(CFG, homography_prob=1.0)
   ds = train_dataset(memory_seqs, cfg1, seed=0, shard_index=0, shard_count=1, homography_fn=bad)
-  with pytest.raises(SfmDataError, match="points_src"):
+  with pytest.raises(SequenceError, match="points_src"):
     ds[0]
 
 
 def test_pipeline_input_errors(built, memory_seqs, tmp_path):
   root, _ = built
-  with pytest.raises(SfmDataError, match="no frame pair"):
+  with pytest.raises(SequenceError, match="no frame pair"):
     train_dataset(
       memory_seqs, PipelineConfig(adjacent_range=(40, 50)), shard_index=0, shard_count=1
     )
   make_sequence(tmp_path, "big", n_frames=3, height=96, width=128)
   other = load_sequence(tmp_path / "big")
-  with pytest.raises(SfmDataError, match="different frame sizes"):
+  with pytest.raises(SequenceError, match="different frame sizes"):
     train_dataset(memory_seqs + [other], CFG, shard_index=0, shard_count=1)
-  with pytest.raises(SfmDataError, match="sfm_pairs"):
+  with pytest.raises(SequenceError, match="sfm_pairs"):
     load_tfds_sequences(root / "out", "train", config_name="nope")
 
 
