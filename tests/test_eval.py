@@ -152,6 +152,17 @@ def test_pck_on_frames_only_says_it_needs_a_reconstruction(seq, tmp_path):
   assert not (tmp_path / "out" / "results.json").exists()
 
 
+def test_eval_cli_bad_variant_or_key_is_one_line(tmp_path):
+  for args, text in (
+    (["--config=" + str(ROOT / "configs" / "eval.py") + ":sfm,fast"], "variant 'fast'"),
+    (["--config.sfm.windw=3"], 'Did you mean "window"'),
+  ):
+    r = _eval_cli(*args, f"--workdir={tmp_path / 'out'}")
+    err = [line for line in r.stderr.splitlines() if line.strip()]
+    assert r.returncode == 2 and len(err) == 1 and err[0].startswith("error: "), r.stderr[-2000:]
+    assert text in err[0]
+
+
 def test_evaluate_is_the_cli_as_a_library_call(seq, tmp_path):
   """evaluate(config, workdir) writes results.json and returns what it holds; its config comes
   from the package (configs/eval.py is a thin copy) and names the SfM settings by conf."""
