@@ -1,7 +1,7 @@
 """PyTorch reference implementations used only to time the authors' approach on this machine.
 
 Written from the architecture description in
-`shared/testdata/original_parity/README.md` (no original code): a lightweight
+`tests/data/original_parity/README.md` (no original code): a lightweight
 FC-DenseNet in NCHW, the soft-thresholded response + relative response loss in both
 directions, and dense matching that materialises the full `(N, H*W)` response.
 """

@@ -3,8 +3,8 @@
 `match_dense` matches one source frame into up to `pair_batch_size` targets per call of
 the batched matcher. With the demo's settings (20 frames at 128x160, 2-px grid, pairs up
 to 3 frames apart, both directions) a frame has 3 to 6 targets, so a fixed batch of 4
-matched a third more pairs than there are (padding); since session 20 a shorter last
-batch is padded only to the next power of two (`ddl_jax.sfm.dense.batch_bucket`), and the
+matched a third more pairs than there are (padding); a shorter last
+batch is now padded only to the next power of two (`ddl_jax.sfm.dense.batch_bucket`), and the
 default batch is 2, the fastest setting here.
 
 Each setting runs in its own subprocess (compilation included, as in a real run) on the

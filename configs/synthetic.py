@@ -13,10 +13,10 @@ Variants as in configs/default.py (quick, natural, loss=NAME), plus:
            12 training sequences of 40 frames, batch 2, 64 correspondences per pair
            (more supervision per step than the paper's 10, since steps are expensive here).
            Launch command and timing: see README ("The shipped model").
-  gpu128   one accelerator run of a few minutes (experiments/device_train.sh, which stops it
-           by a time budget): the shipped model's 128x160 frames and pairs at most 6 frames
-           apart, 48 training sequences of 40 frames rendered by 16 processes, batch 8, 64
-           correspondences per pair, checkpoints every 500 steps.
+  gpu128   a longer run for an accelerator, fine-tuning the shipped model: its 128x160 frames
+           and pairs at most 6 frames apart, 48 training sequences of 40 frames rendered by 16
+           processes, batch 8, 64 correspondences per pair, checkpoints every 500 steps:
+             python train.py --config=configs/synthetic.py:gpu128 --workdir=runs/gpu128
 """
 
 import os
@@ -58,7 +58,8 @@ def get_config(arg: str | None = None):
     )
   if "gpu128" in tokens:
     tokens.remove("gpu128")
-    c.num_steps = 1_000_000  # stopped by the run's time budget; the latest checkpoint is used
+    c.num_steps = 20_000
+    c.init_from = "pretrained"
     c.log_every = 100
     c.eval_every = 1_000
     c.checkpoint_every = 500

@@ -99,7 +99,7 @@ def synthetic_dirs(config, workdir: Path) -> tuple[list[Path], list[Path]]:
   workers = int(sc.get("workers", 1) or 1)
   import jax
 
-  # (is_initialized first: a single process, e.g. experiments/render_synthetic.py, then never starts
+  # (is_initialized first: a single process that only renders data then never starts
   # a JAX backend here)
   if jax.distributed.is_initialized() and jax.process_count() > 1:
     # several hosts: process 0 renders, the others wait (a shared file system then has each

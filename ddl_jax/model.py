@@ -1,7 +1,7 @@
 """The lightweight FC-DenseNet descriptor network of Liu et al. (CVPR 2020).
 
 Layout follows the authors' PyTorch implementation exactly (see
-`shared/testdata/original_parity/README.md`), in NHWC:
+`tests/data/original_parity/README.md`), in NHWC:
 
 * DenseLayer: BatchNorm -> ReLU -> 3x3 conv producing `growth_rate` channels.
 * DenseBlock: each layer sees the running concatenation `[input, new_0, ...]`;
@@ -321,7 +321,7 @@ def describe(
   four and re-normalises: 4x the compute. The network's stride-2 pooling makes its
   descriptors depend on the pixel parity, which biases dense matches from a 2-px grid
   of source points by a fraction of a pixel; the average has no parity dependence
-  (docs/acceptance.md: "A pixel-parity bias, and shift-averaged descriptors").
+  (docs/results.md, "Known limitations").
 
   Args:
     model: an `FCDenseNet`.

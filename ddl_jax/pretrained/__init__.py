@@ -35,7 +35,7 @@ def info(name: str = "default", directory=None) -> dict:
   """The metadata (model config, training command, steps, time, machine) of a shipped model.
 
   `directory`: read `NAME.json` from there instead of the package (a model written by
-  `save_pretrained(..., directory=...)`, e.g. by `experiments/device_train.sh`).
+  `save_pretrained(..., directory=...)`, e.g. by `experiments/ship_model.py --out_dir DIR`).
   """
   return checkpoints.msgpack_info(_file(name, directory))
 
