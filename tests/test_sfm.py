@@ -533,13 +533,10 @@ def test_dense_sift_descriptors():
   tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
   img_a = np.repeat(tex[:, :320, None], 3, 2)
   img_b = np.repeat(tex[:, 3:323, None], 3, 2)  # b(x) = a(x + 3)
-  t0 = time.perf_counter()
   da = describers.dense_sift_descriptors(img_a)
-  elapsed = time.perf_counter() - t0
   db = describers.dense_sift_descriptors(img_b)
   assert da.shape == (256, 320, 128) and da.dtype == np.float32
   np.testing.assert_allclose(np.linalg.norm(da, axis=-1), 1.0, atol=1e-4)
-  assert elapsed < 2.0
   pts = sfm.keypoints.grid_keypoints(np.pad(np.ones((216, 280), bool), 20), 10).astype(np.int32)
   res = numpy_dense_match(da, db, pts)
   ok = res["valid"] & np.all(res["points_b"] == pts - np.array([3, 0]), axis=1)

@@ -82,13 +82,31 @@ class KeypointConf:
 @dataclass(frozen=True)
 class PairConf:
   """Stage 2 (`make_pairs`): every pair of frames at most `window` apart; bidirectional:
-  each pair also reversed (the dense methods then match the later frame's points back)."""
+  each pair also reversed (the dense methods then match the later frame's points back).
+
+  keyframes (dense methods): also pair keyframes chosen from the images, so that slow
+  camera motion still gives pairs with parallax. A frame becomes a keyframe when the median
+  displacement of a probe grid (every `probe_step` px) matched from the last keyframe
+  reaches `keyframe_motion` (a fraction of the image diagonal), or when fewer than
+  `min_overlap` of the probe points still match (cycle-consistently); each keyframe is
+  paired with the next `keyframe_window` keyframes, and every other frame with the keyframes
+  before and after it (`pairs.keyframe_pairs`).
+  """
 
   window: int = 30
   bidirectional: bool = False
+  keyframes: bool = False
+  keyframe_motion: float = 0.03
+  keyframe_window: int = 2
+  min_overlap: float = 0.3
+  probe_step: int = 16
 
   def __post_init__(self):
     _check_int("pairs.window", self.window, 1)
+    _check_int("pairs.keyframe_window", self.keyframe_window, 1)
+    _check_int("pairs.probe_step", self.probe_step, 1)
+    _check(0 < self.keyframe_motion < 1, "pairs.keyframe_motion", self.keyframe_motion, "in (0, 1)")
+    _check(0 <= self.min_overlap < 1, "pairs.min_overlap", self.min_overlap, "in [0, 1)")
 
 
 @dataclass(frozen=True)

@@ -286,6 +286,27 @@ def _map_once(
   return models
 
 
+#: COLMAP's initial-pair thresholds, relaxed on each retry after a run that made no model:
+#: small camera motion (a slow camera, a distant scene) gives no pair with COLMAP's default
+#: 16 deg triangulation angle and 100 inliers
+_INIT_DEFAULTS = {"mapper.init_min_tri_angle": 16.0, "mapper.init_min_num_inliers": 100}
+
+
+def relaxed_init(attempt: int, options: dict | None = None) -> dict:
+  """Initial-pair options of mapping attempt `attempt` (0: COLMAP's defaults, {}): each
+  retry halves the minimum triangulation angle and inlier count, down to 2 deg and 25;
+  options the caller set in `options` are kept as they are."""
+  if attempt <= 0:
+    return {}
+  out = {
+    "mapper.init_min_tri_angle": max(2.0, _INIT_DEFAULTS["mapper.init_min_tri_angle"] / 2**attempt),
+    "mapper.init_min_num_inliers": max(
+      25, _INIT_DEFAULTS["mapper.init_min_num_inliers"] // 2**attempt
+    ),
+  }
+  return {k: v for k, v in out.items() if k not in (options or {})}
+
+
 def run_mapping(
   db_path,
   image_dir,
@@ -306,8 +327,9 @@ def run_mapping(
   The database must be verified (verify_database, or COLMAP's matchers). options:
   dotted-name overrides of IncrementalPipelineOptions (mapper="incremental") or
   GlobalPipelineOptions (mapper="global"). retries: when the mapper returns no model at
-  all (e.g. it finds no initial pair), run it again with seed+1, ..., seed+retries and
-  keep the first attempt that returns any model; attempts are never compared.
+  all (e.g. it finds no initial pair), run it again with seed+1, ..., seed+retries and a
+  relaxed initial pair (`relaxed_init`), and keep the first attempt that returns any model;
+  attempts are never compared. The stamp's `init_options` are the successful attempt's.
   OUT/mapping.done's stamp records `seed_used` and `attempts` (`mapping_info`). The progress
   bar counts the images registered in the model being built (incremental) or the one global
   run. COLMAP's output goes to `log_file` (default OUT/colmap.log) unless `verbose`. Skips when OUT/sparse's stamp
@@ -343,6 +365,7 @@ def run_mapping(
   for attempt in range(retries + 1):
     remove_output(out_dir / "models")  # no stale models of an earlier run or attempt
     (out_dir / "models").mkdir(parents=True, exist_ok=True)
+    init = relaxed_init(attempt, options) if mapper == "incremental" else {}
     models = _map_once(
       mapper,
       db_path,
@@ -351,7 +374,7 @@ def run_mapping(
       seed + attempt,
       num_threads,
       fix_intrinsics,
-      options,
+      {**(options or {}), **init} or None,
       num_images,
       verbose,
       progress,
@@ -361,10 +384,11 @@ def run_mapping(
       break
     if attempt < retries:
       logger.warning(
-        "mapping %s with seed %d produced no model: retrying with seed %d",
+        "mapping %s with seed %d produced no model: retrying with seed %d, %s",
         db_path,
         seed + attempt,
         seed + attempt + 1,
+        relaxed_init(attempt + 1, options) or "the same initialisation",
       )
   k, rec = largest_model(models)
   info = dict(
@@ -374,6 +398,7 @@ def run_mapping(
     points=0 if rec is None else rec.num_points3D(),
     seed_used=seed + attempt,
     attempts=attempt + 1,
+    init_options=init,
   )
   if rec is not None:
     best_dir.mkdir(parents=True, exist_ok=True)

@@ -45,7 +45,7 @@ from .mapping import (
   run_mapping,
   verify_database,
 )
-from .pairs import make_pairs
+from .pairs import make_pairs, pairs_info
 from .sift import colmap_sift_database, match_sift
 
 
@@ -154,12 +154,23 @@ def run_sfm(
     )
   else:
     kp = timed("keypoints", extract_keypoints, seq, out / "keypoints.h5", kc, **common)
-    pairs = timed("pairs", make_pairs, names, out / "pairs.txt", pc, overwrite=overwrite)
+    if method == "dense_sift" and describe_fn is None:
+      describe_fn = dense_sift_describe_fn()
+    pairs = timed(
+      "pairs",
+      make_pairs,
+      names,
+      out / "pairs.txt",
+      pc,
+      overwrite=overwrite,
+      seq_dir=seq,
+      describe_fn=describe_fn,
+      descriptor_tag=descriptor_tag,
+      progress=progress,
+    )
     if method == "sift":
       raw = timed("matching", match_sift, seq, kp, pairs, out / "sift_matches.h5", mc, **common)
     else:
-      if method == "dense_sift" and describe_fn is None:
-        describe_fn = dense_sift_describe_fn()
       raw = timed(
         "matching",
         match_dense,
@@ -209,7 +220,12 @@ def run_sfm(
     timings=timings,
     mapping_seed=info.get("seed_used", conf.seed),
     mapping_attempts=info.get("attempts", 1),
+    mapping_init=info.get("init_options", {}),
   )
+  if method != "colmap_sift":
+    keys = pairs_info(out / "pairs.txt").get("keyframes")
+    stats["keyframes"] = None if keys is None else len(keys)
+    stats["pairs"] = sum(1 for _ in (out / "pairs.txt").open())
   if export and rec is not None:
     stats["ply"] = str(export_ply(rec, out / "points.ply"))
     if overlay_image is None:
