@@ -1,33 +1,486 @@
-"""Coarse-to-fine cycle-consistent dense matching (an approximate, faster `dense_match`).
+"""Coarse-to-fine dense matching: a certified fast `dense_match`, and a pooled approximation.
 
-1. Both descriptor maps are average-pooled by `factor` (default 4, so 1/16 of the pixels)
-   and re-normalised to unit length.
-2. Each query's full-resolution descriptor is matched against the pooled map B
-   (blocked matrix product + arg-max, as in `dense_match`): the best coarse cell.
-3. The match is refined at full resolution: arg-max over a `(factor + 2 * radius)^2`
-   window of map B around the upsampled coarse cell (8x8 by default).
-4. The cycle check does the same backwards: the target's descriptor is matched to the
-   pooled map A, refined in a window of map A, and the query is kept when the round trip
-   lands strictly within `cycle_threshold` px.
+`fast_dense_match` gives exhaustive `ddl_jax.dense_match`'s answers (same arguments, same
+dict) with much less work. Its coarse level is a low-rank view of the descriptors, not a
+low-resolution one: pooled maps are a poor proxy for learned descriptors, which differ
+between neighbouring pixels (shipped model, 256x320, DoG queries: the 4x4 pooled cell
+holding the exhaustive arg-max ranks first for about half of the queries, and bounds from
+pooled cells leave hundreds of the 5120 cells in play). Per direction (A -> B for the
+target, B -> A for the cycle check) and query q:
 
-The matrix work is about `1 / factor^2` of `dense_match`'s (plus the small windows); the
-price is that a true match whose coarse cell does not win at 1/`factor` resolution is
-missed (or lands elsewhere), and ties are broken within the window, not over the map.
-`benchmarks/matching_options.py` measures both on a synthetic pair.
+1. Basis: `V (C, rank)`, orthonormal, the maps' main directions (top eigenvectors of the
+   Gram matrix of a pixel subsample of both). Every descriptor splits into `x_V = V^T x`
+   and a residual of norm `rho(x)`, so (Cauchy-Schwarz) for every q, b:
+   `q . b <= U(q, b) = q_V . b_V + rho(q) rho(b)`, a `rank + 1`-dimensional product.
+2. Coarse pass: U of q against every pixel, reduced to the maximum per `tile x tile`
+   square; the best `groups` squares are kept (the coarse candidates).
+3. Refinement: U of their pixels, and the exact response (all C channels) of the best
+   `pixels` of them; the best of those (lowest pixel index on ties) is the answer.
+4. Certificate: the answer's exact response beats the bound of every pixel not scored
+   (the next square's and the next pixel's bound) by a rounding margin (`_Plan.eps`);
+   then no other pixel can reach it, and it is the exhaustive arg-max.
+5. Fallback (`fallback=True`, default): queries whose search is not certified are searched
+   exhaustively, with `dense_match`'s blocked arithmetic.
+
+Each distinct query, and each distinct target for the cycle check, is searched once (video
+queries share targets). So every answer is exhaustive matching's, up to responses equal
+within float rounding (~1e-6), which two implementations may order differently; `score`
+may differ from `dense_match`'s in the last bits. The work is about `(rank + 1) / C` of
+`dense_match`'s products, plus the reductions and gathers and the uncertified share
+(`return_certified=True` reports it per query); `benchmarks/sfm_matching.py` measures
+time and agreement on synthetic sequences.
+
+`coarse_to_fine_match` is the earlier approximation (one candidate on a 1/`factor` pooled
+map, refined in a small window; not certified), kept for `benchmarks/matching_options.py`.
 """
 
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ddl_jax import matching, ops
+from ddl_jax.errors import DDLError
+from ddl_jax.losses import check_points
 
 _HI = jax.lax.Precision.HIGHEST
 DEFAULT_WINDOW_BYTES = 64 * 2**20  # gathered refinement windows per chunk (upper bound)
+_PRECISIONS = {
+  "highest": jax.lax.Precision.HIGHEST,
+  "high": jax.lax.Precision.HIGH,
+  "default": jax.lax.Precision.DEFAULT,
+}
+# Input rounding of one matrix-product pass per precision (float32 exact; bf16x3; one bf16 or
+# TF32 pass, the coarser of the two). `_EPS` adds accumulation rounding (see `_plan`).
+_INPUT_ROUNDING = {"highest": 0.0, "high": 2.0**-16, "default": 2.0**-8}
+_BASIS_SAMPLES = 8192  # pixels per map for the Gram matrix of the basis
+_OVERSAMPLE, _ITERATIONS = 8, 4  # subspace iteration for the basis
+_GROUP = 32  # pixels per group of the exhaustive two-level arg-max
+
+
+class _Plan(NamedTuple):
+  """Static configuration of one compiled search (hashable)."""
+
+  rank: int
+  groups: int
+  tile: int  # groups are tile x tile pixel squares
+  pixels: int
+  rows: int  # map rows per coarse step (a multiple of tile)
+  chunk: int
+  precision: str
+  eps: float  # rounding margin, relative to |q| max|b|
+
+
+# ----------------------------------------------------------------------------- certified search
+
+
+def _dot(x, y, precision):
+  return jnp.dot(x, y, precision=_PRECISIONS[precision], preferred_element_type=jnp.float32)
+
+
+def _top_k(x, k: int):
+  """`lax.top_k`, kept a TopK call: XLA:CPU turns a top-k whose outputs are sliced into a
+  sort of the whole rows (~50x slower here); the barrier hides the slices from it."""
+  return jax.lax.optimization_barrier(jax.lax.top_k(x, k))
+
+
+@functools.partial(jax.jit, static_argnames=("rank", "dtype"))
+def _basis_jit(desc_a, desc_b, rank, dtype):
+  """`(C, rank)` orthonormal basis of the maps' main directions, and a NaN flag.
+
+  The top eigenvectors of the Gram matrix of a pixel subsample of both maps, by subspace
+  iteration with `_OVERSAMPLE` extra vectors (a few small QRs: XLA:CPU's and, beside a
+  busy XLA, LAPACK's full eigen-solvers cost up to a second). Any orthonormal basis keeps
+  the bounds valid; a better one only tightens them.
+  """
+  c = desc_a.shape[-1]
+  xs = [d.reshape(-1, c).astype(dtype).astype(jnp.float32) for d in (desc_a, desc_b)]
+  gram = sum(
+    _dot(
+      x[:: max(1, x.shape[0] // _BASIS_SAMPLES)].T,
+      x[:: max(1, x.shape[0] // _BASIS_SAMPLES)],
+      "highest",
+    )
+    for x in xs
+  )
+  p = min(c, rank + _OVERSAMPLE)
+  v = jnp.linalg.qr(gram[:, jnp.argsort(-jnp.diag(gram))[:p]])[0]
+  for _ in range(_ITERATIONS):
+    v = jnp.linalg.qr(_dot(gram, v, "highest"))[0]
+  _, u = jnp.linalg.eigh(_dot(v.T, _dot(gram, v, "highest"), "highest"))
+  return _dot(v, u[:, ::-1][:, :rank], "highest"), ~jnp.all(jnp.isfinite(gram))
+
+
+@functools.partial(jax.jit, static_argnames=("precision", "dtype"))
+def _augment_jit(desc, basis, precision, dtype):
+  """`(H, W, C) -> (H W, rank + 1)`: coordinates in `basis (C, rank)` and the residual norm,
+  and a NaN flag."""
+  x = desc.reshape(-1, desc.shape[-1]).astype(dtype).astype(jnp.float32)
+  xv = _dot(x, basis, precision)
+  res = jnp.linalg.norm(x - _dot(xv, basis.T, "highest"), axis=-1, keepdims=True)
+  aug = jnp.concatenate([xv, res], axis=-1)
+  return aug, jnp.isnan(jnp.sum(aug))
+
+
+def _grid_index(y, x, rows: int, t: int, wp: int):
+  """Position of pixel (y, x) in the coarse grid: steps of `rows` map rows, each ordered
+  (offset in the tile, tile), so that a tile's maximum is a maximum of t^2 contiguous
+  vectors (XLA:CPU reduces the minor axis of a tile several times slower)."""
+  inner = (y % t * t + x % t) * (rows // t * (wp // t)) + y % rows // t * (wp // t) + x // t
+  return y // rows * (rows * wp) + inner
+
+
+def _coarse_grid(aug, h: int, w: int, rows: int, t: int):
+  """`(H W, D)` coarse map -> `(Hp Wp, D)` grid in `_grid_index` order (zero padding)."""
+  hp, wp = -(-h // rows) * rows, -(-w // t) * t
+  g = jnp.pad(aug.reshape(h, w, -1), ((0, hp - h), (0, wp - w), (0, 0)))
+  g = g.reshape(hp // rows, rows // t, t, wp // t, t, -1).transpose(0, 2, 4, 1, 3, 5)
+  return g.reshape(hp * wp, -1)
+
+
+def _search(q, q_aug, grid, full, h: int, w: int, plan: _Plan, tol):
+  """Certified arg-max over the `h x w` pixels of `full (H W, C)` for queries `q (Q, C)`.
+
+  `grid (Hp Wp, rank + 1)`: `full`'s coarse map from `_coarse_grid` (zero padding: a zero
+  row's bound, 0, only loosens its tile's bound). `tol (Q,)`:
+  the certificate's rounding margin. Returns the best scored pixel `(Q,)` int32, its exact
+  response `(Q,)` float32 and whether it is certified `(Q,)` bool.
+  """
+  t, k, m, nq = plan.tile, plan.groups, plan.pixels, q.shape[0]
+  wp = -(-w // t) * t
+  tx, ty = wp // t, grid.shape[0] // wp // t  # tiles per row, tile rows
+  per_step = plan.rows * wp
+
+  def body(_, step):
+    u = _dot(q_aug, jax.lax.dynamic_slice_in_dim(grid, step * per_step, per_step).T, plan.precision)
+    return None, jnp.max(u.reshape(nq, t * t, per_step // (t * t)), axis=1)
+
+  steps = jnp.arange(ty * t // plan.rows, dtype=jnp.int32)
+  gmax = jnp.moveaxis(jax.lax.scan(body, None, steps)[1], 0, 1).reshape(nq, ty, tx)
+  real = (jnp.arange(ty)[:, None] * t < h) & (jnp.arange(tx) * t < w)  # tiles with a pixel
+  gmax = jnp.where(real, gmax, -jnp.inf).reshape(nq, ty * tx)
+  k = min(k, ty * tx)
+  gv, gi = _top_k(gmax, min(k + 1, ty * tx))
+  thr = gv[:, k] if k < ty * tx else jnp.full(nq, -jnp.inf)
+  d = jnp.arange(t * t, dtype=jnp.int32)
+  y = (gi[:, :k, None] // tx * t + d // t).reshape(nq, k * t * t)
+  x = (gi[:, :k, None] % tx * t + d % t).reshape(nq, k * t * t)
+  pos = _grid_index(y, x, plan.rows, t, wp)
+  up = jnp.einsum("qd,qkd->qk", q_aug, grid[pos], precision=_PRECISIONS[plan.precision])
+  up = jnp.where((y < h) & (x < w), up, -jnp.inf)
+  m = min(m, k * t * t)
+  pv, pi = _top_k(up, min(m + 1, k * t * t))
+  if m < k * t * t:
+    thr = jnp.maximum(thr, pv[:, m])
+  px = jnp.take_along_axis(jnp.minimum(y, h - 1) * w + jnp.minimum(x, w - 1), pi[:, :m], axis=1)
+  s = jnp.einsum(
+    "qc,qmc->qm",
+    q,
+    full[px],
+    precision=_PRECISIONS[plan.precision],
+    preferred_element_type=jnp.float32,
+  )
+  s = jnp.where(pv[:, :m] > -jnp.inf, s, -jnp.inf)
+  best = jnp.max(s, axis=-1)
+  idx = jnp.min(jnp.where(s == best[:, None], px, h * w), axis=-1).astype(jnp.int32)
+  return idx, best, best > thr + tol
+
+
+@functools.partial(jax.jit, static_argnames=("plan", "dtype"))
+def _search_jit(src, src_aug, dst, dst_aug, idx, plan, dtype):
+  """Certified search of the pixels `idx (Np,)` of `src (H, W, C)` over all of `dst`.
+
+  `*_aug`: the maps' `(H W, rank + 1)` coarse versions. Returns `(Np,)` target, exact
+  response, certified."""
+  h, w, c = dst.shape
+  a, b = src.reshape(-1, c).astype(dtype), dst.reshape(-1, c).astype(dtype)
+  grid = _coarse_grid(dst_aug, h, w, plan.rows, plan.tile)
+  # rounding margin: proportional to |q| max|b| (a coarse row has its descriptor's norm)
+  tol = plan.eps * jnp.max(jnp.linalg.norm(dst_aug, axis=-1))
+
+  def one_chunk(ids):
+    qa = jnp.take(src_aug, ids, axis=0)
+    q = jnp.take(a, ids, axis=0)
+    return _search(q, qa, grid, b, h, w, plan, tol * jnp.linalg.norm(qa, axis=-1))
+
+  t, score, ok = jax.lax.map(one_chunk, idx.reshape(-1, plan.chunk))
+  return t.reshape(-1), score.reshape(-1), ok.reshape(-1)
+
+
+# ----------------------------------------------------------------------------- exhaustive fallback
+
+
+def _tile_argmax(s, offset):
+  """`(Q, P)` responses, P a multiple of `_GROUP` -> first arg-max + offset and max `(Q,)`."""
+  q, p = s.shape
+  grp = s.reshape(q, p // _GROUP, _GROUP)
+  gmax = jnp.max(grp, axis=-1)
+  k = jnp.argmax(gmax, axis=-1).astype(jnp.int32)
+  inner = jnp.take_along_axis(grp, k[:, None, None], axis=1)[:, 0]
+  j = jnp.argmax(inner, axis=-1).astype(jnp.int32)
+  return offset + k * _GROUP + j, jnp.take_along_axis(gmax, k[:, None], axis=1)[:, 0]
+
+
+def _pad_last(x, size: int):
+  """Pad rows to `size` with copies of the last row (they can only tie with it, and come later)."""
+  if size <= x.shape[0]:
+    return x
+  return jnp.concatenate([x, jnp.broadcast_to(x[-1:], (size - x.shape[0], x.shape[1]))], axis=0)
+
+
+def _argmax_rows(q, b, block: int, precision: str):
+  """First arg-max and max `(Q,)` over the rows of `b (HWp, C)` (HWp a multiple of `block`)."""
+
+  def body(acc, off):
+    tile = jax.lax.dynamic_slice_in_dim(b, off, block, axis=0)
+    i1, m1 = _tile_argmax(_dot(q, tile.T, precision), off)
+    take = m1 > acc[1]  # strict: the earlier tile keeps ties
+    return (jnp.where(take, i1, acc[0]), jnp.where(take, m1, acc[1])), None
+
+  init = (jnp.zeros(q.shape[0], jnp.int32), jnp.full(q.shape[0], -jnp.inf, jnp.float32))
+  offsets = jnp.arange(b.shape[0] // block, dtype=jnp.int32) * block
+  return jax.lax.scan(body, init, offsets)[0]
+
+
+@functools.partial(jax.jit, static_argnames=("chunk", "block", "precision", "compute_dtype"))
+def _exhaustive_jit(src, dst, idx, chunk, block, precision, compute_dtype):
+  """Arg-max over all of `dst (H, W, C)` of the rows `idx (Np,)` of `src`: `(Np,)` t, score,
+  with the arithmetic of `dense_match` (first maximal index)."""
+  c = src.shape[-1]
+  a = src.reshape(-1, c).astype(compute_dtype)
+  b = dst.reshape(-1, c).astype(compute_dtype)
+  b = _pad_last(b, -(-b.shape[0] // block) * block)
+
+  def one_chunk(ids):
+    return _argmax_rows(jnp.take(a, ids, axis=0), b, block, precision)
+
+  t, s = jax.lax.map(one_chunk, idx.reshape(-1, chunk))
+  return t.reshape(-1), s.reshape(-1)
+
+
+def _padded(idx: np.ndarray, chunk: int):
+  """Queries padded to `dense_match`'s buckets (few compiled shapes) -> array, chunk."""
+  padded, chunk = matching.query_bucket(len(idx), chunk)
+  return jnp.asarray(np.pad(idx, (0, padded - len(idx)))), chunk
+
+
+def _exhaustive(src, dst, idx: np.ndarray, cfg: dict):
+  """`(Np,)` arg-max and response over all of `dst` of the pixels `idx` of `src`."""
+  hw = int(np.prod(dst.shape[:2]))
+  chunk = cfg["chunk_size"] or matching.auto_chunk_size(
+    matching.pixel_block_size(hw, cfg["pixel_block"]), cfg["max_chunk_bytes"]
+  )
+  ids, chunk = _padded(idx, chunk)
+  block = matching.pixel_block_size(hw, cfg["pixel_block"], chunk)
+  t, s = _exhaustive_jit(src, dst, ids, chunk, block, cfg["precision"], cfg["dtype"])
+  return np.asarray(t)[: len(idx)], np.asarray(s)[: len(idx)]
+
+
+# ----------------------------------------------------------------------------- API
+
+
+def _prepare(desc_a, desc_b, points_a, batched: bool, fn: str):
+  """Check shapes; `(..., N)` int32 pixel indices of the rounded queries, H, W."""
+  nd, shape = (4, "(P, H, W, C)") if batched else (3, "(H, W, C)")
+  for name, d in (("desc_a", desc_a), ("desc_b", desc_b)):
+    if getattr(d, "ndim", None) != nd:
+      raise DDLError(f"{fn}: {name} must be {shape}, got shape {getattr(d, 'shape', None)}")
+  if desc_a.shape != desc_b.shape:
+    raise DDLError(f"{fn}: desc_a {desc_a.shape} and desc_b {desc_b.shape} differ in shape")
+  pts = np.asarray(points_a)
+  want = "(P, N, 2)" if batched else "(N, 2)"
+  if pts.ndim != nd - 1 or pts.shape[-1] != 2 or (batched and pts.shape[0] != desc_a.shape[0]):
+    raise DDLError(f"{fn}: points_a must be {want} (x, y) for maps {desc_a.shape}, got {pts.shape}")
+  h, w = desc_a.shape[-3:-1]
+  check_points(pts, h, w, "points_a")
+  p = np.rint(pts).astype(np.int64)
+  return (p[..., 0] + p[..., 1] * w).astype(np.int32), h, w
+
+
+def _make_plan(h: int, w: int, c: int, cfg: dict) -> _Plan:
+  """Checked options -> the static plan of the certified search."""
+  for name in ("rank", "groups", "tile", "pixels"):
+    if int(cfg[name]) != cfg[name] or cfg[name] < 1:
+      raise DDLError(f"fast_dense_match: {name} must be an integer >= 1, got {cfg[name]!r}")
+  if cfg["precision"] not in _PRECISIONS:
+    raise DDLError(
+      f"fast_dense_match: precision must be one of {sorted(_PRECISIONS)}, got {cfg['precision']!r}"
+    )
+  if cfg["chunk_size"] is not None and int(cfg["chunk_size"]) < 1:
+    raise DDLError(f"fast_dense_match: chunk_size must be >= 1, got {cfg['chunk_size']}")
+  rank, t, m = min(int(cfg["rank"]), c), int(cfg["tile"]), int(cfg["pixels"])
+  wp = -(-w // t) * t
+  # rows per coarse step: about `pixel_block` pixels (default 2048), whole tiles
+  rows = min(max(1, round((cfg["pixel_block"] or 2048) / wp / t)) * t, -(-h // t) * t)
+  tiles = -(-h // rows) * rows // t * (wp // t)
+  k = min(int(cfg["groups"]), tiles)
+  # per query: a coarse step, the tile maxima, the candidates' coarse and full descriptors
+  per_query = 8 * (rows * wp + tiles + k * t * t * (rank + 4) + m * (c + 2))
+  chunk = cfg["chunk_size"] or min(1024, max(1, cfg["max_chunk_bytes"] // per_query // 16) * 16)
+  eps = 8.0 * (c + rank + 2) * 2.0**-24 + 4.0 * _INPUT_ROUNDING[cfg["precision"]]
+  return _Plan(rank, k, t, m, rows, int(chunk), cfg["precision"], eps)
+
+
+def _finish(idx, t, r, score, w: int, cycle_threshold) -> dict:
+  """`dense_match`'s outputs (numpy) from 1D query, target and back-match indices."""
+  xa = np.stack([idx % w, idx // w], -1).astype(np.float32)
+  xr = np.stack([r % w, r // w], -1).astype(np.float32)
+  err = np.sqrt(np.sum(np.square(xr - xa), -1))
+  return {
+    "points_b": np.stack([t % w, t // w], -1).astype(np.int32),
+    "valid": err < np.float32(cycle_threshold),
+    "cycle_error": err.astype(np.float32),
+    "score": np.asarray(score, np.float32),
+    "points_a_back": xr.astype(np.int32),
+  }
+
+
+def _certified(src, src_aug, dst, dst_aug, idx: np.ndarray, plan: _Plan, cfg: dict):
+  """Targets `(Np,)` of the pixels `idx` of `src` in `dst`, responses, certified flags;
+  uncertified ones searched exhaustively when `cfg["fallback"]`."""
+  ids, chunk = _padded(idx, plan.chunk)
+  out = _search_jit(src, src_aug, dst, dst_aug, ids, plan._replace(chunk=chunk), cfg["dtype"])
+  t, score, ok = (np.array(v)[: len(idx)] for v in out)
+  bad = np.flatnonzero(~ok)
+  if cfg["fallback"] and bad.size:
+    t[bad], score[bad] = _exhaustive(src, dst, idx[bad], cfg)
+  return t, score, ok
+
+
+def _match_pair(desc_a, desc_b, idx: np.ndarray, w: int, cycle_threshold, cfg: dict) -> dict:
+  """One pair from checked inputs: `(N,)` query indices -> `dense_match`'s dict."""
+  plan = _make_plan(desc_a.shape[0], w, desc_a.shape[-1], cfg)
+  basis, nan = _basis_jit(desc_a, desc_b, plan.rank, cfg["dtype"])
+  (aug_a, nan_a), (aug_b, nan_b) = (
+    _augment_jit(d, basis, plan.precision, cfg["dtype"]) for d in (desc_a, desc_b)
+  )
+  if bool(nan) or bool(nan_a) or bool(nan_b):
+    raise DDLError("fast_dense_match: desc_a or desc_b contains NaN (check the model/variables)")
+  # each distinct query, and each distinct target for the cycle check, is searched once
+  uq, inv_q = np.unique(idx, return_inverse=True)
+  t, score, ok_f = _certified(desc_a, aug_a, desc_b, aug_b, uq, plan, cfg)
+  ut, inv_t = np.unique(t, return_inverse=True)
+  r, _, ok_b = _certified(desc_b, aug_b, desc_a, aug_a, ut, plan, cfg)
+  out = _finish(idx, t[inv_q], r[inv_t][inv_q], score[inv_q], w, cycle_threshold)
+  if cfg["return_certified"]:
+    out["certified"] = (ok_f & ok_b[inv_t])[inv_q]
+  return out
+
+
+def _match(desc_a, desc_b, points_a, cycle_threshold, cfg: dict, batched: bool) -> dict:
+  fn = "fast_dense_match_batched" if batched else "fast_dense_match"
+  idx, h, w = _prepare(desc_a, desc_b, points_a, batched, fn)
+  cfg = dict(cfg, dtype=jnp.dtype(cfg.pop("compute_dtype")))
+  if not batched:
+    if idx.size == 0:
+      return _empty(w, cycle_threshold, cfg["return_certified"], ())
+    return _match_pair(desc_a, desc_b, idx, w, cycle_threshold, cfg)
+  if idx.size == 0:
+    return _empty(w, cycle_threshold, cfg["return_certified"], idx.shape[:1])
+  outs = [
+    _match_pair(desc_a[p], desc_b[p], idx[p], w, cycle_threshold, cfg) for p in range(len(idx))
+  ]
+  return {k: np.stack([o[k] for o in outs]) for k in outs[0]}
+
+
+def _empty(w: int, cycle_threshold, certified: bool, lead: tuple) -> dict:
+  z = np.zeros((*lead, 0), np.int64)
+  out = _finish(z, z, z, z.astype(np.float32), w, cycle_threshold)
+  if certified:
+    out["certified"] = z.astype(bool)
+  return out
+
+
+def fast_dense_match(
+  desc_a,
+  desc_b,
+  points_a,
+  cycle_threshold: float = 3.0,
+  chunk_size: int | None = None,
+  max_chunk_bytes: int = matching.DEFAULT_MAX_CHUNK_BYTES,
+  compute_dtype="float32",
+  pixel_block: int | None = None,
+  rank: int = 24,
+  groups: int = 16,
+  tile: int = 4,
+  pixels: int = 64,
+  precision: str = "highest",
+  fallback: bool = True,
+  return_certified: bool = False,
+):
+  """`dense_match` with a certified coarse-to-fine search (module docs); same results.
+
+  Args:
+    desc_a, desc_b: `(H, W, C)` descriptor maps (unit norm, as from `describe`; any float
+      dtype, cast to `compute_dtype` inside).
+    points_a: `(N, 2)` query (x, y) pixel coordinates in A (rounded to the nearest pixel).
+    cycle_threshold: keep a query when the back-match lands strictly closer than this (px).
+    chunk_size: queries per chunk (default from `max_chunk_bytes`, at most 1024).
+    max_chunk_bytes: upper bound on one chunk's working memory (a coarse step's responses,
+      the square maxima, the gathered candidates).
+    compute_dtype: `"float32"` or `"bfloat16"` maps for the products (float32 accumulation).
+    pixel_block: about this many pixels per step of the coarse pass (whole rows of
+      squares, default 2048); the fallback's tile (see `dense_match`).
+    rank: dimensions of the coarse descriptors (at most C): more, tighter bounds and a
+      slower coarse pass.
+    groups: coarse candidates kept per query (squares of `tile x tile` pixels).
+    tile: side of the squares (px).
+    pixels: candidates scored with all C channels (the best bounds among the squares').
+    precision: `"highest"` (default, float32 products as `dense_match`), `"high"` or
+      `"default"` (faster on GPU/TPU; the certificate's margin grows with the rounding).
+    fallback: match uncertified queries exhaustively (default). False keeps the best
+      scored candidate for them (faster, not guaranteed; see `return_certified`).
+    return_certified: add `certified (N,)` bool: both searches of the query certified
+      (False: its result came from the exhaustive fallback, or is approximate).
+
+  Returns:
+    dict of numpy arrays as `dense_match`: `points_b (N, 2)` int32 (x, y) target in B,
+    `valid (N,)` bool, `cycle_error (N,)` float32 px, `score (N,)` float32 similarity at
+    the target, `points_a_back (N, 2)` int32 back-match in A. N = 0 gives empty arrays.
+
+  Memory: besides the maps and their `(H W, rank + 1)` coarse versions, O(chunk x
+  (pixel_block + H W / tile^2 + groups tile^2 rank + pixels C)), at most
+  `max_chunk_bytes`.
+  """
+  cfg = dict(locals())
+  for k in ("desc_a", "desc_b", "points_a", "cycle_threshold"):
+    cfg.pop(k)
+  return _match(desc_a, desc_b, points_a, cycle_threshold, cfg, batched=False)
+
+
+def fast_dense_match_batched(
+  desc_a,
+  desc_b,
+  points_a,
+  cycle_threshold: float = 3.0,
+  chunk_size: int | None = None,
+  max_chunk_bytes: int = matching.DEFAULT_MAX_CHUNK_BYTES,
+  compute_dtype="float32",
+  pixel_block: int | None = None,
+  rank: int = 24,
+  groups: int = 16,
+  tile: int = 4,
+  pixels: int = 64,
+  precision: str = "highest",
+  fallback: bool = True,
+  return_certified: bool = False,
+):
+  """`fast_dense_match` over P image pairs at once (vmapped), as `dense_match_batched`.
+
+  Shapes: `(P, H, W, C), (P, H, W, C), (P, N, 2) -> dict of (P, N, ...)`; options and
+  results as `fast_dense_match` (the fallback runs pair by pair).
+  """
+  cfg = dict(locals())
+  for k in ("desc_a", "desc_b", "points_a", "cycle_threshold"):
+    cfg.pop(k)
+  return _match(desc_a, desc_b, points_a, cycle_threshold, cfg, batched=True)
+
+
+# ----------------------------------------------------------------------------- pooled approximation
 
 
 def pool_descriptors(desc, factor: int):
@@ -37,72 +490,50 @@ def pool_descriptors(desc, factor: int):
   """
   h, w, c = desc.shape
   hc, wc = -(-h // factor), -(-w // factor)
-  ph, pw = hc * factor - h, wc * factor - w
-  x = desc.astype(jnp.float32)
-  if ph or pw:
-    # Zero padding adds nothing to the sums; divide by the true pixel counts.
-    x = jnp.pad(x, ((0, ph), (0, pw), (0, 0)))
-  s = x.reshape(hc, factor, wc, factor, c).sum(axis=(1, 3))
-  if ph or pw:
-    ones = jnp.pad(jnp.ones((h, w), jnp.float32), ((0, ph), (0, pw)))
-    s = s / ones.reshape(hc, factor, wc, factor).sum(axis=(1, 3))[..., None]
-  else:
-    s = s / float(factor * factor)
-  return ops.l2_normalize(s, axis=-1)
+  pad = ((0, hc * factor - h), (0, wc * factor - w))
+  s = jnp.pad(desc.astype(jnp.float32), pad + ((0, 0),)).reshape(hc, factor, wc, factor, c)
+  count = jnp.pad(jnp.ones((h, w), jnp.float32), pad).reshape(hc, factor, wc, factor)
+  return ops.l2_normalize(s.sum(axis=(1, 3)) / count.sum(axis=(1, 3))[..., None], axis=-1)
 
 
-def _window_side(n: int, factor: int, radius: int) -> int:
-  return min(n, factor + 2 * radius)
-
-
-def _locate(q, coarse, fine, factor: int, radius: int, pixel_block: int):
-  """Full-resolution match of queries `q (Q, C)`: coarse arg-max, then a window arg-max.
-
-  `coarse`: `(hc * wc, C)` pooled map (flattened), `fine`: `(H, W, C)` full map.
-  Returns 1D full-resolution indices `(Q,)`, scores `(Q,)` and a NaN flag.
-  """
+def _locate(q, coarse, fine, factor: int, radius: int, block: int):
+  """Queries `q (Q, C)`: arg-max over the pooled map `coarse (HcWc padded, C)`, then over a
+  full-resolution window of `fine (H, W, C)` around that cell. `(Q,)` indices, scores."""
   h, w, c = fine.shape
-  wc = -(-w // factor)
-  cell, _, nan = matching._best_match(q, coarse, pixel_block)
-  cy, cx = cell // wc, cell % wc
-  sh, sw = _window_side(h, factor, radius), _window_side(w, factor, radius)
-  y0 = jnp.clip(cy * factor - radius, 0, h - sh)
-  x0 = jnp.clip(cx * factor - radius, 0, w - sw)
+  cell, _ = _argmax_rows(q, coarse, block, "highest")
+  sh, sw = min(h, factor + 2 * radius), min(w, factor + 2 * radius)
+  y0 = jnp.clip(cell // -(-w // factor) * factor - radius, 0, h - sh)
+  x0 = jnp.clip(cell % -(-w // factor) * factor - radius, 0, w - sw)
   rows = fine.reshape(h, w * c)  # a window is `sh` contiguous row segments of `sw * c` values
 
   def window_scores(y, x, v):
     win = jax.lax.dynamic_slice(rows, (y, x * c), (sh, sw * c)).reshape(sh * sw, c)
-    return jnp.dot(win, v, precision=_HI, preferred_element_type=jnp.float32)
+    return _dot(win, v, "highest")
 
   s = jax.vmap(window_scores)(y0, x0, q)  # (Q, sh * sw)
   k = jnp.argmax(s, axis=-1).astype(jnp.int32)
-  score = jnp.take_along_axis(s, k[:, None], axis=1)[:, 0]
-  nan = nan | jnp.any(jnp.isnan(score))
-  return (y0 + k // sw) * w + (x0 + k % sw), score, nan
+  return (y0 + k // sw) * w + (x0 + k % sw), jnp.take_along_axis(s, k[:, None], axis=1)[:, 0]
 
 
-@functools.partial(
-  jax.jit, static_argnames=("factor", "radius", "chunk", "compute_dtype", "pixel_block")
-)
-def _c2f_jit(
-  desc_a, desc_b, idx_a, cycle_threshold, factor, radius, chunk, compute_dtype, pixel_block
-):
+@functools.partial(jax.jit, static_argnames=("factor", "radius", "chunk", "dtype", "block"))
+def _c2f_jit(desc_a, desc_b, idx_a, factor, radius, chunk, dtype, block):
   h, w, c = desc_a.shape
-  dt = compute_dtype
-  fa, fb = desc_a.astype(dt), desc_b.astype(dt)
-  ca = pool_descriptors(desc_a, factor).reshape(-1, c).astype(dt)
-  cb = pool_descriptors(desc_b, factor).reshape(-1, c).astype(dt)
+  fa, fb = desc_a.astype(dtype), desc_b.astype(dtype)
+  size = -(-(-(-h // factor) * -(-w // factor)) // block) * block
+  ca, cb = (
+    _pad_last(pool_descriptors(d, factor).reshape(-1, c).astype(dtype), size)
+    for d in (desc_a, desc_b)
+  )
   a_flat, b_flat = fa.reshape(h * w, c), fb.reshape(h * w, c)
 
   def one_chunk(idx):
-    t, score, nan_b = _locate(jnp.take(a_flat, idx, axis=0), cb, fb, factor, radius, pixel_block)
-    r, _, nan_a = _locate(jnp.take(b_flat, t, axis=0), ca, fa, factor, radius, pixel_block)
-    return t, r, score, nan_a | nan_b
+    t, score = _locate(jnp.take(a_flat, idx, axis=0), cb, fb, factor, radius, block)
+    r, _ = _locate(jnp.take(b_flat, t, axis=0), ca, fa, factor, radius, block)
+    return t, r, score
 
-  t, r, score, nan = jax.lax.map(one_chunk, idx_a.reshape(-1, chunk))
-  out = matching._finish(idx_a, t.reshape(-1), r.reshape(-1), score.reshape(-1), w, cycle_threshold)
-  out["has_nan"] = jnp.any(nan)
-  return out
+  t, r, score = jax.lax.map(one_chunk, idx_a.reshape(-1, chunk))
+  nan = jnp.isnan(jnp.sum(ca)) | jnp.isnan(jnp.sum(cb)) | jnp.any(jnp.isnan(score))
+  return t.reshape(-1), r.reshape(-1), score.reshape(-1), nan
 
 
 def coarse_to_fine_match(
@@ -116,77 +547,45 @@ def coarse_to_fine_match(
   compute_dtype="float32",
   pixel_block: int | None = None,
 ):
-  """Approximate `dense_match`: match at 1/`factor` resolution, refine at full resolution.
+  """Approximate `dense_match`: one match at 1/`factor` resolution, refined at full resolution.
 
-  Args:
-    desc_a, desc_b: `(H, W, C)` unit-norm descriptor maps.
-    points_a: `(N, 2)` query (x, y) pixel coordinates in A (nearest pixel).
-    cycle_threshold: keep a query when the back-match lands strictly closer than this (px).
-    factor: pooling factor of the coarse maps (4: 1/4 resolution in each direction).
-    radius: full-resolution margin around the upsampled coarse cell searched in the
-      refinement (default `factor // 2`: an 8x8 window for factor 4; larger radii were
-      not more accurate on the synthetic benchmark, only slower).
-    chunk_size: queries per chunk (default from the window memory, at most 1024).
-    compute_dtype: `"float32"` or `"bfloat16"` for the coarse products and the windows.
-    pixel_block: pixels per coarse response tile (see `dense_match`).
+  Both maps are average-pooled by `factor` (re-normalised); a query's best pooled cell is
+  refined by the arg-max over a `(factor + 2 radius)^2` window of the full map around it;
+  the cycle check does the same backwards. Not certified: a true match whose cell does
+  not win at the coarse level is missed (see `fast_dense_match` for the exact search).
 
-  Returns:
-    the same dict as `dense_match`: `points_b`, `valid`, `cycle_error`, `score`,
-    `points_a_back`.
+  Args: as `dense_match`, plus `factor` (pooling, default 4) and `radius` (window margin,
+  default `factor // 2`: 8x8 windows for factor 4). Returns `dense_match`'s dict.
   """
   factor = int(factor)
-  if factor < 1:
-    raise ValueError(f"factor must be >= 1, got {factor}")
   radius = max(1, factor // 2) if radius is None else int(radius)
-  if radius < 0:
-    raise ValueError(f"radius must be >= 0, got {radius}")
-  idx, h, w = matching._prepare(desc_a, desc_b, points_a, batched=False)
-  n = idx.shape[0]
+  if factor < 1 or radius < 0:
+    raise DDLError(f"coarse_to_fine_match: need factor >= 1, radius >= 0; got {factor}, {radius}")
+  idx, h, w = _prepare(desc_a, desc_b, points_a, False, "coarse_to_fine_match")
+  n = len(idx)
   if n == 0:
-    return matching._empty()
+    return _finish(idx, idx, idx, np.zeros(0, np.float32), w, cycle_threshold)
   c = desc_a.shape[-1]
-  hc, wc = -(-h // factor), -(-w // factor)
   if chunk_size is not None and int(chunk_size) < 1:
-    raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-  if chunk_size:
-    chunk = int(chunk_size)
-  else:
-    side = _window_side(h, factor, radius) * _window_side(w, factor, radius)
-    chunk = matching.auto_chunk_size(side * c, DEFAULT_WINDOW_BYTES)
+    raise DDLError(f"coarse_to_fine_match: chunk_size must be >= 1, got {chunk_size}")
+  side = min(h, factor + 2 * radius) * min(w, factor + 2 * radius)
+  chunk = int(chunk_size or matching.auto_chunk_size(side * c, DEFAULT_WINDOW_BYTES))
   padded, chunk = matching.query_bucket(n, chunk)
-  block = matching.pixel_block_size(hc * wc, pixel_block, chunk)
-  idx = np.pad(idx, (0, padded - n))
-  out = _c2f_jit(
-    desc_a,
-    desc_b,
-    jnp.asarray(idx),
-    jnp.float32(cycle_threshold),
-    factor=factor,
-    radius=radius,
-    chunk=chunk,
-    compute_dtype=jnp.dtype(compute_dtype),
-    pixel_block=block,
+  cells = -(-h // factor) * -(-w // factor)
+  block = matching.pixel_block_size(cells, pixel_block, chunk)
+  dtype = jnp.dtype(compute_dtype)
+  t, r, score, nan = _c2f_jit(
+    desc_a, desc_b, jnp.asarray(np.pad(idx, (0, padded - n))), factor, radius, chunk, dtype, block
   )
-  if bool(out.pop("has_nan")):
-    raise ValueError("coarse_to_fine_match: desc_a or desc_b contains NaN")
-  if padded == n:
-    return out
-  return {k: v[:n] for k, v in out.items()}
+  if bool(nan):
+    raise DDLError("coarse_to_fine_match: desc_a or desc_b contains NaN")
+  t, r, score = (np.asarray(v)[:n] for v in (t, r, score))
+  return _finish(idx, t, r, score, w, cycle_threshold)
 
 
-def coarse_to_fine_flops(
-  num_queries: int,
-  height: int,
-  width: int,
-  channels: int,
-  factor: int = 4,
-  radius: int | None = None,
-) -> float:
-  """Multiply-add work (as flops) of the coarse products and refinement windows."""
-  radius = max(1, factor // 2) if radius is None else radius
-  hc, wc = -(-height // factor), -(-width // factor)
-  win = _window_side(height, factor, radius) * _window_side(width, factor, radius)
-  return 2 * 2.0 * num_queries * channels * (hc * wc + win)
-
-
-__all__ = ["coarse_to_fine_match", "pool_descriptors", "coarse_to_fine_flops"]
+__all__ = [
+  "fast_dense_match",
+  "fast_dense_match_batched",
+  "coarse_to_fine_match",
+  "pool_descriptors",
+]
