@@ -25,7 +25,15 @@ COLMAP_SEQUENTIAL_OVERLAP = 10
 RUN_SFM_METHOD = {"ddl": "dense", "sift": "sift", "colmap_sift": "colmap_sift"}
 #: the eval options every method takes; the learned descriptor's own; the SIFT baselines' own
 _COMMON = ("window", "num_threads", "max_keypoints", "threshold_scale", "mapper", "mapping_retries")
-_DENSE = ("keypoints", "grid_step", "cycle_threshold", "subpixel", "bidirectional")
+_DENSE = (
+  "keypoints",
+  "grid_step",
+  "cycle_threshold",
+  "subpixel",
+  "bidirectional",
+  "keyframes",
+  "keyframe_motion",
+)
 _SIFT = ("colmap_preset",)
 
 
@@ -33,8 +41,8 @@ def sfm_options(name: str = "paper") -> dict:
   """The eval config's `sfm` options for the named conf (`ddl_jax.sfm.CONFS`).
 
   `window` is the SIFT baselines' pair window, `ddl_window` (> 0) the learned descriptor's
-  own when it differs; `keypoints`, `grid_step`, `cycle_threshold`, `subpixel` and
-  `bidirectional` apply to the learned descriptor; `max_keypoints` 0 is all of them.
+  own when it differs; `keypoints`, `grid_step`, `cycle_threshold`, `subpixel`,
+  `bidirectional`, `keyframes` and `keyframe_motion` apply to the learned descriptor; `max_keypoints` 0 is all of them.
   """
   dense, sift = SfMConf.named(name, "dense").flat(), SfMConf.named(name, "sift").flat()
   return dict(
@@ -49,6 +57,8 @@ def sfm_options(name: str = "paper") -> dict:
     threshold_scale=dense["threshold_scale"],
     ddl_window=0 if dense["window"] == sift["window"] else dense["window"],
     bidirectional=dense["bidirectional"],
+    keyframes=dense["keyframes"],
+    keyframe_motion=dense["keyframe_motion"],
     mapper=dense["mapper"],
     mapping_retries=dense["mapping_retries"],
   )
@@ -81,6 +91,8 @@ def method_conf(options: dict, method: str, seed: int = 0) -> SfMConf:
   if method == "ddl":
     flat["window"] = int(options["ddl_window"]) or flat["window"]
     flat["bidirectional"] = bool(flat["bidirectional"])
+    flat["keyframes"] = bool(flat["keyframes"])
+    flat["keyframe_motion"] = float(flat["keyframe_motion"])
   if method == "colmap_sift":
     flat.update(window=max(flat["window"], COLMAP_SEQUENTIAL_OVERLAP), threshold_scale="colmap")
   try:
