@@ -143,9 +143,9 @@ def render_planes_frame(scene: PlaneScene, K, pose, height: int, width: int):
   origin, dirs = _rays(K, pose, np.stack([xs.ravel(), ys.ravel()], 1).astype(float))
   depth = cast_rays(scene, origin, dirs)[0].reshape(height, width)
   ss = _SUPERSAMPLE
-  sub = (np.arange(ss) + 0.5) / ss - 0.5
+  off = 0.5 / ss - 0.5  # sub-sample centres of pixel 0: -0.25, 0.25 for ss = 2
   ys, xs = np.mgrid[0 : height * ss, 0 : width * ss] / ss
-  pix = np.stack([xs.ravel() + sub[0], ys.ravel() + sub[0]], 1)
+  pix = np.stack([xs.ravel() + off, ys.ravel() + off], 1)
   _, dirs = _rays(K, pose, pix)
   t, q = cast_rays(scene, origin, dirs)
   rad = np.zeros((len(pix), 3), np.float32)
