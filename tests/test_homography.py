@@ -126,6 +126,7 @@ def test_list_photos_excludes_reserved(tmp_path):
   ok_jpg = cv2.imencode(".jpg", img)[1].tobytes()
   reserved = [
     "graf1.png",
+    "motorcycle_left.png",
     "graf3.ppm",
     "aloeL.jpg",
     "aloeGT.png",

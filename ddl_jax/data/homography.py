@@ -24,7 +24,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-RESERVED_PREFIXES = ("graf", "aloe", "leuven")
+RESERVED_PREFIXES = ("graf", "aloe", "leuven", "motorcycle_")
 RESERVED_NAMES = frozenset({"h1to3p.xml", "building.jpg", "fruits.jpg"})
 PHOTO_SUFFIXES = frozenset(
   {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pnm", ".jp2"}
