@@ -1,34 +1,32 @@
 """Coarse-to-fine dense matching: a certified fast `dense_match`, and a pooled approximation.
 
 `fast_dense_match` gives exhaustive `ddl_jax.dense_match`'s answers (same arguments, same
-dict) with much less work. Its coarse level is a low-rank view of the descriptors, not a
-low-resolution one: pooled maps are a poor proxy for learned descriptors, which differ
-between neighbouring pixels (shipped model, 256x320, DoG queries: the 4x4 pooled cell
-holding the exhaustive arg-max ranks first for about half of the queries, and bounds from
-pooled cells leave hundreds of the 5120 cells in play). Per direction (A -> B for the
-target, B -> A for the cycle check) and query q:
+dict) with less work. Its coarse level is a low-rank view of the descriptors, not a
+low-resolution one: learned descriptors differ between neighbouring pixels, so pooled maps
+are a poor proxy (shipped model, 256x320, DoG queries: the pooled 4x4 cell holding the
+exhaustive arg-max ranks first for about half of the queries, and bounds over pooled cells
+leave hundreds of the 5120 cells in play). Per direction (A -> B for the target, B -> A
+for the cycle check) and query q:
 
-1. Basis: `V (C, rank)`, orthonormal, the maps' main directions (top eigenvectors of the
-   Gram matrix of a pixel subsample of both). Every descriptor splits into `x_V = V^T x`
-   and a residual of norm `rho(x)`, so (Cauchy-Schwarz) for every q, b:
-   `q . b <= U(q, b) = q_V . b_V + rho(q) rho(b)`, a `rank + 1`-dimensional product.
-2. Coarse pass: U of q against every pixel, reduced to the maximum per `tile x tile`
-   square; the best `groups` squares are kept (the coarse candidates).
-3. Refinement: U of their pixels, and the exact response (all C channels) of the best
-   `pixels` of them; the best of those (lowest pixel index on ties) is the answer.
-4. Certificate: the answer's exact response beats the bound of every pixel not scored
-   (the next square's and the next pixel's bound) by a rounding margin (`_Plan.eps`);
-   then no other pixel can reach it, and it is the exhaustive arg-max.
-5. Fallback (`fallback=True`, default): queries whose search is not certified are searched
-   exhaustively, with `dense_match`'s blocked arithmetic.
+1. Basis `V (C, rank)`, orthonormal: the maps' main directions (top eigenvectors of the
+   Gram matrix of a pixel subsample of both). A descriptor x splits into `V^T x` and a
+   residual of norm `rho(x)`, so (Cauchy-Schwarz) `q . b <= U(q, b) = (V^T q) . (V^T b) +
+   rho(q) rho(b)` for every q, b: a `rank + 1`-dimensional product.
+2. Coarse pass: U of q against every pixel, reduced to its maximum per `tile x tile`
+   square; the best `groups` squares are the candidates.
+3. Refinement: U of their pixels, then the exact response (all C channels) of the best
+   `pixels` of those; the best of these (lowest pixel index on ties) is the answer.
+4. Certificate: the answer beats the bound of every pixel not scored exactly (the next
+   square's and the next pixel's) by a rounding margin; then it is the exhaustive arg-max.
+5. Fallback (`fallback=True`): queries whose search is not certified are searched over the
+   whole map, with `dense_match`'s blocked arithmetic.
 
-Each distinct query, and each distinct target for the cycle check, is searched once (video
-queries share targets). So every answer is exhaustive matching's, up to responses equal
-within float rounding (~1e-6), which two implementations may order differently; `score`
-may differ from `dense_match`'s in the last bits. The work is about `(rank + 1) / C` of
-`dense_match`'s products, plus the reductions and gathers and the uncertified share
-(`return_certified=True` reports it per query); `benchmarks/sfm_matching.py` measures
-time and agreement on synthetic sequences.
+Each distinct query, and each distinct target for the cycle check, is searched once. So
+every answer is exhaustive matching's, up to responses equal within float rounding (~1e-6)
+that two implementations may order differently (and `score` may differ in the last bits).
+The work is about `(rank + 1) / C` of `dense_match`'s products plus the reductions, the
+candidates and the uncertified share (`return_certified=True`); `benchmarks/
+sfm_matching.py` measures time and agreement on synthetic sequences.
 
 `coarse_to_fine_match` is the earlier approximation (one candidate on a 1/`factor` pooled
 map, refined in a small window; not certified), kept for `benchmarks/matching_options.py`.
@@ -47,18 +45,17 @@ from ddl_jax import matching, ops
 from ddl_jax.errors import DDLError
 from ddl_jax.losses import check_points
 
-_HI = jax.lax.Precision.HIGHEST
-DEFAULT_WINDOW_BYTES = 64 * 2**20  # gathered refinement windows per chunk (upper bound)
+DEFAULT_WINDOW_BYTES = 64 * 2**20  # `coarse_to_fine_match`: refinement windows per chunk
 _PRECISIONS = {
   "highest": jax.lax.Precision.HIGHEST,
   "high": jax.lax.Precision.HIGH,
   "default": jax.lax.Precision.DEFAULT,
 }
-# Input rounding of one matrix-product pass per precision (float32 exact; bf16x3; one bf16 or
-# TF32 pass, the coarser of the two). `_EPS` adds accumulation rounding (see `_plan`).
+# Input rounding of one product pass (float32: none; bf16x3; one bf16 or TF32 pass)
 _INPUT_ROUNDING = {"highest": 0.0, "high": 2.0**-16, "default": 2.0**-8}
 _BASIS_SAMPLES = 8192  # pixels per map for the Gram matrix of the basis
-_OVERSAMPLE, _ITERATIONS = 8, 4  # subspace iteration for the basis
+_OVERSAMPLE, _ITERATIONS = 8, 4  # the basis' subspace iteration: extra vectors, steps
+_CHUNKS_PER_CALL = 4  # query chunks per compiled search call (few compiled shapes)
 _GROUP = 32  # pixels per group of the exhaustive two-level arg-max
 
 
@@ -67,15 +64,12 @@ class _Plan(NamedTuple):
 
   rank: int
   groups: int
-  tile: int  # groups are tile x tile pixel squares
+  tile: int  # the candidates are tile x tile squares
   pixels: int
   rows: int  # map rows per coarse step (a multiple of tile)
   chunk: int
   precision: str
-  eps: float  # rounding margin, relative to |q| max|b|
-
-
-# ----------------------------------------------------------------------------- certified search
+  eps: float  # rounding margin relative to |q| max|b|: 8 (C + rank) u + 4 input rounding
 
 
 def _dot(x, y, precision):
@@ -83,42 +77,39 @@ def _dot(x, y, precision):
 
 
 def _top_k(x, k: int):
-  """`lax.top_k`, kept a TopK call: XLA:CPU turns a top-k whose outputs are sliced into a
+  """`lax.top_k` kept a TopK call: XLA:CPU turns a top-k whose outputs are sliced into a
   sort of the whole rows (~50x slower here); the barrier hides the slices from it."""
   return jax.lax.optimization_barrier(jax.lax.top_k(x, k))
 
 
+# ----------------------------------------------------------------------------- certified search
+
+
 @functools.partial(jax.jit, static_argnames=("rank", "dtype"))
 def _basis_jit(desc_a, desc_b, rank, dtype):
-  """`(C, rank)` orthonormal basis of the maps' main directions, and a NaN flag.
+  """`(C, rank)` basis of both maps' main directions, its orthogonality error, a NaN flag.
 
-  The top eigenvectors of the Gram matrix of a pixel subsample of both maps, by subspace
-  iteration with `_OVERSAMPLE` extra vectors (a few small QRs: XLA:CPU's and, beside a
-  busy XLA, LAPACK's full eigen-solvers cost up to a second). Any orthonormal basis keeps
-  the bounds valid; a better one only tightens them.
+  Subspace iteration on the Gram matrix (small QRs: XLA:CPU's full eigen-solver, and
+  LAPACK's beside a busy XLA, take up to a second). Any orthonormal basis keeps the bounds
+  valid (a better one only tightens them); the orthogonality error widens the margin.
   """
   c = desc_a.shape[-1]
-  xs = [d.reshape(-1, c).astype(dtype).astype(jnp.float32) for d in (desc_a, desc_b)]
-  gram = sum(
-    _dot(
-      x[:: max(1, x.shape[0] // _BASIS_SAMPLES)].T,
-      x[:: max(1, x.shape[0] // _BASIS_SAMPLES)],
-      "highest",
-    )
-    for x in xs
-  )
-  p = min(c, rank + _OVERSAMPLE)
-  v = jnp.linalg.qr(gram[:, jnp.argsort(-jnp.diag(gram))[:p]])[0]
+  gram = 0.0
+  for d in (desc_a, desc_b):
+    x = d.reshape(-1, c)[:: max(1, d.size // c // _BASIS_SAMPLES)].astype(dtype)
+    gram = gram + _dot(x.T.astype(jnp.float32), x.astype(jnp.float32), "highest")
+  v = jnp.linalg.qr(gram[:, jnp.argsort(-jnp.diag(gram))[: min(c, rank + _OVERSAMPLE)]])[0]
   for _ in range(_ITERATIONS):
     v = jnp.linalg.qr(_dot(gram, v, "highest"))[0]
   _, u = jnp.linalg.eigh(_dot(v.T, _dot(gram, v, "highest"), "highest"))
-  return _dot(v, u[:, ::-1][:, :rank], "highest"), ~jnp.all(jnp.isfinite(gram))
+  basis = _dot(v, u[:, ::-1][:, :rank], "highest")
+  orth = jnp.max(jnp.abs(_dot(basis.T, basis, "highest") - jnp.eye(rank)))
+  return basis, orth, ~jnp.all(jnp.isfinite(gram))
 
 
 @functools.partial(jax.jit, static_argnames=("precision", "dtype"))
 def _augment_jit(desc, basis, precision, dtype):
-  """`(H, W, C) -> (H W, rank + 1)`: coordinates in `basis (C, rank)` and the residual norm,
-  and a NaN flag."""
+  """`(H, W, C) -> (H W, rank + 1)` coarse map (coordinates, residual norm), a NaN flag."""
   x = desc.reshape(-1, desc.shape[-1]).astype(dtype).astype(jnp.float32)
   xv = _dot(x, basis, precision)
   res = jnp.linalg.norm(x - _dot(xv, basis.T, "highest"), axis=-1, keepdims=True)
@@ -128,40 +119,30 @@ def _augment_jit(desc, basis, precision, dtype):
 
 def _grid_index(y, x, rows: int, t: int, wp: int):
   """Position of pixel (y, x) in the coarse grid: steps of `rows` map rows, each ordered
-  (offset in the tile, tile), so that a tile's maximum is a maximum of t^2 contiguous
-  vectors (XLA:CPU reduces the minor axis of a tile several times slower)."""
+  (offset in the square, square), so that a square's maximum is a maximum of t^2 contiguous
+  vectors (XLA:CPU reduces along the minor axis several times slower)."""
   inner = (y % t * t + x % t) * (rows // t * (wp // t)) + y % rows // t * (wp // t) + x // t
   return y // rows * (rows * wp) + inner
-
-
-def _coarse_grid(aug, h: int, w: int, rows: int, t: int):
-  """`(H W, D)` coarse map -> `(Hp Wp, D)` grid in `_grid_index` order (zero padding)."""
-  hp, wp = -(-h // rows) * rows, -(-w // t) * t
-  g = jnp.pad(aug.reshape(h, w, -1), ((0, hp - h), (0, wp - w), (0, 0)))
-  g = g.reshape(hp // rows, rows // t, t, wp // t, t, -1).transpose(0, 2, 4, 1, 3, 5)
-  return g.reshape(hp * wp, -1)
 
 
 def _search(q, q_aug, grid, full, h: int, w: int, plan: _Plan, tol):
   """Certified arg-max over the `h x w` pixels of `full (H W, C)` for queries `q (Q, C)`.
 
-  `grid (Hp Wp, rank + 1)`: `full`'s coarse map from `_coarse_grid` (zero padding: a zero
-  row's bound, 0, only loosens its tile's bound). `tol (Q,)`:
-  the certificate's rounding margin. Returns the best scored pixel `(Q,)` int32, its exact
-  response `(Q,)` float32 and whether it is certified `(Q,)` bool.
+  `grid (Hp Wp, rank + 1)`: `full`'s coarse map in `_grid_index` order, zero-padded (a zero
+  row's bound, 0, only loosens its square's). `tol (Q,)`: the rounding margin. Returns the
+  answer `(Q,)` int32, its exact response `(Q,)` float32 and whether it is certified.
   """
   t, k, m, nq = plan.tile, plan.groups, plan.pixels, q.shape[0]
   wp = -(-w // t) * t
-  tx, ty = wp // t, grid.shape[0] // wp // t  # tiles per row, tile rows
-  per_step = plan.rows * wp
+  tx, ty, step = wp // t, grid.shape[0] // wp // t, plan.rows * wp
 
-  def body(_, step):
-    u = _dot(q_aug, jax.lax.dynamic_slice_in_dim(grid, step * per_step, per_step).T, plan.precision)
-    return None, jnp.max(u.reshape(nq, t * t, per_step // (t * t)), axis=1)
+  def body(_, i):
+    u = _dot(q_aug, jax.lax.dynamic_slice_in_dim(grid, i * step, step).T, plan.precision)
+    return None, jnp.max(u.reshape(nq, t * t, step // (t * t)), axis=1)
 
-  steps = jnp.arange(ty * t // plan.rows, dtype=jnp.int32)
-  gmax = jnp.moveaxis(jax.lax.scan(body, None, steps)[1], 0, 1).reshape(nq, ty, tx)
-  real = (jnp.arange(ty)[:, None] * t < h) & (jnp.arange(tx) * t < w)  # tiles with a pixel
+  gmax = jax.lax.scan(body, None, jnp.arange(ty * t // plan.rows, dtype=jnp.int32))[1]
+  gmax = jnp.moveaxis(gmax, 0, 1).reshape(nq, ty, tx)
+  real = (jnp.arange(ty)[:, None] * t < h) & (jnp.arange(tx) * t < w)  # squares with a pixel
   gmax = jnp.where(real, gmax, -jnp.inf).reshape(nq, ty * tx)
   k = min(k, ty * tx)
   gv, gi = _top_k(gmax, min(k + 1, ty * tx))
@@ -177,12 +158,9 @@ def _search(q, q_aug, grid, full, h: int, w: int, plan: _Plan, tol):
   if m < k * t * t:
     thr = jnp.maximum(thr, pv[:, m])
   px = jnp.take_along_axis(jnp.minimum(y, h - 1) * w + jnp.minimum(x, w - 1), pi[:, :m], axis=1)
+  prec = _PRECISIONS[plan.precision]
   s = jnp.einsum(
-    "qc,qmc->qm",
-    q,
-    full[px],
-    precision=_PRECISIONS[plan.precision],
-    preferred_element_type=jnp.float32,
+    "qc,qmc->qm", q, full[px].astype(q.dtype), precision=prec, preferred_element_type=jnp.float32
   )
   s = jnp.where(pv[:, :m] > -jnp.inf, s, -jnp.inf)
   best = jnp.max(s, axis=-1)
@@ -191,38 +169,29 @@ def _search(q, q_aug, grid, full, h: int, w: int, plan: _Plan, tol):
 
 
 @functools.partial(jax.jit, static_argnames=("plan", "dtype"))
-def _search_jit(src, src_aug, dst, dst_aug, idx, plan, dtype):
-  """Certified search of the pixels `idx (Np,)` of `src (H, W, C)` over all of `dst`.
-
-  `*_aug`: the maps' `(H W, rank + 1)` coarse versions. Returns `(Np,)` target, exact
-  response, certified."""
+def _search_jit(src, src_aug, dst, dst_aug, idx, orth, plan, dtype):
+  """Certified search of the pixels `idx (Np,)` of `src (H, W, C)` over all of `dst`:
+  `(Np,)` answer, exact response, certified. `*_aug`: the coarse maps; `orth`: the basis'
+  orthogonality error."""
   h, w, c = dst.shape
-  a, b = src.reshape(-1, c).astype(dtype), dst.reshape(-1, c).astype(dtype)
-  grid = _coarse_grid(dst_aug, h, w, plan.rows, plan.tile)
-  # rounding margin: proportional to |q| max|b| (a coarse row has its descriptor's norm)
-  tol = plan.eps * jnp.max(jnp.linalg.norm(dst_aug, axis=-1))
+  t, rows = plan.tile, plan.rows
+  hp, wp = -(-h // rows) * rows, -(-w // t) * t
+  grid = jnp.pad(dst_aug.reshape(h, w, -1), ((0, hp - h), (0, wp - w), (0, 0)))
+  grid = grid.reshape(hp // rows, rows // t, t, wp // t, t, -1).transpose(0, 2, 4, 1, 3, 5)
+  grid = grid.reshape(hp * wp, -1)
+  # the margin is proportional to |q| max|b| (a coarse row has its descriptor's norm)
+  tol = (plan.eps + 4 * orth) * jnp.max(jnp.linalg.norm(dst_aug, axis=-1))
+  a, b = src.reshape(-1, c), dst.reshape(-1, c)  # cast after gathering: no copy of the maps
 
   def one_chunk(ids):
-    qa = jnp.take(src_aug, ids, axis=0)
-    q = jnp.take(a, ids, axis=0)
+    qa, q = jnp.take(src_aug, ids, axis=0), jnp.take(a, ids, axis=0).astype(dtype)
     return _search(q, qa, grid, b, h, w, plan, tol * jnp.linalg.norm(qa, axis=-1))
 
   t, score, ok = jax.lax.map(one_chunk, idx.reshape(-1, plan.chunk))
   return t.reshape(-1), score.reshape(-1), ok.reshape(-1)
 
 
-# ----------------------------------------------------------------------------- exhaustive fallback
-
-
-def _tile_argmax(s, offset):
-  """`(Q, P)` responses, P a multiple of `_GROUP` -> first arg-max + offset and max `(Q,)`."""
-  q, p = s.shape
-  grp = s.reshape(q, p // _GROUP, _GROUP)
-  gmax = jnp.max(grp, axis=-1)
-  k = jnp.argmax(gmax, axis=-1).astype(jnp.int32)
-  inner = jnp.take_along_axis(grp, k[:, None, None], axis=1)[:, 0]
-  j = jnp.argmax(inner, axis=-1).astype(jnp.int32)
-  return offset + k * _GROUP + j, jnp.take_along_axis(gmax, k[:, None], axis=1)[:, 0]
+# ----------------------------------------------------------------------------- exhaustive search
 
 
 def _pad_last(x, size: int):
@@ -233,49 +202,46 @@ def _pad_last(x, size: int):
 
 
 def _argmax_rows(q, b, block: int, precision: str):
-  """First arg-max and max `(Q,)` over the rows of `b (HWp, C)` (HWp a multiple of `block`)."""
+  """First arg-max and maximum `(Q,)` of `q b^T` over the rows of `b (HWp, C)` (whole blocks):
+  per block, the arg-max of the maxima of groups of `_GROUP`, then inside the winning group
+  (cheaper than XLA:CPU's arg-max reduction); blocks merged with a strict `>`."""
 
   def body(acc, off):
-    tile = jax.lax.dynamic_slice_in_dim(b, off, block, axis=0)
-    i1, m1 = _tile_argmax(_dot(q, tile.T, precision), off)
-    take = m1 > acc[1]  # strict: the earlier tile keeps ties
+    s = _dot(q, jax.lax.dynamic_slice_in_dim(b, off, block, axis=0).T, precision)
+    grp = s.reshape(s.shape[0], block // _GROUP, _GROUP)
+    gmax = jnp.max(grp, axis=-1)
+    g = jnp.argmax(gmax, axis=-1)
+    j = jnp.argmax(jnp.take_along_axis(grp, g[:, None, None], axis=1)[:, 0], axis=-1)
+    i1, m1 = (off + g * _GROUP + j).astype(jnp.int32), jnp.max(gmax, axis=-1)
+    take = m1 > acc[1]
     return (jnp.where(take, i1, acc[0]), jnp.where(take, m1, acc[1])), None
 
   init = (jnp.zeros(q.shape[0], jnp.int32), jnp.full(q.shape[0], -jnp.inf, jnp.float32))
-  offsets = jnp.arange(b.shape[0] // block, dtype=jnp.int32) * block
-  return jax.lax.scan(body, init, offsets)[0]
+  return jax.lax.scan(body, init, jnp.arange(b.shape[0] // block, dtype=jnp.int32) * block)[0]
 
 
-@functools.partial(jax.jit, static_argnames=("chunk", "block", "precision", "compute_dtype"))
-def _exhaustive_jit(src, dst, idx, chunk, block, precision, compute_dtype):
-  """Arg-max over all of `dst (H, W, C)` of the rows `idx (Np,)` of `src`: `(Np,)` t, score,
-  with the arithmetic of `dense_match` (first maximal index)."""
+@functools.partial(jax.jit, static_argnames=("chunk", "block", "precision", "dtype"))
+def _exhaustive_jit(src, dst, idx, chunk, block, precision, dtype):
+  """`dense_match`'s search of the pixels `idx (Np,)` of `src` over all of `dst`: `(Np,)`."""
   c = src.shape[-1]
-  a = src.reshape(-1, c).astype(compute_dtype)
-  b = dst.reshape(-1, c).astype(compute_dtype)
+  a = src.reshape(-1, c).astype(dtype)
+  b = dst.reshape(-1, c).astype(dtype)
   b = _pad_last(b, -(-b.shape[0] // block) * block)
-
-  def one_chunk(ids):
-    return _argmax_rows(jnp.take(a, ids, axis=0), b, block, precision)
-
-  t, s = jax.lax.map(one_chunk, idx.reshape(-1, chunk))
-  return t.reshape(-1), s.reshape(-1)
-
-
-def _padded(idx: np.ndarray, chunk: int):
-  """Queries padded to `dense_match`'s buckets (few compiled shapes) -> array, chunk."""
-  padded, chunk = matching.query_bucket(len(idx), chunk)
-  return jnp.asarray(np.pad(idx, (0, padded - len(idx)))), chunk
+  out = jax.lax.map(lambda i: _argmax_rows(jnp.take(a, i, axis=0), b, block, precision), idx)
+  return out[0].reshape(-1), out[1].reshape(-1)
 
 
 def _exhaustive(src, dst, idx: np.ndarray, cfg: dict):
-  """`(Np,)` arg-max and response over all of `dst` of the pixels `idx` of `src`."""
+  """Host side of `_exhaustive_jit`: queries padded to a power of two (few compiled shapes)."""
   hw = int(np.prod(dst.shape[:2]))
   chunk = cfg["chunk_size"] or matching.auto_chunk_size(
     matching.pixel_block_size(hw, cfg["pixel_block"]), cfg["max_chunk_bytes"]
   )
-  ids, chunk = _padded(idx, chunk)
+  n = max(16, 1 << (len(idx) - 1).bit_length())
+  chunk = min(chunk, n)
+  n = -(-n // chunk) * chunk
   block = matching.pixel_block_size(hw, cfg["pixel_block"], chunk)
+  ids = jnp.asarray(np.pad(idx, (0, n - len(idx))).reshape(-1, chunk))
   t, s = _exhaustive_jit(src, dst, ids, chunk, block, cfg["precision"], cfg["dtype"])
   return np.asarray(t)[: len(idx)], np.asarray(s)[: len(idx)]
 
@@ -284,7 +250,7 @@ def _exhaustive(src, dst, idx: np.ndarray, cfg: dict):
 
 
 def _prepare(desc_a, desc_b, points_a, batched: bool, fn: str):
-  """Check shapes; `(..., N)` int32 pixel indices of the rounded queries, H, W."""
+  """Checked shapes -> `(..., N)` int32 pixel indices of the rounded queries, H, W."""
   nd, shape = (4, "(P, H, W, C)") if batched else (3, "(H, W, C)")
   for name, d in (("desc_a", desc_a), ("desc_b", desc_b)):
     if getattr(d, "ndim", None) != nd:
@@ -307,26 +273,43 @@ def _make_plan(h: int, w: int, c: int, cfg: dict) -> _Plan:
     if int(cfg[name]) != cfg[name] or cfg[name] < 1:
       raise DDLError(f"fast_dense_match: {name} must be an integer >= 1, got {cfg[name]!r}")
   if cfg["precision"] not in _PRECISIONS:
-    raise DDLError(
-      f"fast_dense_match: precision must be one of {sorted(_PRECISIONS)}, got {cfg['precision']!r}"
-    )
+    raise DDLError(f"fast_dense_match: precision must be one of {sorted(_PRECISIONS)}")
   if cfg["chunk_size"] is not None and int(cfg["chunk_size"]) < 1:
     raise DDLError(f"fast_dense_match: chunk_size must be >= 1, got {cfg['chunk_size']}")
   rank, t, m = min(int(cfg["rank"]), c), int(cfg["tile"]), int(cfg["pixels"])
   wp = -(-w // t) * t
-  # rows per coarse step: about `pixel_block` pixels (default 2048), whole tiles
   rows = min(max(1, round((cfg["pixel_block"] or 2048) / wp / t)) * t, -(-h // t) * t)
-  tiles = -(-h // rows) * rows // t * (wp // t)
-  k = min(int(cfg["groups"]), tiles)
-  # per query: a coarse step, the tile maxima, the candidates' coarse and full descriptors
-  per_query = 8 * (rows * wp + tiles + k * t * t * (rank + 4) + m * (c + 2))
-  chunk = cfg["chunk_size"] or min(1024, max(1, cfg["max_chunk_bytes"] // per_query // 16) * 16)
+  squares = -(-h // rows) * rows // t * (wp // t)
+  k = min(int(cfg["groups"]), squares)
+  # per query: a coarse step, the square maxima, the candidates (coarse, then full)
+  per_query = 8 * (rows * wp + squares + k * t * t * (rank + 4) + m * (c + 2))
+  chunk = cfg["chunk_size"] or 1 << int(np.log2(max(16, cfg["max_chunk_bytes"] // per_query)))
   eps = 8.0 * (c + rank + 2) * 2.0**-24 + 4.0 * _INPUT_ROUNDING[cfg["precision"]]
-  return _Plan(rank, k, t, m, rows, int(chunk), cfg["precision"], eps)
+  return _Plan(rank, k, t, m, rows, int(min(chunk, 1024)), cfg["precision"], eps)
+
+
+def _certified(src, src_aug, dst, dst_aug, idx: np.ndarray, orth, plan: _Plan, cfg: dict):
+  """`(Np,)` answers for the pixels `idx` of `src` in `dst`, responses, certified flags;
+  the uncertified ones searched exhaustively when `cfg["fallback"]`. Calls of at most
+  `_CHUNKS_PER_CALL` chunks (the last one padded to whole chunks or a small bucket)."""
+  outs = []
+  for s in range(0, len(idx), _CHUNKS_PER_CALL * plan.chunk):
+    part = idx[s : s + _CHUNKS_PER_CALL * plan.chunk]
+    n, chunk = matching.query_bucket(len(part), plan.chunk)
+    ids = jnp.asarray(np.pad(part, (0, n - len(part))))
+    out = _search_jit(
+      src, src_aug, dst, dst_aug, ids, orth, plan._replace(chunk=chunk), cfg["dtype"]
+    )
+    outs.append([np.asarray(v)[: len(part)] for v in out])
+  t, score, ok = (np.concatenate(v) for v in zip(*outs))
+  bad = np.flatnonzero(~ok)
+  if cfg["fallback"] and bad.size:
+    t[bad], score[bad] = _exhaustive(src, dst, idx[bad], cfg)
+  return t, score, ok
 
 
 def _finish(idx, t, r, score, w: int, cycle_threshold) -> dict:
-  """`dense_match`'s outputs (numpy) from 1D query, target and back-match indices."""
+  """`dense_match`'s outputs (numpy) from query, target and back-match pixel indices."""
   xa = np.stack([idx % w, idx // w], -1).astype(np.float32)
   xr = np.stack([r % w, r // w], -1).astype(np.float32)
   err = np.sqrt(np.sum(np.square(xr - xa), -1))
@@ -339,22 +322,13 @@ def _finish(idx, t, r, score, w: int, cycle_threshold) -> dict:
   }
 
 
-def _certified(src, src_aug, dst, dst_aug, idx: np.ndarray, plan: _Plan, cfg: dict):
-  """Targets `(Np,)` of the pixels `idx` of `src` in `dst`, responses, certified flags;
-  uncertified ones searched exhaustively when `cfg["fallback"]`."""
-  ids, chunk = _padded(idx, plan.chunk)
-  out = _search_jit(src, src_aug, dst, dst_aug, ids, plan._replace(chunk=chunk), cfg["dtype"])
-  t, score, ok = (np.array(v)[: len(idx)] for v in out)
-  bad = np.flatnonzero(~ok)
-  if cfg["fallback"] and bad.size:
-    t[bad], score[bad] = _exhaustive(src, dst, idx[bad], cfg)
-  return t, score, ok
-
-
 def _match_pair(desc_a, desc_b, idx: np.ndarray, w: int, cycle_threshold, cfg: dict) -> dict:
-  """One pair from checked inputs: `(N,)` query indices -> `dense_match`'s dict."""
+  """One pair, checked inputs: `(N,)` query pixel indices -> `dense_match`'s dict."""
+  if idx.size == 0:
+    out = _finish(idx, idx, idx, idx.astype(np.float32), w, cycle_threshold)
+    return {**out, "certified": idx.astype(bool)} if cfg["return_certified"] else out
   plan = _make_plan(desc_a.shape[0], w, desc_a.shape[-1], cfg)
-  basis, nan = _basis_jit(desc_a, desc_b, plan.rank, cfg["dtype"])
+  basis, orth, nan = _basis_jit(desc_a, desc_b, plan.rank, cfg["dtype"])
   (aug_a, nan_a), (aug_b, nan_b) = (
     _augment_jit(d, basis, plan.precision, cfg["dtype"]) for d in (desc_a, desc_b)
   )
@@ -362,36 +336,12 @@ def _match_pair(desc_a, desc_b, idx: np.ndarray, w: int, cycle_threshold, cfg: d
     raise DDLError("fast_dense_match: desc_a or desc_b contains NaN (check the model/variables)")
   # each distinct query, and each distinct target for the cycle check, is searched once
   uq, inv_q = np.unique(idx, return_inverse=True)
-  t, score, ok_f = _certified(desc_a, aug_a, desc_b, aug_b, uq, plan, cfg)
+  t, score, ok_f = _certified(desc_a, aug_a, desc_b, aug_b, uq, orth, plan, cfg)
   ut, inv_t = np.unique(t, return_inverse=True)
-  r, _, ok_b = _certified(desc_b, aug_b, desc_a, aug_a, ut, plan, cfg)
+  r, _, ok_b = _certified(desc_b, aug_b, desc_a, aug_a, ut, orth, plan, cfg)
   out = _finish(idx, t[inv_q], r[inv_t][inv_q], score[inv_q], w, cycle_threshold)
   if cfg["return_certified"]:
     out["certified"] = (ok_f & ok_b[inv_t])[inv_q]
-  return out
-
-
-def _match(desc_a, desc_b, points_a, cycle_threshold, cfg: dict, batched: bool) -> dict:
-  fn = "fast_dense_match_batched" if batched else "fast_dense_match"
-  idx, h, w = _prepare(desc_a, desc_b, points_a, batched, fn)
-  cfg = dict(cfg, dtype=jnp.dtype(cfg.pop("compute_dtype")))
-  if not batched:
-    if idx.size == 0:
-      return _empty(w, cycle_threshold, cfg["return_certified"], ())
-    return _match_pair(desc_a, desc_b, idx, w, cycle_threshold, cfg)
-  if idx.size == 0:
-    return _empty(w, cycle_threshold, cfg["return_certified"], idx.shape[:1])
-  outs = [
-    _match_pair(desc_a[p], desc_b[p], idx[p], w, cycle_threshold, cfg) for p in range(len(idx))
-  ]
-  return {k: np.stack([o[k] for o in outs]) for k in outs[0]}
-
-
-def _empty(w: int, cycle_threshold, certified: bool, lead: tuple) -> dict:
-  z = np.zeros((*lead, 0), np.int64)
-  out = _finish(z, z, z, z.astype(np.float32), w, cycle_threshold)
-  if certified:
-    out["certified"] = z.astype(bool)
   return out
 
 
@@ -412,44 +362,46 @@ def fast_dense_match(
   fallback: bool = True,
   return_certified: bool = False,
 ):
-  """`dense_match` with a certified coarse-to-fine search (module docs); same results.
+  """`dense_match` by a certified coarse-to-fine search (module docs): the same results.
 
   Args:
     desc_a, desc_b: `(H, W, C)` descriptor maps (unit norm, as from `describe`; any float
       dtype, cast to `compute_dtype` inside).
     points_a: `(N, 2)` query (x, y) pixel coordinates in A (rounded to the nearest pixel).
     cycle_threshold: keep a query when the back-match lands strictly closer than this (px).
-    chunk_size: queries per chunk (default from `max_chunk_bytes`, at most 1024).
-    max_chunk_bytes: upper bound on one chunk's working memory (a coarse step's responses,
-      the square maxima, the gathered candidates).
+    chunk_size: queries per chunk (default: a power of two, at most 1024, whose working
+      memory fits `max_chunk_bytes`).
+    max_chunk_bytes: bound on a chunk's working memory (a coarse step's responses, the
+      square maxima, the gathered candidates).
     compute_dtype: `"float32"` or `"bfloat16"` maps for the products (float32 accumulation).
-    pixel_block: about this many pixels per step of the coarse pass (whole rows of
-      squares, default 2048); the fallback's tile (see `dense_match`).
+    pixel_block: about this many pixels per coarse step (whole rows of squares; default
+      2048); the exhaustive fallback's tile (as `dense_match`'s).
     rank: dimensions of the coarse descriptors (at most C): more, tighter bounds and a
       slower coarse pass.
-    groups: coarse candidates kept per query (squares of `tile x tile` pixels).
+    groups: coarse candidates per query, squares of `tile x tile` pixels.
     tile: side of the squares (px).
-    pixels: candidates scored with all C channels (the best bounds among the squares').
-    precision: `"highest"` (default, float32 products as `dense_match`), `"high"` or
-      `"default"` (faster on GPU/TPU; the certificate's margin grows with the rounding).
-    fallback: match uncertified queries exhaustively (default). False keeps the best
-      scored candidate for them (faster, not guaranteed; see `return_certified`).
-    return_certified: add `certified (N,)` bool: both searches of the query certified
-      (False: its result came from the exhaustive fallback, or is approximate).
+    pixels: candidates scored with all C channels (the best bounds in the squares).
+    precision: matrix-product precision, `"highest"` (default: float32, as `dense_match`),
+      `"high"` or `"default"` (faster on GPU/TPU; the certificate's margin grows with
+      their rounding).
+    fallback: search uncertified queries exhaustively (default); False keeps their best
+      scored candidate (faster, not guaranteed).
+    return_certified: add `certified (N,)` bool: both of the query's searches certified
+      (else its answer came from the fallback, or is the unguaranteed candidate).
 
   Returns:
-    dict of numpy arrays as `dense_match`: `points_b (N, 2)` int32 (x, y) target in B,
-    `valid (N,)` bool, `cycle_error (N,)` float32 px, `score (N,)` float32 similarity at
-    the target, `points_a_back (N, 2)` int32 back-match in A. N = 0 gives empty arrays.
+    dict of numpy arrays as `dense_match`'s: `points_b (N, 2)` int32 (x, y) target in B,
+    `valid (N,)` bool, `cycle_error (N,)` float32 px, `score (N,)` float32 response at the
+    target, `points_a_back (N, 2)` int32 back-match in A. N = 0 gives empty arrays.
 
-  Memory: besides the maps and their `(H W, rank + 1)` coarse versions, O(chunk x
-  (pixel_block + H W / tile^2 + groups tile^2 rank + pixels C)), at most
-  `max_chunk_bytes`.
+  Memory: the maps, their `(H W, rank + 1)` coarse versions and O(chunk x (pixel_block +
+  H W / tile^2 + groups tile^2 rank + pixels C)) (at most `max_chunk_bytes`).
   """
-  cfg = dict(locals())
-  for k in ("desc_a", "desc_b", "points_a", "cycle_threshold"):
-    cfg.pop(k)
-  return _match(desc_a, desc_b, points_a, cycle_threshold, cfg, batched=False)
+  idx, _, w = _prepare(desc_a, desc_b, points_a, False, "fast_dense_match")
+  options = dict(rank=rank, groups=groups, tile=tile, pixels=pixels, precision=precision)
+  cfg = _config(chunk_size, max_chunk_bytes, compute_dtype, pixel_block, options)
+  cfg.update(fallback=bool(fallback), return_certified=bool(return_certified))
+  return _match_pair(desc_a, desc_b, idx, w, cycle_threshold, cfg)
 
 
 def fast_dense_match_batched(
@@ -461,23 +413,26 @@ def fast_dense_match_batched(
   max_chunk_bytes: int = matching.DEFAULT_MAX_CHUNK_BYTES,
   compute_dtype="float32",
   pixel_block: int | None = None,
-  rank: int = 24,
-  groups: int = 16,
-  tile: int = 4,
-  pixels: int = 64,
-  precision: str = "highest",
-  fallback: bool = True,
-  return_certified: bool = False,
+  **options,
 ):
-  """`fast_dense_match` over P image pairs at once (vmapped), as `dense_match_batched`.
+  """`fast_dense_match` of P pairs, as `dense_match_batched`: `(P, H, W, C), (P, H, W, C),
+  (P, N, 2) -> dict of (P, N, ...)`; `options`: `fast_dense_match`'s (`rank`, `groups`,
+  ...). The pairs are matched one after the other (the same results)."""
+  idx, _, w = _prepare(desc_a, desc_b, points_a, True, "fast_dense_match_batched")
+  cfg = _config(chunk_size, max_chunk_bytes, compute_dtype, pixel_block, options)
+  outs = [_match_pair(desc_a[p], desc_b[p], i, w, cycle_threshold, cfg) for p, i in enumerate(idx)]
+  return {k: np.stack([o[k] for o in outs]) for k in outs[0]}
 
-  Shapes: `(P, H, W, C), (P, H, W, C), (P, N, 2) -> dict of (P, N, ...)`; options and
-  results as `fast_dense_match` (the fallback runs pair by pair).
-  """
-  cfg = dict(locals())
-  for k in ("desc_a", "desc_b", "points_a", "cycle_threshold"):
-    cfg.pop(k)
-  return _match(desc_a, desc_b, points_a, cycle_threshold, cfg, batched=True)
+
+def _config(chunk_size, max_chunk_bytes, compute_dtype, pixel_block, options: dict) -> dict:
+  """The options with `fast_dense_match`'s defaults (unknown names are an error)."""
+  cfg = dict(rank=24, groups=16, tile=4, pixels=64, precision="highest", fallback=True)
+  cfg["return_certified"] = False
+  unknown = sorted(set(options) - set(cfg))
+  if unknown:
+    raise DDLError(f"fast_dense_match: unknown options {unknown} (known: {sorted(cfg)})")
+  cfg.update(options, chunk_size=chunk_size, max_chunk_bytes=max_chunk_bytes)
+  return dict(cfg, pixel_block=pixel_block, dtype=jnp.dtype(compute_dtype))
 
 
 # ----------------------------------------------------------------------------- pooled approximation
@@ -497,8 +452,8 @@ def pool_descriptors(desc, factor: int):
 
 
 def _locate(q, coarse, fine, factor: int, radius: int, block: int):
-  """Queries `q (Q, C)`: arg-max over the pooled map `coarse (HcWc padded, C)`, then over a
-  full-resolution window of `fine (H, W, C)` around that cell. `(Q,)` indices, scores."""
+  """Queries `q (Q, C)`: arg-max over the pooled map `coarse (cells, padded, C)`, then over
+  a window of `fine (H, W, C)` around that cell: `(Q,)` pixel indices, responses."""
   h, w, c = fine.shape
   cell, _ = _argmax_rows(q, coarse, block, "highest")
   sh, sw = min(h, factor + 2 * radius), min(w, factor + 2 * radius)
@@ -518,17 +473,16 @@ def _locate(q, coarse, fine, factor: int, radius: int, block: int):
 @functools.partial(jax.jit, static_argnames=("factor", "radius", "chunk", "dtype", "block"))
 def _c2f_jit(desc_a, desc_b, idx_a, factor, radius, chunk, dtype, block):
   h, w, c = desc_a.shape
-  fa, fb = desc_a.astype(dtype), desc_b.astype(dtype)
   size = -(-(-(-h // factor) * -(-w // factor)) // block) * block
   ca, cb = (
     _pad_last(pool_descriptors(d, factor).reshape(-1, c).astype(dtype), size)
     for d in (desc_a, desc_b)
   )
-  a_flat, b_flat = fa.reshape(h * w, c), fb.reshape(h * w, c)
+  fa, fb = desc_a.astype(dtype), desc_b.astype(dtype)
 
   def one_chunk(idx):
-    t, score = _locate(jnp.take(a_flat, idx, axis=0), cb, fb, factor, radius, block)
-    r, _ = _locate(jnp.take(b_flat, t, axis=0), ca, fa, factor, radius, block)
+    t, score = _locate(jnp.take(fa.reshape(-1, c), idx, axis=0), cb, fb, factor, radius, block)
+    r, _ = _locate(jnp.take(fb.reshape(-1, c), t, axis=0), ca, fa, factor, radius, block)
     return t, r, score
 
   t, r, score = jax.lax.map(one_chunk, idx_a.reshape(-1, chunk))
@@ -551,8 +505,8 @@ def coarse_to_fine_match(
 
   Both maps are average-pooled by `factor` (re-normalised); a query's best pooled cell is
   refined by the arg-max over a `(factor + 2 radius)^2` window of the full map around it;
-  the cycle check does the same backwards. Not certified: a true match whose cell does
-  not win at the coarse level is missed (see `fast_dense_match` for the exact search).
+  the cycle check does the same backwards. Not certified: a true match whose cell does not
+  win at the coarse level is missed (`fast_dense_match` is the exact search).
 
   Args: as `dense_match`, plus `factor` (pooling, default 4) and `radius` (window margin,
   default `factor // 2`: 8x8 windows for factor 4). Returns `dense_match`'s dict.
@@ -561,26 +515,23 @@ def coarse_to_fine_match(
   radius = max(1, factor // 2) if radius is None else int(radius)
   if factor < 1 or radius < 0:
     raise DDLError(f"coarse_to_fine_match: need factor >= 1, radius >= 0; got {factor}, {radius}")
+  if chunk_size is not None and int(chunk_size) < 1:
+    raise DDLError(f"coarse_to_fine_match: chunk_size must be >= 1, got {chunk_size}")
   idx, h, w = _prepare(desc_a, desc_b, points_a, False, "coarse_to_fine_match")
   n = len(idx)
   if n == 0:
     return _finish(idx, idx, idx, np.zeros(0, np.float32), w, cycle_threshold)
-  c = desc_a.shape[-1]
-  if chunk_size is not None and int(chunk_size) < 1:
-    raise DDLError(f"coarse_to_fine_match: chunk_size must be >= 1, got {chunk_size}")
   side = min(h, factor + 2 * radius) * min(w, factor + 2 * radius)
-  chunk = int(chunk_size or matching.auto_chunk_size(side * c, DEFAULT_WINDOW_BYTES))
+  chunk = int(chunk_size or matching.auto_chunk_size(side * desc_a.shape[-1], DEFAULT_WINDOW_BYTES))
   padded, chunk = matching.query_bucket(n, chunk)
-  cells = -(-h // factor) * -(-w // factor)
-  block = matching.pixel_block_size(cells, pixel_block, chunk)
-  dtype = jnp.dtype(compute_dtype)
+  block = matching.pixel_block_size(-(-h // factor) * -(-w // factor), pixel_block, chunk)
+  ids = jnp.asarray(np.pad(idx, (0, padded - n)))
   t, r, score, nan = _c2f_jit(
-    desc_a, desc_b, jnp.asarray(np.pad(idx, (0, padded - n))), factor, radius, chunk, dtype, block
+    desc_a, desc_b, ids, factor, radius, chunk, jnp.dtype(compute_dtype), block
   )
   if bool(nan):
     raise DDLError("coarse_to_fine_match: desc_a or desc_b contains NaN")
-  t, r, score = (np.asarray(v)[:n] for v in (t, r, score))
-  return _finish(idx, t, r, score, w, cycle_threshold)
+  return _finish(idx, *(np.asarray(v)[:n] for v in (t, r, score)), w, cycle_threshold)
 
 
 __all__ = [
