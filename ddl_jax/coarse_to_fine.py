@@ -46,11 +46,7 @@ from ddl_jax.errors import DDLError
 from ddl_jax.losses import check_points
 
 DEFAULT_WINDOW_BYTES = 64 * 2**20  # `coarse_to_fine_match`: refinement windows per chunk
-_PRECISIONS = {
-  "highest": jax.lax.Precision.HIGHEST,
-  "high": jax.lax.Precision.HIGH,
-  "default": jax.lax.Precision.DEFAULT,
-}
+_PRECISIONS = {k: getattr(jax.lax.Precision, k.upper()) for k in ("highest", "high", "default")}
 # Input rounding of one product pass (float32: none; bf16x3; one bf16 or TF32 pass)
 _INPUT_ROUNDING = {"highest": 0.0, "high": 2.0**-16, "default": 2.0**-8}
 _BASIS_SAMPLES = 8192  # pixels per map for the Gram matrix of the basis

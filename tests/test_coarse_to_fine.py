@@ -141,6 +141,8 @@ def test_bad_inputs_raise_clear_errors():
   for bad in (dict(rank=0), dict(groups=-1), dict(tile=1.5), dict(pixels=0)):
     with pytest.raises(DDLError, match=f"{next(iter(bad))} must be an integer >= 1"):
       f(a, b, pts, **bad)
+  with pytest.raises(DDLError, match=r"unknown options \['radius'\]"):
+    c2f.fast_dense_match_batched(a[None], b[None], pts[None], radius=2)
   with pytest.raises(DDLError, match="precision must be one of"):
     f(a, b, pts, precision="fast")
   with pytest.raises(DDLError, match="chunk_size"):
