@@ -35,6 +35,7 @@ map, refined in a small window; not certified), kept for `benchmarks/matching_op
 from __future__ import annotations
 
 import functools
+import inspect
 from typing import NamedTuple
 
 import jax
@@ -318,12 +319,13 @@ def _finish(idx, t, r, score, w: int, cycle_threshold) -> dict:
   }
 
 
-def _match_pair(desc_a, desc_b, idx: np.ndarray, w: int, cycle_threshold, cfg: dict) -> dict:
+def _match_pair(desc_a, desc_b, idx: np.ndarray, w: int, cfg: dict) -> dict:
   """One pair, checked inputs: `(N,)` query pixel indices -> `dense_match`'s dict."""
+  plan = _make_plan(desc_a.shape[0], w, desc_a.shape[-1], cfg)
+  cycle_threshold = cfg["cycle_threshold"]
   if idx.size == 0:
     out = _finish(idx, idx, idx, idx.astype(np.float32), w, cycle_threshold)
     return {**out, "certified": idx.astype(bool)} if cfg["return_certified"] else out
-  plan = _make_plan(desc_a.shape[0], w, desc_a.shape[-1], cfg)
   basis, orth, nan = _basis_jit(desc_a, desc_b, plan.rank, cfg["dtype"])
   (aug_a, nan_a), (aug_b, nan_b) = (
     _augment_jit(d, basis, plan.precision, cfg["dtype"]) for d in (desc_a, desc_b)
@@ -360,15 +362,14 @@ def fast_dense_match(
 ):
   """`dense_match` by a certified coarse-to-fine search (module docs): the same results.
 
-  Args:
+  Args (the first eight as `dense_match`'s):
     desc_a, desc_b: `(H, W, C)` descriptor maps (unit norm, as from `describe`; any float
       dtype, cast to `compute_dtype` inside).
     points_a: `(N, 2)` query (x, y) pixel coordinates in A (rounded to the nearest pixel).
     cycle_threshold: keep a query when the back-match lands strictly closer than this (px).
     chunk_size: queries per chunk (default: a power of two, at most 1024, whose working
-      memory fits `max_chunk_bytes`).
-    max_chunk_bytes: bound on a chunk's working memory (a coarse step's responses, the
-      square maxima, the gathered candidates).
+      memory fits `max_chunk_bytes`: a coarse step's bounds, the square maxima, the
+      gathered candidates).
     compute_dtype: `"float32"` or `"bfloat16"` maps for the products (float32 accumulation).
     pixel_block: about this many pixels per coarse step (whole rows of squares; default
       2048); the exhaustive fallback's tile (as `dense_match`'s).
@@ -377,7 +378,7 @@ def fast_dense_match(
     groups: coarse candidates per query, squares of `tile x tile` pixels.
     tile: side of the squares (px).
     pixels: candidates scored with all C channels (the best bounds in the squares).
-    precision: matrix-product precision, `"highest"` (default: float32, as `dense_match`),
+    precision: matrix-product precision: `"highest"` (default, float32 as `dense_match`),
       `"high"` or `"default"` (faster on GPU/TPU; the certificate's margin grows with
       their rounding).
     fallback: search uncertified queries exhaustively (default); False keeps their best
@@ -393,42 +394,30 @@ def fast_dense_match(
   Memory: the maps, their `(H W, rank + 1)` coarse versions and O(chunk x (pixel_block +
   H W / tile^2 + groups tile^2 rank + pixels C)) (at most `max_chunk_bytes`).
   """
+  cfg = {k: v for k, v in locals().items() if k not in ("desc_a", "desc_b", "points_a")}
   idx, _, w = _prepare(desc_a, desc_b, points_a, False, "fast_dense_match")
-  options = dict(rank=rank, groups=groups, tile=tile, pixels=pixels, precision=precision)
-  cfg = _config(chunk_size, max_chunk_bytes, compute_dtype, pixel_block, options)
-  cfg.update(fallback=bool(fallback), return_certified=bool(return_certified))
-  return _match_pair(desc_a, desc_b, idx, w, cycle_threshold, cfg)
+  return _match_pair(desc_a, desc_b, idx, w, _config(cfg))
 
 
-def fast_dense_match_batched(
-  desc_a,
-  desc_b,
-  points_a,
-  cycle_threshold: float = 3.0,
-  chunk_size: int | None = None,
-  max_chunk_bytes: int = matching.DEFAULT_MAX_CHUNK_BYTES,
-  compute_dtype="float32",
-  pixel_block: int | None = None,
-  **options,
-):
+def fast_dense_match_batched(desc_a, desc_b, points_a, cycle_threshold: float = 3.0, **options):
   """`fast_dense_match` of P pairs, as `dense_match_batched`: `(P, H, W, C), (P, H, W, C),
-  (P, N, 2) -> dict of (P, N, ...)`; `options`: `fast_dense_match`'s (`rank`, `groups`,
-  ...). The pairs are matched one after the other (the same results)."""
+  (P, N, 2) -> dict of (P, N, ...)`; `options`: `fast_dense_match`'s (`chunk_size`, ...,
+  `rank`, ...). The pairs are matched one after the other (the same results)."""
+  cfg = _config(dict(options, cycle_threshold=cycle_threshold))
   idx, _, w = _prepare(desc_a, desc_b, points_a, True, "fast_dense_match_batched")
-  cfg = _config(chunk_size, max_chunk_bytes, compute_dtype, pixel_block, options)
-  outs = [_match_pair(desc_a[p], desc_b[p], i, w, cycle_threshold, cfg) for p, i in enumerate(idx)]
+  outs = [_match_pair(desc_a[p], desc_b[p], i, w, cfg) for p, i in enumerate(idx)]
   return {k: np.stack([o[k] for o in outs]) for k in outs[0]}
 
 
-def _config(chunk_size, max_chunk_bytes, compute_dtype, pixel_block, options: dict) -> dict:
+def _config(options: dict) -> dict:
   """The options with `fast_dense_match`'s defaults (unknown names are an error)."""
-  cfg = dict(rank=24, groups=16, tile=4, pixels=64, precision="highest", fallback=True)
-  cfg["return_certified"] = False
+  params = inspect.signature(fast_dense_match).parameters.values()
+  cfg = {p.name: p.default for p in params if p.default is not inspect.Parameter.empty}
   unknown = sorted(set(options) - set(cfg))
   if unknown:
-    raise DDLError(f"fast_dense_match: unknown options {unknown} (known: {sorted(cfg)})")
-  cfg.update(options, chunk_size=chunk_size, max_chunk_bytes=max_chunk_bytes)
-  return dict(cfg, pixel_block=pixel_block, dtype=jnp.dtype(compute_dtype))
+    raise DDLError(f"fast_dense_match: unknown options {unknown} (known: {list(cfg)})")
+  cfg.update(options)
+  return dict(cfg, dtype=jnp.dtype(cfg.pop("compute_dtype")))
 
 
 # ----------------------------------------------------------------------------- pooled approximation

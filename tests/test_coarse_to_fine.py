@@ -107,8 +107,8 @@ def test_ties_go_to_the_lowest_index_and_odd_sizes():
 def test_batched_options_and_dtypes():
   pairs = [_smooth_pair(s) for s in (4, 5)]
   da, db, pts = (np.stack(v) for v in zip(*pairs))
-  ref = ddl_jax.dense_match_batched(da, db, pts)
-  out = c2f.fast_dense_match_batched(da, db, pts, chunk_size=64)
+  ref = ddl_jax.dense_match_batched(da, db, pts, cycle_threshold=2.0)
+  out = c2f.fast_dense_match_batched(da, db, pts, cycle_threshold=2.0, chunk_size=64)
   assert out["points_b"].shape == (2, 400, 2)
   _same(out, ref)
   # float16 maps (as stored by the SfM stage) and other precisions
