@@ -32,9 +32,9 @@ import _common as C  # noqa: E402
 #: named variants: RefineConf fields over its defaults
 VARIANTS = {
   "ka": {},
-  "ka single descriptor": {"patch": 1, "channels": None},
+  "ka bilinear": {"interpolation": "bilinear"},
+  "ka single descriptor": {"patch": 1, "channels": None, "interpolation": "bilinear"},
   "ka reference": {"strategy": "reference"},
-  "ka bicubic": {"interpolation": "bicubic"},
 }
 EVALUATION_SEEDS = set(range(5000, 5003)) | set(range(7000, 7005))
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ddl_jax.errors import ConfigError
-from ddl_jax.sfm.refine import RefineConf, adjust_keypoints, refine_keypoints
+from ddl_jax.sfm.refine import FeatureStore, RefineConf, adjust_keypoints, refine_keypoints
 
 H, W, C = 40, 48, 8
 
@@ -87,6 +87,42 @@ def test_one_edge_empty_input_and_unmatched_keypoints():
       np.testing.assert_array_equal(a, b)
 
 
+def test_chunks_and_feature_inputs_give_the_same_result():
+  shifts = np.array([(0.0, 0.0), (0.37, -0.61), (-0.78, 0.44)])
+  maps = smooth_maps(shifts).astype(np.float32)
+  p0 = _points(12).astype(np.float64)
+  kps = [np.rint(p0 + shifts[0] - s) for s in shifts]
+  matches = _chain(12, [0, 1, 2])
+  whole = adjust_keypoints(maps, kps, matches)
+  small = RefineConf(chunk_nodes=8, chunk_edges=8)  # two 3-node tracks per chunk
+  chunked = adjust_keypoints(list(maps), kps, matches, small)
+  called = adjust_keypoints(lambda i: maps[i], kps, matches, small)
+  assert whole.stats["chunks"] == 1 and chunked.stats["chunks"] == 6
+  for a, b, c in zip(whole.keypoints, chunked.keypoints, called.keypoints):
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    np.testing.assert_array_equal(b, c)
+  # a track larger than half a chunk is cut into pieces, each with its own fixed root
+  cut = adjust_keypoints(maps, kps, matches, RefineConf(chunk_nodes=4, chunk_edges=8))
+  assert cut.stats["tracks"] == 24 and cut.stats["edges"] == 12
+  assert adjust_keypoints(maps, [], np.zeros((0, 4), int)).keypoints == []
+  # maps kept as they come (any order), reduced to principal directions like an array's
+  pca = RefineConf(channels=4)
+  store = FeatureStore(3, pca)
+  for i in (2, 0, 1, 0):
+    store.add(i, maps[i])
+  assert store.maps().shape == (3, H, W, 4)
+  a = adjust_keypoints(store, kps, matches, pca).keypoints
+  b = adjust_keypoints(maps, kps, matches, pca).keypoints
+  for x, y in zip(a, b):
+    np.testing.assert_allclose(x, y, atol=1e-4)
+  with pytest.raises(ValueError, match="FeatureStore of other"):
+    adjust_keypoints(store, kps, matches)
+  half = FeatureStore(2)
+  half.add(0, maps[0])
+  with pytest.raises(ValueError, match=r"no map of images \[1\]"):
+    adjust_keypoints(half, kps[:2], matches[:12])
+
+
 def test_bad_input_gives_clear_errors():
   maps = np.zeros((2, H, W, C), np.float32)
   kps = [np.array([[3.0, 4.0]]), np.array([[5.0, 6.0]])]
@@ -109,7 +145,7 @@ def test_bad_input_gives_clear_errors():
       adjust_keypoints(*args)
   with pytest.raises(ValueError, match=r"scores must be \(1,\)"):
     adjust_keypoints(maps, kps, m, scores=[1.0, 2.0])
-  with pytest.raises(ValueError, match=r"features\[1\] has shape"):
+  with pytest.raises(ValueError, match=r"features\[1\] must be an \(H, W, C\) map like the first"):
     adjust_keypoints(lambda i: maps[i][: H - i], kps, m)
   for field, value in [("max_shift", 0), ("strategy", "x"), ("patch", 0), ("channels", 0.5)]:
     with pytest.raises(ConfigError, match=f"refine.{field} must be"):

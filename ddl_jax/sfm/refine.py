@@ -1,31 +1,25 @@
 """Featuremetric keypoint adjustment (the "KA" of pixel-perfect-sfm, Lindenberger, Sarlin et
-al., ICCV 2021) of matched keypoints, in JAX.
+al., ICCV 2021) of matched keypoints, in JAX: before mapping, every observation of a track moves
+(by at most `max_shift` px) so that the dense descriptors at the observations agree,
 
-Dense matches are integer arg-max targets. Before mapping, every observation of a track moves
-(at most `max_shift` px) so that the dense descriptors at the observations agree:
+    minimise  sum over matched edges (a, b) of  w_ab rho(|F_a(p_a) - F_b(p_b)|^2).
 
-    minimise  sum over matched edges (a, b) of  w_ab rho(|F_a(p_a) - F_b(p_b)|^2)
+F_n(p): the descriptor map of n's image (projected onto its `channels` principal directions)
+interpolated at the `patch` x `patch` points p + spacing (i, j), each sample re-normalised,
+scaled so |F| = 1; rho: a robust loss; w_ab: the match score. Tracks are the connected
+components of the match graph; each track's node of highest summed score (its root) stays
+fixed. strategy="reference" compares every observation with its root alone.
 
-F_n(p) is the feature of observation n at p: the descriptor map of its image interpolated
-(bilinear or bicubic) at the `patch` x `patch` points p + spacing (i, j) and each re-normalised
-(scaled by 1 / patch so |F| = 1); rho is a robust loss, w_ab the match score. The maps may be
-projected first onto their `channels` principal directions (fitted on the first maps). Tracks
-are the connected components of the match graph; each track's node of highest summed score
-(its "root") stays fixed. strategy="reference" pulls every observation towards its root alone.
-
-The optimiser is a jitted Levenberg-Marquardt with a damping and a step acceptance per track.
-The normal equations (a 2x2 block per node and per edge, assembled by segment sums) are solved
-by block-Jacobi preconditioned conjugate gradients, one system per track; each step is
-projected into the disc of radius `max_shift` around the start and into the image. Tracks are
-packed into chunks of `chunk_nodes` nodes and `chunk_edges` edges (one compiled program, peak
-working memory O(chunk_edges x patch^2 x channels) besides the maps).
-
-Conventions: (x, y) pixel coordinates, integers at pixel centres (the library's convention).
+Optimiser: jitted Levenberg-Marquardt, damping and step acceptance per track; the normal
+equations (2x2 blocks per node and per edge, segment sums) are solved by block-Jacobi
+preconditioned conjugate gradients per track; steps are projected into the disc of radius
+`max_shift` around the start and into the image. Tracks are packed into chunks of `chunk_nodes`
+nodes and `chunk_edges` edges (one compiled program; working memory O(chunk_edges x patch^2 x
+channels) besides the maps). Pixel coordinates (x, y), integers at pixel centres.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 from dataclasses import dataclass
@@ -41,6 +35,8 @@ _CHOICES = dict(
   interpolation=("bilinear", "bicubic"),
   dtype=("float32", "bfloat16", "float16"),
 )
+_POSITIVE = ("max_shift", "loss_scale", "spacing")
+_INTEGERS = dict(patch=1, iterations=0, cg_iterations=1, chunk_nodes=2, chunk_edges=2)
 _PCA_MAPS = 4  # the principal directions are fitted on the first maps
 
 
@@ -53,10 +49,10 @@ class RefineConf:
   ("cauchy": a^2 log(1 + s / a^2), "huber", "l2"; a = loss_scale); weight_by_score: the match
   scores weight the edges; patch, spacing: patch x patch samples `spacing` px apart per
   feature (1: the descriptor alone); channels: principal directions kept (None: all);
-  interpolation: "bilinear" or "bicubic" (Catmull-Rom); iterations: LM iterations;
+  interpolation: "bicubic" (Catmull-Rom) or "bilinear"; iterations: LM iterations;
   cg_iterations: conjugate-gradient iterations per step; damping: initial LM damping
-  (relative to the diagonal); dtype: the maps' dtype on the device (float32; bfloat16 or
-  float16 halve their memory, the arithmetic stays float32); chunk_nodes, chunk_edges.
+  (relative to the diagonal); dtype: the maps' dtype on the device (bfloat16 or float16
+  halve their memory; the arithmetic is float32); chunk_nodes, chunk_edges: per compiled chunk.
   """
 
   strategy: str = "edges"
@@ -67,46 +63,31 @@ class RefineConf:
   patch: int = 3
   spacing: float = 3.0
   channels: int | None = 16
-  interpolation: str = "bilinear"
-  iterations: int = 10
-  cg_iterations: int = 10
+  interpolation: str = "bicubic"
+  iterations: int = 6
+  cg_iterations: int = 5
   damping: float = 1e-3
   dtype: str = "float32"
   chunk_nodes: int = 2048
   chunk_edges: int = 4096
 
   def __post_init__(self):
-    def bad(name, what):
-      raise ConfigError(f"refine.{name} must be {what}, got {getattr(self, name)!r}")
-
-    for name, choices in _CHOICES.items():
-      if getattr(self, name) not in choices:
-        bad(name, f"one of {choices}")
-
     def number(v):
-      return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+      return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
 
     def integer(v, lowest):
       return isinstance(v, int) and not isinstance(v, bool) and v >= lowest
 
-    for name in ("max_shift", "loss_scale", "spacing"):
-      if not (number(getattr(self, name)) and getattr(self, name) > 0):
-        bad(name, "a number > 0")
-    if not (number(self.damping) and self.damping >= 0):
-      bad("damping", "a number >= 0")
-    for name, lowest in (("patch", 1), ("iterations", 0), ("cg_iterations", 1)):
-      if not integer(getattr(self, name), lowest):
-        bad(name, f"an integer >= {lowest}")
-    for name in ("chunk_nodes", "chunk_edges"):
-      if not integer(getattr(self, name), 2):
-        bad(name, "an integer >= 2")
-    if not (self.channels is None or integer(self.channels, 1)):
-      bad("channels", "None or an integer >= 1")
-    if not isinstance(self.weight_by_score, bool):
-      bad("weight_by_score", "True or False")
-
-  def replace(self, **changes) -> RefineConf:
-    return dataclasses.replace(self, **changes)
+    v = self.__dict__
+    rules = [(n, v[n] in c, f"one of {c}") for n, c in _CHOICES.items()]
+    rules += [(n, number(v[n]) and v[n] > 0, "a number > 0") for n in _POSITIVE]
+    rules += [(n, integer(v[n], low), f"an integer >= {low}") for n, low in _INTEGERS.items()]
+    rules += [("damping", number(self.damping) and self.damping >= 0, "a number >= 0")]
+    rules += [("channels", v["channels"] is None or integer(v["channels"], 1), "None or >= 1")]
+    rules += [("weight_by_score", isinstance(self.weight_by_score, bool), "True or False")]
+    for name, ok, what in rules:
+      if not ok:
+        raise ConfigError(f"refine.{name} must be {what}, got {v[name]!r}")
 
 
 class RefineResult(NamedTuple):
@@ -123,23 +104,20 @@ def _check_inputs(keypoints, matches, scores):
   """-> ([kps (K_n, 2) float64], matches (M, 4) int64, scores (M,) float64)."""
   if isinstance(keypoints, np.ndarray) or not isinstance(keypoints, Sequence):
     raise ValueError("keypoints must be a list of arrays (K_n, 2), one per image")
-  kps = []
-  for k, kp in enumerate(keypoints):
-    a = np.asarray(kp, np.float64)
+  kps = [np.asarray(kp, np.float64) for kp in keypoints]
+  for k, a in enumerate(kps):
     if a.ndim != 2 or a.shape[1] != 2:
       raise ValueError(f"keypoints[{k}] must be (K, 2) (x, y), got shape {a.shape}")
     if not np.all(np.isfinite(a)):
       raise ValueError(f"keypoints[{k}] contains NaN or Inf")
-    kps.append(a)
   m = np.asarray(matches)
   m = np.zeros((0, 4), np.int64) if m.size == 0 else m
   if m.ndim != 2 or m.shape[1] != 4 or not np.issubdtype(m.dtype, np.integer):
     raise ValueError(
-      f"matches must be (M, 4) integer rows (image_i, kp_i, image_j, kp_j), got shape "
-      f"{m.shape} dtype {m.dtype}"
+      "matches must be (M, 4) integer rows (image_i, kp_i, image_j, kp_j), "
+      f"got shape {m.shape} dtype {m.dtype}"
     )
-  m = m.astype(np.int64)
-  n, sizes = len(kps), np.array([len(a) for a in kps], np.int64)
+  m, n, sizes = m.astype(np.int64), len(kps), np.array([len(a) for a in kps], np.int64)
   for c in (0, 2):
     if ((m[:, c] < 0) | (m[:, c] >= n)).any():
       raise ValueError(f"matches: an image index is outside [0, {n}) (the keypoints' images)")
@@ -153,58 +131,92 @@ def _check_inputs(keypoints, matches, scores):
   return kps, m, s
 
 
-def _getter(features, n: int):
-  """i -> map i of features: (N, H, W, C), N maps (H, W, C) or a function i -> (H, W, C)."""
+class FeatureStore:
+  """The N images' maps as the refinement uses them, kept as they are computed (e.g. during
+  matching): `add(i, map (H, W, C))` in any order (returns the map; a repeated i is ignored);
+  `maps(needed)` -> (N, H, W, k) on the device in conf.dtype (zeros for images not needed).
+  k = conf.channels: the maps are projected onto the principal subspace (uncentred: the cost
+  compares dot products) of the first min(N, 4) maps added; else all C channels."""
+
+  def __init__(self, num_images: int, conf: RefineConf | None = None):
+    self.n, self.conf = int(num_images), RefineConf() if conf is None else conf
+    self.shape, self.basis, self._raw, self._maps = None, None, {}, {}
+
+  def add(self, i: int, f):
+    import jax.numpy as jnp
+
+    shape = tuple(getattr(f, "shape", ()))
+    if not 0 <= i < self.n:
+      raise ValueError(f"features: image {i} outside [0, {self.n})")
+    if len(shape) != 3 or min(shape) < 1 or shape != (self.shape or shape):
+      raise ValueError(f"features[{i}] must be an (H, W, C) map like the first, got {shape}")
+    self.shape = shape
+    if i not in self._raw and i not in self._maps:
+      self._raw[i] = jnp.asarray(f, jnp.float32)
+      self._reduce(len(self._raw) >= min(self.n, _PCA_MAPS))
+    return f
+
+  def _reduce(self, fit: bool):
+    import jax.numpy as jnp
+
+    c, k = self.shape[2], self.conf.channels
+    if k is not None and k < c and self.basis is None:
+      if not fit:
+        return
+      x = jnp.concatenate([m.reshape(-1, c)[::3] for m in self._raw.values()])
+      gram, q = np.asarray(x.T @ x, np.float64), np.random.default_rng(0).normal(size=(c, k))
+      for _ in range(30):  # subspace iteration (a LAPACK eigh is slow beside XLA's threads)
+        q = np.linalg.qr(gram @ q)[0]
+      self.basis = jnp.asarray(q, jnp.float32)
+    for j, m in self._raw.items():
+      self._maps[j] = (m if self.basis is None else m @ self.basis).astype(self.conf.dtype)
+    self._raw = {}
+
+  def maps(self, needed=None):
+    import jax.numpy as jnp
+
+    needed = set(range(self.n)) if needed is None else {int(i) for i in needed}
+    if self._raw:  # fewer maps than the fit waits for: fit on those
+      self._reduce(True)
+    missing = sorted(needed - set(self._maps))
+    if missing:
+      raise ValueError(f"features: no map of images {missing[:5]} (of {self.n})")
+    zero = jnp.zeros_like(next(iter(self._maps.values())))
+    return jnp.stack([self._maps.get(i, zero) for i in range(self.n)])
+
+
+def _maps(features, n: int, needed, conf: RefineConf):
+  """(N, H, W, k) device maps from features (`adjust_keypoints`): the needed images' read once
+  each, in order."""
+  if isinstance(features, FeatureStore):
+    if (features.n, features.conf.channels, features.conf.dtype) != (n, conf.channels, conf.dtype):
+      raise ValueError("features: a FeatureStore of other images, channels or dtype than conf's")
+    return features.maps(needed)
   if callable(features):
-    return features
-  elif getattr(features, "ndim", None) == 4 or isinstance(features, (list, tuple)):
+    get = features
+  elif hasattr(features, "__len__") and getattr(features, "ndim", 4) == 4:
     if len(features) != n:
       raise ValueError(f"features has {len(features)} maps for {n} keypoint arrays (images)")
-    return features.__getitem__
-  raise ValueError(
-    "features must be (N, H, W, C) maps, a list of (H, W, C) or a function i -> (H, W, C), "
-    f"got {type(features).__name__} of shape {getattr(features, 'shape', None)}"
-  )
-
-
-def _maps(get, n: int, conf: RefineConf):
-  """(N, H, W, k) device maps in conf.dtype from get(i) (each map fetched once, in order):
-  k = conf.channels principal directions of the first maps, or all C channels."""
-  import jax.numpy as jnp
-
-  raw, maps, shape, basis = [], [], None, None
-  for i in range(n):
-    f = get(i)
-    if shape is None:
-      shape = tuple(getattr(f, "shape", ()))
-      if len(shape) != 3 or min(shape) < 1:
-        raise ValueError(f"features[{i}] must be an (H, W, C) map, got shape {shape}")
-      reduce = conf.channels is not None and conf.channels < shape[2]
-    if tuple(getattr(f, "shape", ())) != shape:
-      raise ValueError(f"features[{i}] has shape {getattr(f, 'shape', None)}, features[0] {shape}")
-    raw.append(jnp.asarray(f, jnp.float32))
-    if reduce and basis is None:
-      if len(raw) < min(n, _PCA_MAPS):
-        continue
-      x = np.concatenate([np.asarray(m).reshape(-1, shape[2])[::3] for m in raw], 0)
-      _, vec = np.linalg.eigh(x.T.astype(np.float64) @ x)  # uncentred: the cost compares dots
-      basis = jnp.asarray(vec[:, ::-1][:, : conf.channels], jnp.float32)
-    maps += [(m @ basis if reduce else m).astype(conf.dtype) for m in raw]
-    raw = []
-  return jnp.stack(maps)
+    get = features.__getitem__
+  else:
+    raise ValueError(
+      "features must be (N, H, W, C) maps, a list of (H, W, C), a function i -> (H, W, C) or a "
+      f"FeatureStore, got {type(features).__name__} of shape {getattr(features, 'shape', None)}"
+    )
+  store = FeatureStore(n, conf)
+  for i in sorted(needed):
+    store.add(int(i), get(int(i)))
+  return store.maps(needed)
 
 
 # ----------------------------------------------------------------------------- graph
 
 
 def _graph(a: np.ndarray, b: np.ndarray, weight: np.ndarray, conf: RefineConf):
-  """Tracks, roots, edges and chunks of the match graph over global node ids a, b (E,).
-
-  Returns nodes (P,) the used ids, root (P,) bool, edges ea, eb into nodes with weights,
-  node_chunk (P,) and local_track (P,) (track ids within their chunk). A component with more
-  than chunk_nodes / 2 nodes is cut into pieces of that size (edges between them dropped);
-  a track keeps its chunk_edges best edges.
-  """
+  """Match graph over node ids a, b (E,) -> nodes (P,) used, root (P,) bool, edges ea, eb (into
+  nodes) and weights, node_chunk (P,), local_track (P,) (track ids within their chunk). A
+  component over chunk_nodes / 2 nodes is cut into pieces of that size (edges between them
+  dropped); a track keeps its chunk_edges best edges."""
   from scipy.sparse import coo_matrix
   from scipy.sparse.csgraph import connected_components
 
@@ -315,12 +327,10 @@ def _solve2(m, v):
   """m (P, 2, 2) x = v (P, 2), closed form."""
   import jax.numpy as jnp
 
-  det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
-  det = jnp.where(jnp.abs(det) > 1e-30, det, 1e-30)
-  x = jnp.stack(
-    [m[:, 1, 1] * v[:, 0] - m[:, 0, 1] * v[:, 1], m[:, 0, 0] * v[:, 1] - m[:, 1, 0] * v[:, 0]], -1
-  )
-  return x / det[:, None]
+  a, b, c, d = m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1]
+  det = a * d - b * c
+  det = jnp.where(jnp.abs(det) > 1e-30, det, 1e-30)[:, None]
+  return jnp.stack([d * v[:, 0] - b * v[:, 1], a * v[:, 1] - c * v[:, 0]], -1) / det
 
 
 def _lm_chunk(maps, img, xy0, free, track, ea, eb, ew, *, conf: RefineConf):
@@ -408,8 +418,9 @@ def adjust_keypoints(
 
   Args:
     features: the N images' descriptor maps: `(N, H, W, C)` (numpy or jax, any float dtype),
-      a list of N `(H, W, C)`, or a function `i -> (H, W, C)` (called once per image, in
-      order, e.g. `DescriptorCache.get`). Unit-norm descriptors, as from `ddl_jax.describe`.
+      a list of N `(H, W, C)`, a function `i -> (H, W, C)` (called once per image, in order,
+      e.g. `DescriptorCache.get`) or a `FeatureStore` filled with them (made with this conf's
+      channels and dtype). Unit-norm descriptors, as from `ddl_jax.describe`.
     keypoints: list of N arrays `(K_n, 2)` (x, y), integers at pixel centres.
     matches: `(M, 4)` integer rows `(image_i, kp_i, image_j, kp_j)`: the match graph.
     conf: `RefineConf` (default `RefineConf()`).
@@ -428,55 +439,44 @@ def adjust_keypoints(
   if not isinstance(conf, RefineConf):
     raise ConfigError(f"conf must be a RefineConf, got {type(conf).__name__}")
   kps, m, s = _check_inputs(keypoints, matches, scores)
-  get = _getter(features, len(kps))
-  out = [k.astype(np.float32) for k in kps]
-  stats = dict(nodes=0, edges=0, tracks=0, chunks=0, cost_before=0.0, cost_after=0.0)
-  stats.update(mean_shift=0.0, max_shift=0.0)
-  if not len(m):
-    return RefineResult(out, {**stats, "seconds": time.perf_counter() - t0})
   sizes = [len(k) for k in kps]
-  start = np.concatenate([[0], np.cumsum(sizes)])
+  start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+  xy = np.concatenate([np.zeros((0, 2))] + kps).astype(np.float32)
+  stats = dict(nodes=0, edges=0, tracks=0, chunks=0, cost_before=0.0, cost_after=0.0)
+  if not len(m):
+    stats.update(mean_shift=0.0, max_shift=0.0, seconds=time.perf_counter() - t0)
+    return RefineResult(np.split(xy, start[1:-1]) if kps else [], stats)
   a, b = start[m[:, 0]] + m[:, 1], start[m[:, 2]] + m[:, 3]
   _, first = np.unique(np.minimum(a, b) * start[-1] + np.maximum(a, b), return_index=True)
-  a, b, s = a[first], b[first], s[first]  # one edge per node pair (either direction)
-  nodes, root, ea, eb, ew, node_chunk, local_track = _graph(
-    a, b, s if conf.weight_by_score else np.ones_like(s), conf
-  )
-  maps = _maps(get, len(kps), conf)
+  w = s[first] if conf.weight_by_score else np.ones(len(first))  # one edge per node pair
+  nodes, root, ea, eb, ew, node_chunk, local_track = _graph(a[first], b[first], w, conf)
+  maps = _maps(features, len(kps), np.unique(m[:, [0, 2]]), conf)
   h, w = maps.shape[1:3]
-  xy = np.concatenate(out)
   bad = (xy < -0.5).any(1) | (xy[:, 0] > w - 0.5) | (xy[:, 1] > h - 0.5)
   if bad.any():
     k = int(np.searchsorted(start, np.flatnonzero(bad)[0], "right")) - 1
     raise ValueError(f"keypoints[{k}] has points outside the {w}x{h} maps")
   image = np.repeat(np.arange(len(kps)), sizes)
-  n_chunks = int(node_chunk.max()) + 1
+  n_chunks, edge_chunk = int(node_chunk.max()) + 1, node_chunk[ea]
   # chunk sizes: the conf's, or the next power of two of the largest chunk's if smaller
   cn = min(conf.chunk_nodes, 1 << int(np.bincount(node_chunk).max() - 1).bit_length())
-  ce = min(conf.chunk_edges, 1 << int(np.bincount(node_chunk[ea]).max() - 1).bit_length())
-  solve = _chunk_solver(conf)
-  n_order, e_order = (
-    np.argsort(node_chunk, kind="stable"),
-    np.argsort(node_chunk[ea], kind="stable"),
-  )
+  ce = min(conf.chunk_edges, 1 << int(np.bincount(edge_chunk).max() - 1).bit_length())
+  n_order, e_order = np.argsort(node_chunk, kind="stable"), np.argsort(edge_chunk, kind="stable")
   n_start = np.searchsorted(node_chunk[n_order], np.arange(n_chunks + 1))
-  e_start = np.searchsorted(node_chunk[ea][e_order], np.arange(n_chunks + 1))
-  local = np.zeros(len(nodes), np.int64)
-  pending = []
+  e_start = np.searchsorted(edge_chunk[e_order], np.arange(n_chunks + 1))
+
+  def pad(x, size, dtype, value=0):
+    width = [(0, size - len(x))] + [(0, 0)] * (x.ndim - 1)
+    return np.pad(x, width, constant_values=value).astype(dtype)
+
+  solve, local, pending = _chunk_solver(conf), np.zeros(len(nodes), np.int64), []
   for c in range(n_chunks):  # dispatched asynchronously, gathered below
     idx, e = n_order[n_start[c] : n_start[c + 1]], e_order[e_start[c] : e_start[c + 1]]
     local[idx] = np.arange(len(idx))
-    pn, pe = (0, cn - len(idx)), (0, ce - len(e))
-    args = (
-      np.pad(image[nodes[idx]], pn).astype(np.int32),
-      np.pad(xy[nodes[idx]], (pn, (0, 0))),
-      np.pad(~root[idx], pn),
-      np.pad(local_track[idx], pn, constant_values=cn - 1).astype(np.int32),
-      np.pad(local[ea[e]], pe).astype(np.int32),
-      np.pad(local[eb[e]], pe).astype(np.int32),
-      np.pad(ew[e], pe).astype(np.float32),
-    )
-    pending.append((nodes[idx], solve(maps, *args)))
+    i32, f32, ids = np.int32, np.float32, nodes[idx]
+    args = (pad(image[ids], cn, i32), pad(xy[ids], cn, f32), pad(~root[idx], cn, bool))
+    args += (pad(local_track[idx], cn, i32, cn - 1), pad(local[ea[e]], ce, i32))
+    pending.append((ids, solve(maps, *args, pad(local[eb[e]], ce, i32), pad(ew[e], ce, f32))))
   shift = []
   for ids, res in pending:
     new, c0, c1 = jax.device_get(res)
@@ -494,10 +494,5 @@ def adjust_keypoints(
 def refine_keypoints(
   features, keypoints: Sequence, matches, conf: RefineConf | None = None, scores=None
 ) -> list:
-  """Refined keypoints, a list of N `(K_n, 2)` float32 (the input's shapes).
-
-  features `(N, H, W, C)` descriptor maps (a list of `(H, W, C)` or a function i -> map),
-  keypoints a list of N `(K_n, 2)` (x, y), matches `(M, 4)` rows `(image_i, kp_i, image_j,
-  kp_j)`, scores `(M,)` or None. See `adjust_keypoints`.
-  """
+  """Refined keypoints: a list of N (K_n, 2) float32, the input's shapes (`adjust_keypoints`)."""
   return adjust_keypoints(features, keypoints, matches, conf, scores).keypoints
