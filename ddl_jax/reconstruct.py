@@ -1,7 +1,7 @@
 r"""Reconstruct a video (or a folder of frames) in one command: dense matches -> COLMAP model.
 
   python -m ddl_jax.reconstruct INPUT OUT [--model SPEC] [--every K] [--max-frames N]
-                                [--size HxW] [--mask auto|none|PATH] [-v]
+                                [--size HxW] [--mask auto|none|PATH] [--refine|--no-refine] [-v]
 
 INPUT: a video file OpenCV reads (mp4, avi, mov, ...) or a folder of frames. OUT gets:
 
@@ -185,6 +185,8 @@ def _sfm_conf(args):
     conf = conf.replace(keypoints=dict(grid_step=args.grid_step))
   if args.window is not None:
     conf = conf.replace(pairs=dict(window=args.window))
+  if args.refine is not None:
+    conf = conf.replace(refine=dict(enabled=args.refine))
   return conf
 
 
@@ -212,6 +214,13 @@ def main(argv=None) -> int:
   )
   p.add_argument(
     "--window", type=int, default=None, help="match frames at most this many apart (default 3)"
+  )
+  p.add_argument(
+    "--refine",
+    action=argparse.BooleanOptionalAction,
+    default=None,
+    help="featuremetric keypoint adjustment of the dense matches before mapping "
+    "(default: the video conf's)",
   )
   p.add_argument("-v", "--verbose", action="store_true", help="show COLMAP's messages")
   args = p.parse_args(argv)

@@ -33,6 +33,7 @@ _DENSE = (
   "bidirectional",
   "keyframes",
   "keyframe_motion",
+  "refine",
 )
 _SIFT = ("colmap_preset",)
 
@@ -42,7 +43,9 @@ def sfm_options(name: str = "paper") -> dict:
 
   `window` is the SIFT baselines' pair window, `ddl_window` (> 0) the learned descriptor's
   own when it differs; `keypoints`, `grid_step`, `cycle_threshold`, `subpixel`,
-  `bidirectional`, `keyframes` and `keyframe_motion` apply to the learned descriptor; `max_keypoints` 0 is all of them.
+  `bidirectional`, `keyframes`, `keyframe_motion` and `refine` (featuremetric keypoint
+  adjustment, `ddl_jax.sfm.refine`) apply to the learned descriptor; `max_keypoints` 0 is all
+  of them.
   """
   dense, sift = SfMConf.named(name, "dense").flat(), SfMConf.named(name, "sift").flat()
   return dict(
@@ -59,6 +62,7 @@ def sfm_options(name: str = "paper") -> dict:
     bidirectional=dense["bidirectional"],
     keyframes=dense["keyframes"],
     keyframe_motion=dense["keyframe_motion"],
+    refine=dense["refine"],
     mapper=dense["mapper"],
     mapping_retries=dense["mapping_retries"],
   )
@@ -92,6 +96,7 @@ def method_conf(options: dict, method: str, seed: int = 0) -> SfMConf:
     flat["window"] = int(options["ddl_window"]) or flat["window"]
     flat["bidirectional"] = bool(flat["bidirectional"])
     flat["keyframes"] = bool(flat["keyframes"])
+    flat["refine"] = bool(flat["refine"])
     flat["keyframe_motion"] = float(flat["keyframe_motion"])
   if method == "colmap_sift":
     flat.update(window=max(flat["window"], COLMAP_SEQUENTIAL_OVERLAP), threshold_scale="colmap")

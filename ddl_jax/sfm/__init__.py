@@ -1,7 +1,7 @@
 """Dense-matching-to-COLMAP SfM pipeline (paper: Experiments, SfM evaluation, Tables 2 and 4).
 
 Stages (each returns the Path it wrote and skips work already on disk):
-  extract_keypoints -> make_pairs -> match_dense | match_sift -> build_database
+  extract_keypoints -> make_pairs -> match_dense | match_sift -> [refine_matches] -> build_database
   -> verify_database -> run_mapping -> reconstruction_stats; `run_sfm` runs them all.
 
     from ddl_jax import sfm
@@ -11,7 +11,8 @@ Stages (each returns the Path it wrote and skips work already on disk):
 
 Options: `SfMConf` (per-stage confs, `ddl_jax.sfm.conf`). Errors in the input:
 `SequenceError` naming the file or folder. The stage modules (`keypoints`, `pairs`, `dense`,
-`sift`, `database`, `mapping`, `evaluate`) hold the helpers.
+`sift`, `refine`, `refine_stage`, `database`, `mapping`, `evaluate`) hold the helpers;
+`refine_matches` (featuremetric keypoint adjustment) runs when `conf.refine.enabled`.
 """
 
 from ddl_jax.errors import SequenceError
@@ -25,6 +26,7 @@ from .conf import (
   MappingConf,
   MatchConf,
   PairConf,
+  RefineConf,
   SfMConf,
 )
 from .database import build_database
@@ -34,6 +36,7 @@ from .keypoints import extract_keypoints
 from .mapping import run_mapping, verify_database
 from .pairs import make_pairs
 from .pipeline import run_sfm
+from .refine_stage import refine_matches
 from .sift import colmap_sift_database, match_sift
 
 __all__ = [
@@ -42,6 +45,7 @@ __all__ = [
   "make_pairs",
   "match_dense",
   "match_sift",
+  "refine_matches",
   "colmap_sift_database",
   "build_database",
   "verify_database",
@@ -51,6 +55,7 @@ __all__ = [
   "KeypointConf",
   "PairConf",
   "MatchConf",
+  "RefineConf",
   "DatabaseConf",
   "MappingConf",
   "ColmapSiftConf",

@@ -6,7 +6,8 @@
     conf = conf.replace(pairs=dict(window=5))          # a stage's fields, by name
     conf = SfMConf.from_flat({"window": 5, "keypoints": "grid", "grid_step": 2})
 
-`SfMConf` groups `KeypointConf`, `PairConf`, `MatchConf`, `DatabaseConf`, `MappingConf` and
+`SfMConf` groups `KeypointConf`, `PairConf`, `MatchConf`, `RefineConf` (featuremetric keypoint
+adjustment, `ddl_jax.sfm.refine`; off unless `enabled`), `DatabaseConf`, `MappingConf` and
 `ColmapSiftConf` (COLMAP's own SIFT pipeline, method 'colmap_sift'), plus the seed, the thread
 count and whether frames may have gaps. Every conf checks its values when it is made
 (ConfigError naming the field). `SfMConf.to_dict()` is what `run_sfm` records in stats.json.
@@ -22,7 +23,8 @@ Named confs (`CONFS`, `SfMConf.named(name, method)`):
 Flat names (`SfMConf.from_flat`, `SfMConf.flat`): every stage field by its own name, except
 `keypoints` (KeypointConf.method), `mapping_retries` (MappingConf.retries) and
 `colmap_matcher` / `colmap_preset` / `colmap_extraction` (ColmapSiftConf.matcher / preset /
-extraction); `seed`, `num_threads`, `allow_gaps` for the top level.
+extraction), `refine` (RefineConf.enabled) and `refine_NAME` (RefineConf.NAME, e.g.
+`refine_max_shift`); `seed`, `num_threads`, `allow_gaps` for the top level.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from ddl_jax.errors import ConfigError
+from ddl_jax.sfm.refine import RefineConf
 
 #: mapping engines of `run_mapping`
 MAPPERS = ("incremental", "global")
@@ -234,6 +237,7 @@ _STAGES = {
   "keypoints": KeypointConf,
   "pairs": PairConf,
   "matching": MatchConf,
+  "refine": RefineConf,
   "database": DatabaseConf,
   "mapping": MappingConf,
   "colmap_sift": ColmapSiftConf,
@@ -245,6 +249,12 @@ _RENAMED = {
   "colmap_matcher": ("colmap_sift", "matcher"),
   "colmap_preset": ("colmap_sift", "preset"),
   "colmap_extraction": ("colmap_sift", "extraction"),
+  "refine": ("refine", "enabled"),
+  **{
+    f"refine_{f.name}": ("refine", f.name)
+    for f in dataclasses.fields(RefineConf)
+    if f.name != "enabled"
+  },
 }
 _TOP = ("seed", "num_threads", "allow_gaps")
 _NAMED = ("paper", "video")
@@ -271,6 +281,7 @@ class SfMConf:
   keypoints: KeypointConf = field(default_factory=KeypointConf)
   pairs: PairConf = field(default_factory=PairConf)
   matching: MatchConf = field(default_factory=MatchConf)
+  refine: RefineConf = field(default_factory=RefineConf)
   database: DatabaseConf = field(default_factory=DatabaseConf)
   mapping: MappingConf = field(default_factory=MappingConf)
   colmap_sift: ColmapSiftConf = field(default_factory=ColmapSiftConf)

@@ -152,64 +152,33 @@ def _write_colmap_db(tmp_path: Path, names: list[str], camera, keypoints: dict, 
   return ids
 
 
-def build_database(
-  seq_dir,
-  keypoints_path,
-  raw_matches_path,
-  db_path,
-  features_path=None,
-  hloc_matches_path=None,
-  camera=None,
-  conf: DatabaseConf | None = None,
-  allow_gaps: bool = False,
-  overwrite: bool = False,
-  progress: bool = True,
-) -> Path:
-  """Stage 4: COLMAP database + hloc features/matches files from the raw matches.
-
-  camera: pycolmap.Camera with known intrinsics (COLMAP convention; its
-  has_prior_focal_length is kept) or None (SIMPLE_RADIAL guess). conf (`DatabaseConf`):
-  quantize (None: True for dense raw matches, False for SIFT, whose subpixel keypoints stay
-  as detected), merge, min_matches (pairs with fewer one-to-one matches are not written;
-  `conf.intrinsics` is for `run_sfm`, which resolves it to `camera`). Written atomically
-  (temp file, then rename); skips when done. Returns db_path.
-  """
-  conf = conf or DatabaseConf()
-  quantize, merge, min_matches = conf.quantize, conf.merge, conf.min_matches
-  seq, db_path = Path(seq_dir), Path(db_path)
-  features_path = Path(features_path or db_path.with_name("features.h5"))
-  hloc_matches_path = Path(hloc_matches_path or db_path.with_name("matches.h5"))
-  names = list_images(seq, allow_gaps=allow_gaps)
+def _quantize(raw_matches_path, quantize: bool | None) -> tuple[bool, bool]:
+  """(quantize, subpixel) of a raw matches file: quantize None -> True for dense matches."""
   with h5py.File(raw_matches_path, "r") as f:
     kind = f.attrs.get("kind", "dense")
     subpixel = bool(f.attrs.get("subpixel", False))
-  if quantize is None:
-    quantize = kind == "dense"
+  return (kind == "dense" if quantize is None else bool(quantize)), subpixel
+
+
+def merged_graph(
+  seq_dir,
+  keypoints_path,
+  raw_matches_path,
+  conf: DatabaseConf | None = None,
+  allow_gaps: bool = False,
+  progress: bool = True,
+) -> dict:
+  """The keypoints and matches `build_database` writes (module docs), before writing them.
+
+  Returns dict(names, shape (H, W), keypoints {name: (K, 2) float32}, matches {(name0,
+  name1): (M, 2) int64 keypoint indices, name0 first in frame order}, scores {pair: (M,)
+  float32}, removed (many-to-one removals), quantize).
+  """
+  conf = conf or DatabaseConf()
+  seq = Path(seq_dir)
+  names = list_images(seq, allow_gaps=allow_gaps)
+  quantize, subpixel = _quantize(raw_matches_path, conf.quantize)
   shape = image_size(seq, names)
-  cam_desc = (
-    None
-    if camera is None
-    else dict(
-      model=camera.model_name, params=list(camera.params), prior=bool(camera.has_prior_focal_length)
-    )
-  )
-  params = dict(
-    camera=cam_desc,
-    quantize=quantize,
-    merge=merge,
-    min_matches=min_matches,
-    keypoints=upstream_params(keypoints_path),
-    matches=upstream_params(raw_matches_path),
-  )
-  if (
-    is_done(db_path, STAGE, params, overwrite)
-    and features_path.exists()
-    and hloc_matches_path.exists()
-  ):
-    return db_path
-  for p in (db_path, features_path, hloc_matches_path):
-    remove_output(p)
-  db_path.parent.mkdir(parents=True, exist_ok=True)
   raw = read_raw_matches(raw_matches_path)
   index = {n: k for k, n in enumerate(names)}
   for r in raw:
@@ -234,7 +203,7 @@ def build_database(
     sets[r["name1"]].append(r["points1"])
   keypoints, indices = {}, {}
   for n in bar(progress, names, desc="database: keypoints", unit="frame"):
-    keypoints[n], indices[n] = merge_points(sets[n], shape, quantize, merge, average=subpixel)
+    keypoints[n], indices[n] = merge_points(sets[n], shape, quantize, conf.merge, subpixel)
   # per unordered pair: index pairs, merged over both directions, made one-to-one
   per_pair: dict[tuple[str, str], list] = {}
   for r, (s0, s1) in zip(raw, slots):
@@ -254,23 +223,106 @@ def build_database(
     sc = np.concatenate([p[2] for p in per_pair[key]])
     keep = one_to_one(i0, i1, sc)
     n_removed += len(i0) - len(keep)
-    if len(keep) < max(min_matches, 1):
+    if len(keep) < max(conf.min_matches, 1):
       continue
     matches[key] = np.stack([i0[keep], i1[keep]], 1)
     scores[key] = sc[keep]
+  return dict(
+    names=names,
+    shape=shape,
+    keypoints=keypoints,
+    matches=matches,
+    scores=scores,
+    removed=n_removed,
+    quantize=quantize,
+  )
+
+
+def read_refined(path, keypoints: dict) -> dict:
+  """Refined keypoints {name: (K, 2) float32} of a `refine_matches` output, checked against the
+  keypoints {name: (K, 2)} they refine (SequenceError naming the file if they differ)."""
+  out = {}
+  with h5py.File(path, "r") as f:
+    for n, kp in keypoints.items():
+      if n not in f or not np.array_equal(f[n]["keypoints"][()], kp):
+        raise SequenceError(f"refined keypoints {path} do not match image {n}'s keypoints")
+      out[n] = f[n]["refined"][()].astype(np.float32)
+  return out
+
+
+def build_database(
+  seq_dir,
+  keypoints_path,
+  raw_matches_path,
+  db_path,
+  features_path=None,
+  hloc_matches_path=None,
+  camera=None,
+  conf: DatabaseConf | None = None,
+  allow_gaps: bool = False,
+  overwrite: bool = False,
+  progress: bool = True,
+  refined_path=None,
+) -> Path:
+  """Stage 4: COLMAP database + hloc features/matches files from the raw matches.
+
+  camera: pycolmap.Camera with known intrinsics (COLMAP convention; its
+  has_prior_focal_length is kept) or None (SIMPLE_RADIAL guess). conf (`DatabaseConf`):
+  quantize (None: True for dense raw matches, False for SIFT, whose subpixel keypoints stay
+  as detected), merge, min_matches (pairs with fewer one-to-one matches are not written;
+  `conf.intrinsics` is for `run_sfm`, which resolves it to `camera`). refined_path: a
+  `refine_matches` output of the same inputs and conf, whose refined keypoints are written in
+  place of the merged ones. Written atomically (temp file, then rename); skips when done.
+  Returns db_path.
+  """
+  conf = conf or DatabaseConf()
+  seq, db_path = Path(seq_dir), Path(db_path)
+  features_path = Path(features_path or db_path.with_name("features.h5"))
+  hloc_matches_path = Path(hloc_matches_path or db_path.with_name("matches.h5"))
+  cam_desc = (
+    None
+    if camera is None
+    else dict(
+      model=camera.model_name, params=list(camera.params), prior=bool(camera.has_prior_focal_length)
+    )
+  )
+  params = dict(
+    camera=cam_desc,
+    quantize=_quantize(raw_matches_path, conf.quantize)[0],
+    merge=conf.merge,
+    min_matches=conf.min_matches,
+    keypoints=upstream_params(keypoints_path),
+    matches=upstream_params(raw_matches_path),
+  )
+  if refined_path is not None:  # only then, so outputs of earlier versions stay valid
+    params["refined"] = upstream_params(refined_path)
+  if (
+    is_done(db_path, STAGE, params, overwrite)
+    and features_path.exists()
+    and hloc_matches_path.exists()
+  ):
+    return db_path
+  for p in (db_path, features_path, hloc_matches_path):
+    remove_output(p)
+  db_path.parent.mkdir(parents=True, exist_ok=True)
+  g = merged_graph(seq, keypoints_path, raw_matches_path, conf, allow_gaps, progress)
+  names, shape, keypoints, matches = g["names"], g["shape"], g["keypoints"], g["matches"]
+  if refined_path is not None:
+    keypoints = read_refined(refined_path, keypoints)
   cam = camera if camera is not None else default_camera(shape)
   tmp = db_path.with_name(db_path.name + ".tmp")
   if tmp.exists():
     tmp.unlink()
   _write_colmap_db(tmp, names, cam, keypoints, matches)
   write_hloc_features(features_path, names, keypoints, shape)
-  write_hloc_matches(hloc_matches_path, matches, scores, {n: len(k) for n, k in keypoints.items()})
+  num_kps = {n: len(k) for n, k in keypoints.items()}
+  write_hloc_matches(hloc_matches_path, matches, g["scores"], num_kps)
   os.replace(tmp, db_path)
   stats = dict(
-    num_keypoints=int(sum(len(k) for k in keypoints.values())),
+    num_keypoints=int(sum(num_kps.values())),
     num_pairs=len(matches),
     num_matches=int(sum(len(m) for m in matches.values())),
-    many_to_one_removed=int(n_removed),
+    many_to_one_removed=int(g["removed"]),
   )
   write_stamp(db_path, STAGE, params, **stats)
   logger.info("database %s: %s", db_path, stats)

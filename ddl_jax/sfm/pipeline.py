@@ -10,7 +10,8 @@ All go through the same COLMAP mapper and statistics. The options are one `SfMCo
 (`ddl_jax.sfm.conf`: per-stage confs and the named confs "paper" and "video").
 
 Files in OUT (each with a .meta.json stamp; re-runs skip finished stages):
-  keypoints.h5, pairs.txt, dense_matches.h5 | sift_matches.h5, database.db (+ .verified),
+  keypoints.h5, pairs.txt, dense_matches.h5 | sift_matches.h5, refined_keypoints.h5 (dense
+  methods with `conf.refine.enabled`: featuremetric keypoint adjustment), database.db (+ .verified),
   features.h5 + matches.h5 (hloc layout), models/<k>/, sparse/ (largest model),
   points.ply, reprojection.png, stats.json, colmap.log (COLMAP's output, unless verbose)
 """
@@ -32,6 +33,7 @@ from .common import (
   FORMAT_VERSION,
   known_camera,
   logger,
+  stamp_path,
 )
 from .conf import METHODS, KeypointConf, PairConf, SfMConf
 from .database import build_database, database_summary
@@ -46,6 +48,7 @@ from .mapping import (
   verify_database,
 )
 from .pairs import make_pairs, pairs_info
+from .refine_stage import refine_matches
 from .sift import colmap_sift_database, match_sift
 
 
@@ -97,7 +100,8 @@ def run_sfm(
   Stats keys: registered, total, points, track_length, distinct_images_per_track,
   mean_reprojection_error, observations, (with ground_truth.npz) rotation_error_deg,
   translation_error (+ medians, relative), plus method, database counts, timings (s),
-  mapping_seed, mapping_attempts, output paths, `params` (the resolved options: pixel
+  mapping_seed, mapping_attempts, output paths, `refine` (with `conf.refine.enabled`: the
+  refinement's nodes, tracks, costs, shifts in px, seconds; its time is `timings['refine']`), `params` (the resolved options: pixel
   thresholds, camera) and `conf` (`conf.to_dict()`).
   """
   conf = conf or SfMConf()
@@ -109,6 +113,8 @@ def run_sfm(
       f"target_mask_margin applies to the dense methods, not {method!r} "
       "(its targets are keypoints: mask_margin already keeps them off the rim)"
     )
+  if conf.refine.enabled and method in ("sift", "colmap_sift"):
+    raise ValueError(f"refine applies to the dense methods ('dense', 'dense_sift'), not {method!r}")
   if method == "dense" and describe_fn is None:
     raise ValueError("method 'dense' needs describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)")
   seq, out = Path(seq_dir), Path(out_dir)
@@ -185,8 +191,32 @@ def run_sfm(
         descriptor_tag=descriptor_tag,
         **common,
       )
+    refined = None
+    if conf.refine.enabled:
+      refined = timed(
+        "refine",
+        refine_matches,
+        seq,
+        kp,
+        raw,
+        out / "refined_keypoints.h5",
+        describe_fn,
+        conf.refine,
+        conf.database,
+        descriptor_tag=descriptor_tag,
+        describe_batch_size=mc.describe_batch_size,
+        **common,
+      )
     paths = (seq, kp, raw, db, out / "features.h5", out / "matches.h5")
-    timed("database", build_database, *paths, camera=camera, conf=conf.database, **common)
+    timed(
+      "database",
+      build_database,
+      *paths,
+      camera=camera,
+      conf=conf.database,
+      refined_path=refined,
+      **common,
+    )
     timed(
       "verification",
       verify_database,
@@ -222,6 +252,8 @@ def run_sfm(
     mapping_attempts=info.get("attempts", 1),
     mapping_init=info.get("init_options", {}),
   )
+  if method in ("dense", "dense_sift") and conf.refine.enabled:
+    stats["refine"] = json.loads(stamp_path(out / "refined_keypoints.h5").read_text())["stats"]
   if method != "colmap_sift":
     keys = pairs_info(out / "pairs.txt").get("keyframes")
     stats["keyframes"] = None if keys is None else len(keys)
@@ -249,6 +281,7 @@ def run_sfm(
     target_mask_margin=mc.target_mask_margin,
     descriptor_tag=descriptor_tag,
     subpixel=mc.subpixel,
+    refine=conf.refine.enabled and method in ("dense", "dense_sift"),
     bidirectional=pc.bidirectional,
     threshold_scale=mapc.threshold_scale,
     mapper=mapc.mapper,

@@ -44,7 +44,8 @@ _PCA_MAPS = 4  # the principal directions are fitted on the first maps
 class RefineConf:
   """Options of `refine_keypoints` (module docs).
 
-  strategy: "edges" or "reference"; max_shift: px an observation may move from its input
+  enabled: run it as a stage of `run_sfm` (between matching and the database; the functions
+  here ignore it); strategy: "edges" or "reference"; max_shift: px an observation may move from its input
   position (Euclidean); loss, loss_scale: robust loss of the squared feature distance s
   ("cauchy": a^2 log(1 + s / a^2), "huber", "l2"; a = loss_scale); weight_by_score: the match
   scores weight the edges; patch, spacing: patch x patch samples `spacing` px apart per
@@ -55,6 +56,7 @@ class RefineConf:
   halve their memory; the arithmetic is float32); chunk_nodes, chunk_edges: per compiled chunk.
   """
 
+  enabled: bool = False
   strategy: str = "edges"
   max_shift: float = 2.0
   loss: str = "cauchy"
@@ -84,7 +86,7 @@ class RefineConf:
     rules += [(n, integer(v[n], low), f"an integer >= {low}") for n, low in _INTEGERS.items()]
     rules += [("damping", number(self.damping) and self.damping >= 0, "a number >= 0")]
     rules += [("channels", v["channels"] is None or integer(v["channels"], 1), "None or >= 1")]
-    rules += [("weight_by_score", isinstance(self.weight_by_score, bool), "True or False")]
+    rules += [(n, isinstance(v[n], bool), "True or False") for n in ("enabled", "weight_by_score")]
     for name, ok, what in rules:
       if not ok:
         raise ConfigError(f"refine.{name} must be {what}, got {v[name]!r}")
