@@ -42,9 +42,9 @@ PAIRS_PER_SEQUENCE = {"demo": None, "paper": 190}  # paper: 20 frames, 30-frame 
 
 
 def _methods():
-  from ddl_jax import coarse_to_fine, matching
+  from ddl_jax import coarse_to_fine, fast_matching, matching
 
-  fast = coarse_to_fine.fast_dense_match
+  fast = fast_matching.fast_dense_match
   return {
     "dense_match": matching.dense_match,
     "fast": fast,
@@ -94,7 +94,7 @@ def _pair(methods, da, db, q, truth, has_truth, a, compiled: set) -> list[dict]:
   slowest) is timed on its only call when it already ran on these shapes."""
   import jax
 
-  from ddl_jax import coarse_to_fine
+  from ddl_jax import fast_matching
 
   outs, times = {}, {k: [] for k in methods}
 
@@ -117,7 +117,7 @@ def _pair(methods, da, db, q, truth, has_truth, a, compiled: set) -> list[dict]:
     for name in methods:
       if not times[name] or name != "dense_match":
         run(name)
-  cert = coarse_to_fine.fast_dense_match(da, db, q, fallback=False, return_certified=True)
+  cert = fast_matching.fast_dense_match(da, db, q, fallback=False, return_certified=True)
   ref, rows = outs["dense_match"], []
   t_ref = min(t["min_s"] for t in times["dense_match"])
   for name in methods:

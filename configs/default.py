@@ -53,6 +53,7 @@ def base_config() -> ml_collections.ConfigDict:
       first_conv_channels=16,
       feature_length=256,
       conv_impl="auto",  # "custom" on the CPU, "xla" elsewhere (speed only; see ddl_jax.ops)
+      precision="auto",  # products: float32 on the CPU, TF32/bf16 on GPU/TPU (ddl_jax.ops)
     )
   )
 

@@ -12,6 +12,8 @@ Formats (the model formats carry `format_version` = `FORMAT_VERSION`):
   validation PCK@5), Orbax checkpoints of the whole train state and the input position
   (`checkpoint_managers`, `save_train_state`, `restore_train_state`);
   `load_checkpoint_variables` reads a model from one without building a train state;
+* an **adaptation workdir** (`ddl_jax.adapt`): `adapt.json` names its last finished round's
+  training workdir (`adapted_model`);
 * an **original PyTorch `.pt`** (`ddl_jax.torch_checkpoint.load_torch_checkpoint`).
 
 `load(spec)` takes any of them (see there). Every unreadable input raises
@@ -37,9 +39,10 @@ FORMAT_VERSION = 1
 MODEL_CONFIG = "model_config.json"  # a model directory's metadata file
 _VARIABLES_DIR = "variables"
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"  # the shipped models' files
+ADAPT_INDEX = "adapt.json"  # an adaptation workdir's index (`ddl_jax.adapt`)
 SPECS = (
   "'pretrained', an original .pt checkpoint, NAME.msgpack (with NAME.json), a model directory, "
-  "a training workdir or WORKDIR@STEP"
+  "a training workdir or WORKDIR@STEP, an adaptation workdir"
 )
 
 
@@ -318,7 +321,7 @@ def load_checkpoint_variables(path, step: int | None = None, best: bool = False)
     )
   try:
     cfg = ml_collections.ConfigDict(json.loads(cfg_file.read_text()))
-    model_cfg = {k: v for k, v in dict(cfg.model).items() if k != "conv_impl"}
+    model_cfg = {k: v for k, v in dict(cfg.model).items() if k not in ("conv_impl", "precision")}
   except (OSError, ValueError, AttributeError) as e:
     raise CheckpointError(f"{cfg_file}: not a readable training config ({_reason(e)})") from e
   model = _model(model_cfg, cfg_file)
@@ -345,6 +348,19 @@ def load_checkpoint_variables(path, step: int | None = None, best: bool = False)
   return model, _fit(model, tree, ckdir / str(step))
 
 
+def adapted_model(workdir) -> Path:
+  """The training workdir of an adaptation workdir's last finished round (its `adapt.json`)."""
+  index = Path(workdir) / ADAPT_INDEX
+  try:
+    meta = json.loads(index.read_text())
+  except (OSError, ValueError) as e:
+    raise CheckpointError(f"{index}: not a readable adaptation index ({_reason(e)})") from e
+  _check_version(meta, index)
+  if not meta.get("model"):
+    raise CheckpointError(f"{workdir}: no adaptation round has finished yet")
+  return Path(workdir) / meta["model"]
+
+
 # ----------------------------------------------------------------------------- any spec
 
 
@@ -356,7 +372,8 @@ def load(spec) -> tuple[FCDenseNet, dict]:
   * `NAME.msgpack` (with its `NAME.json` next to it);
   * a model directory (with `model_config.json`);
   * a training workdir: its best checkpoint (by validation PCK@5), else its latest;
-  * `WORKDIR@STEP`: that step of a training workdir.
+  * `WORKDIR@STEP`: that step of a training workdir;
+  * an adaptation workdir (`adapt.json`): its last finished round's model, as a workdir.
 
   CheckpointError naming the spec when it is none of these or cannot be read.
   """
@@ -380,6 +397,8 @@ def load(spec) -> tuple[FCDenseNet, dict]:
     return load_torch_checkpoint(p)
   if (p / MODEL_CONFIG).is_file() and step is None:
     return load_model(p)
+  if (p / ADAPT_INDEX).is_file():
+    p = adapted_model(p)
   if step is not None:
     return load_checkpoint_variables(p, step=step)
   return load_checkpoint_variables(p, best=True)

@@ -52,6 +52,8 @@ def _check_model(config, need) -> int:
   )
   impl = str(m.get("conv_impl", "auto")).lower()
   need(impl in ops.CONV_IMPLS, "model.conv_impl", f"{impl!r}; choose one of {ops.CONV_IMPLS}")
+  prec = str(m.get("precision", "auto")).lower()
+  need(prec in ops.PRECISIONS, "model.precision", f"{prec!r}; choose one of {ops.PRECISIONS}")
   return 2 ** len(m.down_blocks)
 
 

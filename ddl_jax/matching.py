@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ddl_jax.losses import check_points
+from ddl_jax.ops import resolve_precision
 
-_HI = jax.lax.Precision.HIGHEST
 DEFAULT_MAX_CHUNK_BYTES = 96 * 2**20  # per (chunk, pixel_block) response tile (upper bound)
 DEFAULT_PIXEL_BLOCK = 2048  # pixels per response tile
 DEFAULT_MAX_CHUNK = 1024  # queries per chunk
@@ -118,7 +118,7 @@ def _merge(acc, new):
   return jnp.where(take, i1, i0), jnp.where(take, m1, m0), n0 | n1
 
 
-def _best_match(q, maps, pixel_block: int):
+def _best_match(q, maps, pixel_block: int, prec):
   """Arg-max over pixels of `q (Q, C) @ maps (HW, C)^T`, blockwise.
 
   Returns `(Q,) int32` indices, `(Q,) float32` maxima and a `()` NaN flag.
@@ -129,7 +129,7 @@ def _best_match(q, maps, pixel_block: int):
   tail = hw - nb * pixel_block
 
   def dot(block):
-    return jnp.dot(q, block.T, precision=_HI, preferred_element_type=jnp.float32)
+    return jnp.dot(q, block.T, precision=prec, preferred_element_type=jnp.float32)
 
   acc = None
   if nb == 1:
@@ -160,15 +160,15 @@ def _best_match(q, maps, pixel_block: int):
   return acc
 
 
-def _match_indices(desc_a, desc_b, idx_a, chunk: int, compute_dtype, pixel_block: int):
+def _match_indices(desc_a, desc_b, idx_a, chunk: int, compute_dtype, pixel_block: int, prec):
   """Core: `(H,W,C), (H,W,C), (Np,) -> t, r, score (Np,), has_nan ()` (1D pixel indices)."""
   h, w, c = desc_a.shape
   a = desc_a.reshape(h * w, c).astype(compute_dtype)
   b = desc_b.reshape(h * w, c).astype(compute_dtype)
 
   def one_chunk(idx):
-    t, score, nan_b = _best_match(jnp.take(a, idx, axis=0), b, pixel_block)
-    r, _, nan_a = _best_match(jnp.take(b, t, axis=0), a, pixel_block)
+    t, score, nan_b = _best_match(jnp.take(a, idx, axis=0), b, pixel_block, prec)
+    r, _, nan_a = _best_match(jnp.take(b, t, axis=0), a, pixel_block, prec)
     return t, r, score, nan_a | nan_b
 
   t, r, score, nan = jax.lax.map(one_chunk, idx_a.reshape(-1, chunk))
@@ -190,20 +190,25 @@ def _finish(idx_a, t, r, score, w: int, cycle_threshold):
   }
 
 
-@functools.partial(jax.jit, static_argnames=("chunk", "compute_dtype", "pixel_block"))
-def _dense_match_jit(desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype, pixel_block):
-  t, r, score, nan = _match_indices(desc_a, desc_b, idx_a, chunk, compute_dtype, pixel_block)
+_STATIC = ("chunk", "compute_dtype", "pixel_block", "prec")
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _dense_match_jit(
+  desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype, pixel_block, prec
+):
+  t, r, score, nan = _match_indices(desc_a, desc_b, idx_a, chunk, compute_dtype, pixel_block, prec)
   out = _finish(idx_a, t, r, score, desc_a.shape[1], cycle_threshold)
   out["has_nan"] = nan
   return out
 
 
-@functools.partial(jax.jit, static_argnames=("chunk", "compute_dtype", "pixel_block"))
+@functools.partial(jax.jit, static_argnames=_STATIC)
 def _dense_match_batched_jit(
-  desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype, pixel_block
+  desc_a, desc_b, idx_a, cycle_threshold, chunk, compute_dtype, pixel_block, prec
 ):
   def one(da, db, ia):
-    t, r, score, nan = _match_indices(da, db, ia, chunk, compute_dtype, pixel_block)
+    t, r, score, nan = _match_indices(da, db, ia, chunk, compute_dtype, pixel_block, prec)
     out = _finish(ia, t, r, score, da.shape[1], cycle_threshold)
     out["has_nan"] = nan
     return out
@@ -243,9 +248,13 @@ def _empty(lead=()):
   }
 
 
-def _run(
-  jitted, desc_a, desc_b, idx, n, cycle_threshold, chunk_size, max_chunk_bytes, dtype, pixel_block
-):
+def _run(jitted, desc_a, desc_b, idx, n, cycle_threshold, opts: dict):
+  chunk_size, max_chunk_bytes, pixel_block = (
+    opts["chunk_size"],
+    opts["max_chunk_bytes"],
+    opts["pixel_block"],
+  )
+  prec = resolve_precision(opts["precision"])
   h, w = desc_a.shape[-3:-1]
   if chunk_size is not None and int(chunk_size) < 1:
     raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
@@ -263,8 +272,9 @@ def _run(
     jnp.asarray(idx),
     jnp.float32(cycle_threshold),
     chunk=chunk,
-    compute_dtype=jnp.dtype(dtype),
+    compute_dtype=jnp.dtype(opts["compute_dtype"]),
     pixel_block=block,
+    prec=prec,
   )
   if bool(out.pop("has_nan")):
     raise ValueError("dense_match: desc_a or desc_b contains NaN (check the model/variables)")
@@ -283,6 +293,7 @@ def dense_match(
   max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
   compute_dtype="float32",
   pixel_block: int | None = None,
+  precision: str = "auto",
 ):
   """Cycle-consistent dense matching of query points from map A into map B.
 
@@ -297,6 +308,8 @@ def dense_match(
       (accumulated in float32).
     pixel_block: pixels per response tile (a multiple of 32; default about 2M responses
       per tile: 2048 pixels for 1024-query chunks, 4096 for small N).
+    precision: matrix-product precision, `"auto"` (float32 on the CPU, the fast TF32/bf16
+      pass on GPU/TPU), `"highest"`, `"high"` or `"default"` (`ddl_jax.ops.precision_name`).
 
   Returns:
     dict of numpy arrays: `points_b (N, 2)` int32 (x, y) arg-max in B, `valid (N,)` bool,
@@ -318,10 +331,13 @@ def dense_match(
     idx,
     n,
     cycle_threshold,
-    chunk_size,
-    max_chunk_bytes,
-    compute_dtype,
-    pixel_block,
+    dict(
+      chunk_size=chunk_size,
+      max_chunk_bytes=max_chunk_bytes,
+      compute_dtype=compute_dtype,
+      pixel_block=pixel_block,
+      precision=precision,
+    ),
   )
 
 
@@ -334,6 +350,7 @@ def dense_match_batched(
   max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
   compute_dtype="float32",
   pixel_block: int | None = None,
+  precision: str = "auto",
 ):
   """`dense_match` over P image pairs at once (vmapped).
 
@@ -352,10 +369,13 @@ def dense_match_batched(
     idx,
     n,
     cycle_threshold,
-    chunk_size,
-    max_chunk_bytes,
-    compute_dtype,
-    pixel_block,
+    dict(
+      chunk_size=chunk_size,
+      max_chunk_bytes=max_chunk_bytes,
+      compute_dtype=compute_dtype,
+      pixel_block=pixel_block,
+      precision=precision,
+    ),
   )
 
 

@@ -36,6 +36,7 @@ class Conv(nn.Module):
   features: int
   kernel_size: int
   conv_impl: str = "auto"
+  precision: str = "auto"
 
   @nn.compact
   def __call__(self, x):
@@ -43,7 +44,9 @@ class Conv(nn.Module):
       "kernel", _kaiming, (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
     )
     bias = self.param("bias", nn.initializers.zeros, (self.features,))
-    return ops.conv2d(x, kernel, bias, padding=self.kernel_size // 2, impl=self.conv_impl)
+    return ops.conv2d(
+      x, kernel, bias, padding=self.kernel_size // 2, impl=self.conv_impl, precision=self.precision
+    )
 
 
 class BatchNorm(nn.Module):
@@ -92,11 +95,12 @@ class DenseLayer(nn.Module):
   growth_rate: int
   axis_name: str | None = None
   conv_impl: str = "auto"
+  precision: str = "auto"
 
   @nn.compact
   def __call__(self, x, train: bool):
     x = BatchNorm(axis_name=self.axis_name, name="norm")(x, train)
-    return Conv(self.growth_rate, 3, self.conv_impl, name="conv")(nn.relu(x))
+    return Conv(self.growth_rate, 3, self.conv_impl, self.precision, name="conv")(nn.relu(x))
 
 
 class DenseBlock(nn.Module):
@@ -110,12 +114,15 @@ class DenseBlock(nn.Module):
   new_only: bool
   axis_name: str | None = None
   conv_impl: str = "auto"
+  precision: str = "auto"
 
   @nn.compact
   def __call__(self, x, train: bool):
     new = []
     for j in range(self.num_layers):
-      out = DenseLayer(self.growth_rate, self.axis_name, self.conv_impl, name=f"layer{j}")(x, train)
+      out = DenseLayer(
+        self.growth_rate, self.axis_name, self.conv_impl, self.precision, name=f"layer{j}"
+      )(x, train)
       x = jnp.concatenate([x, out], axis=-1)
       new.append(out)
     return jnp.concatenate(new, axis=-1) if self.new_only else x
@@ -126,11 +133,12 @@ class TransitionDown(nn.Module):
 
   axis_name: str | None = None
   conv_impl: str = "auto"
+  precision: str = "auto"
 
   @nn.compact
   def __call__(self, x, train: bool):
     x = BatchNorm(axis_name=self.axis_name, name="norm")(x, train)
-    x = Conv(x.shape[-1], 1, self.conv_impl, name="conv")(nn.relu(x))
+    x = Conv(x.shape[-1], 1, self.conv_impl, self.precision, name="conv")(nn.relu(x))
     return ops.max_pool_2x2(x)
 
 
@@ -138,11 +146,12 @@ class TransitionUp(nn.Module):
   """Nearest x2 -> 3x3 conv -> centre crop to skip -> concat([up, skip])."""
 
   conv_impl: str = "auto"
+  precision: str = "auto"
 
   @nn.compact
   def __call__(self, x, skip):
     x = ops.upsample_nearest_2x(x)
-    x = Conv(x.shape[-1], 3, self.conv_impl, name="conv")(x)
+    x = Conv(x.shape[-1], 3, self.conv_impl, self.precision, name="conv")(x)
     x = ops.center_crop(x, skip.shape[1], skip.shape[2])
     return jnp.concatenate([x, skip], axis=-1)
 
@@ -159,7 +168,10 @@ class FCDenseNet(nn.Module):
   collection (pass `mutable=["batch_stats"]`); `axis_name` synchronises the
   statistics across devices (inside `shard_map`/`pmap`). `conv_impl` picks the
   convolution implementation (`"auto"`, `"custom"` or `"xla"`; see `ddl_jax.ops`), read
-  when the network is traced; it changes speed, not results.
+  when the network is traced; it changes speed, not results. `precision` (`"auto"`,
+  `"highest"`, `"high"`, `"default"`; `ops.resolve_precision`) is the convolutions'
+  product precision: `"auto"` is float32 on the CPU and the accelerator's fast pass
+  (TF32/bf16) on GPU/TPU.
   """
 
   down_blocks: Sequence[int] = (3, 3, 3, 3, 3)
@@ -171,14 +183,15 @@ class FCDenseNet(nn.Module):
   in_channels: int = 3
   axis_name: str | None = None
   conv_impl: str = "auto"
+  precision: str = "auto"
 
   @property
   def stride(self) -> int:
     return 2 ** len(self.down_blocks)
 
   def config(self) -> dict[str, Any]:
-    """The architecture's constructor arguments as a JSON-friendly dict (without `axis_name`
-    and `conv_impl`, which change how it runs, not what it computes)."""
+    """The architecture's constructor arguments as a JSON-friendly dict (without `axis_name`,
+    `conv_impl` and `precision`, which change how it runs, not what it learns)."""
     return {
       "down_blocks": list(self.down_blocks),
       "up_blocks": list(self.up_blocks),
@@ -198,9 +211,11 @@ class FCDenseNet(nn.Module):
         f"down_blocks={tuple(self.down_blocks)} up_blocks={tuple(self.up_blocks)}"
       )
     ops.resolve_conv_impl(self.conv_impl)  # a clear error for an unknown name
-    kw = dict(axis_name=self.axis_name, conv_impl=self.conv_impl)
+    ops.resolve_precision(self.precision)
+    kw = dict(axis_name=self.axis_name, conv_impl=self.conv_impl, precision=self.precision)
+    ck = dict(conv_impl=self.conv_impl, precision=self.precision)
     g = self.growth_rate
-    x = Conv(self.first_conv_channels, 3, self.conv_impl, name="firstconv")(images)
+    x = Conv(self.first_conv_channels, 3, **ck, name="firstconv")(images)
     skips = []
     for i, n in enumerate(self.down_blocks):
       x = DenseBlock(n, g, new_only=False, **kw, name=f"down{i}")(x, train)
@@ -209,9 +224,9 @@ class FCDenseNet(nn.Module):
     x = DenseBlock(self.bottleneck_layers, g, new_only=True, **kw, name="bottleneck")(x, train)
     last = len(self.up_blocks) - 1
     for i, n in enumerate(self.up_blocks):
-      x = TransitionUp(self.conv_impl, name=f"transup{i}")(x, skips[-1 - i])
+      x = TransitionUp(**ck, name=f"transup{i}")(x, skips[-1 - i])
       x = DenseBlock(n, g, new_only=i != last, **kw, name=f"up{i}")(x, train)
-    x = Conv(self.feature_length, 1, self.conv_impl, name="finalconv")(x)
+    x = Conv(self.feature_length, 1, **ck, name="finalconv")(x)
     return ops.l2_normalize(x, axis=-1)
 
 

@@ -30,28 +30,28 @@ import functools
 import jax
 import jax.numpy as jnp
 
-_HI = jax.lax.Precision.HIGHEST
 _DN = ("NHWC", "HWIO", "NHWC")
 CONV_IMPLS = ("auto", "custom", "xla")
+PRECISIONS = ("auto", "highest", "high", "default")
 
 
 # ----------------------------------------------------------------------------- convolution
 
 
-def _conv_xla(x, kernel, padding):
+def _conv_xla(x, kernel, padding, prec):
   return jax.lax.conv_general_dilated(
     x,
     kernel,
     window_strides=(1, 1),
     padding=((padding, padding), (padding, padding)),
     dimension_numbers=_DN,
-    precision=_HI,
+    precision=prec,
   )
 
 
-def _matmul_1x1(x, kernel):
+def _matmul_1x1(x, kernel, prec):
   """1x1 convolution as a matrix product over channels."""
-  return jnp.einsum("bhwc,co->bhwo", x, kernel[0, 0], precision=_HI)
+  return jnp.einsum("bhwc,co->bhwo", x, kernel[0, 0], precision=prec)
 
 
 def _pad_hw(x, padding):
@@ -60,9 +60,9 @@ def _pad_hw(x, padding):
   return jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
 
 
-def _conv_valid(xp, kernel):
+def _conv_valid(xp, kernel, prec):
   return jax.lax.conv_general_dilated(
-    xp, kernel, (1, 1), "VALID", dimension_numbers=_DN, precision=_HI
+    xp, kernel, (1, 1), "VALID", dimension_numbers=_DN, precision=prec
   )
 
 
@@ -70,11 +70,11 @@ def _is_1x1(kernel, padding):
   return kernel.shape[:2] == (1, 1) and padding == 0
 
 
-def _input_grad(g, kernel, padding, x_shape):
+def _input_grad(g, kernel, padding, x_shape, prec):
   """d conv / d x: correlate `g` with the spatially flipped kernel, in/out channels swapped."""
   kh, kw = kernel.shape[:2]
   if (kh, kw) == (1, 1) and padding == 0:
-    return jnp.einsum("bhwo,co->bhwc", g, kernel[0, 0], precision=_HI)
+    return jnp.einsum("bhwo,co->bhwc", g, kernel[0, 0], precision=prec)
   k_t = jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2)
   ph, pw = kh - 1 - padding, kw - 1 - padding
   dx = jax.lax.conv_general_dilated(
@@ -83,7 +83,7 @@ def _input_grad(g, kernel, padding, x_shape):
     window_strides=(1, 1),
     padding=((ph, ph), (pw, pw)),
     dimension_numbers=_DN,
-    precision=_HI,
+    precision=prec,
   )
   assert dx.shape == tuple(x_shape), (dx.shape, x_shape)
   return dx
@@ -96,7 +96,7 @@ def _input_grad(g, kernel, padding, x_shape):
 _SHIFTED_DW_MIN_RATIO = 1.0
 
 
-def _kernel_grad_shifted(xp, g, kernel_shape):
+def _kernel_grad_shifted(xp, g, kernel_shape, prec):
   """d conv / d kernel of a VALID convolution of the padded input `xp`, as one matrix product.
 
   Both arrays are laid out on the padded frame `(B, Hp, Wp)` and flattened to rows
@@ -115,45 +115,45 @@ def _kernel_grad_shifted(xp, g, kernel_shape):
   m = max(offs)
   gp = jnp.pad(gf, ((m, 0), (0, 0)))
   shifted = jnp.concatenate([gp[m - o : m - o + n] for o in offs], axis=1)  # (n, kh*kw*Cout)
-  dw = jnp.dot(xf.T, shifted, precision=_HI)  # (Cin, kh*kw*Cout)
+  dw = jnp.dot(xf.T, shifted, precision=prec)  # (Cin, kh*kw*Cout)
   return dw.reshape(cin, kh, kw, cout).transpose(1, 2, 0, 3)
 
 
-def _kernel_grad(xp, g, kernel_shape):
+def _kernel_grad(xp, g, kernel_shape, prec):
   """d conv / d kernel of `_conv_valid(xp, kernel)` (1x1: one matrix product)."""
   kh, kw, cin, cout = kernel_shape
   if (kh, kw) == (1, 1):
-    return jnp.dot(xp.reshape(-1, cin).T, g.reshape(-1, cout), precision=_HI).reshape(kernel_shape)
+    return jnp.dot(xp.reshape(-1, cin).T, g.reshape(-1, cout), precision=prec).reshape(kernel_shape)
   if cin >= _SHIFTED_DW_MIN_RATIO * cout:
-    return _kernel_grad_shifted(xp, g, kernel_shape)
+    return _kernel_grad_shifted(xp, g, kernel_shape, prec)
   # More outputs than inputs (the first layer, 3 -> 16): shifting the wider output
   # gradient would copy more than XLA's weight gradient costs there.
   # The zero kernel must vary like the data (inside shard_map), or the vjp would insert a
   # cast whose transpose already sums the weight gradient over devices
   zero = _match_vma(jnp.zeros(kernel_shape, g.dtype), xp)
-  return jax.vjp(lambda k: _conv_valid(xp, k), zero)[1](g)[0]
+  return jax.vjp(lambda k: _conv_valid(xp, k, prec), zero)[1](g)[0]
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _conv_custom(x, kernel, padding):
-  return _conv_custom_fwd(x, kernel, padding)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv_custom(x, kernel, padding, prec):
+  return _conv_custom_fwd(x, kernel, padding, prec)[0]
 
 
-def _conv_custom_fwd(x, kernel, padding):
+def _conv_custom_fwd(x, kernel, padding, prec):
   if _is_1x1(kernel, padding):
-    return _matmul_1x1(x, kernel), (x, kernel)
+    return _matmul_1x1(x, kernel, prec), (x, kernel)
   # The padded input is the residual: the pad fuses into the producer of `x`, and the
   # weight gradient needs exactly this frame.
   xp = _pad_hw(x, padding)
-  return _conv_valid(xp, kernel), (xp, kernel)
+  return _conv_valid(xp, kernel, prec), (xp, kernel)
 
 
-def _conv_custom_bwd(padding, res, g):
+def _conv_custom_bwd(padding, prec, res, g):
   xp, kernel = res
   b, hp, wp, cin = xp.shape
   x_shape = (b, hp - 2 * padding, wp - 2 * padding, cin)
-  dx = _input_grad(g, kernel, padding, x_shape)
-  dk = _kernel_grad(xp, g, kernel.shape)
+  dx = _input_grad(g, kernel, padding, x_shape, prec)
+  dk = _kernel_grad(xp, g, kernel.shape, prec)
   # cotangents must carry their primal's varying axes (inside shard_map)
   return _match_vma(dx, xp), _match_vma(dk, kernel)
 
@@ -190,8 +190,33 @@ def resolve_conv_impl(impl: str = "auto") -> str:
   return impl
 
 
+def precision_name(precision: str = "auto") -> str:
+  """`"highest"`, `"high"` or `"default"`: what a name in `PRECISIONS` means here.
+
+  `"auto"`: `"highest"` on the CPU (float32 products, where it costs nothing) and
+  `"default"` on GPU/TPU (one TF32 or bf16 pass on tensor cores; docs/results.md has its
+  measured effect on the matches); the others as `jax.lax.Precision`'s (`"high"`: bf16x3).
+  """
+  name = str(precision).lower()
+  if name not in PRECISIONS:
+    raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+  if name == "auto":
+    return "highest" if jax.default_backend() == "cpu" else "default"
+  return name
+
+
+def resolve_precision(precision: str = "auto") -> jax.lax.Precision:
+  """The `jax.lax.Precision` of a name in `PRECISIONS` (`precision_name`)."""
+  return getattr(jax.lax.Precision, precision_name(precision).upper())
+
+
 def conv2d(
-  x: jax.Array, kernel: jax.Array, bias: jax.Array | None, padding: int, impl: str = "auto"
+  x: jax.Array,
+  kernel: jax.Array,
+  bias: jax.Array | None,
+  padding: int,
+  impl: str = "auto",
+  precision: str = "auto",
 ) -> jax.Array:
   """Stride-1 2D convolution, NHWC.
 
@@ -201,15 +226,18 @@ def conv2d(
     bias: `(Cout,)` or None.
     padding: symmetric zero padding in pixels (1 for 3x3 "same", 0 for 1x1).
     impl: `"auto"` (default), `"custom"` or `"xla"` (see the module docstring).
+    precision: product precision of the convolution and its gradients, one of `PRECISIONS`
+      (`resolve_precision`).
 
   Returns:
     `(B, H + 2p - kh + 1, W + 2p - kw + 1, Cout)`.
   """
   padding = int(padding)
+  prec = resolve_precision(precision)
   if resolve_conv_impl(impl) == "custom":
-    y = _conv_custom(x, _match_vma(kernel, x), padding)
+    y = _conv_custom(x, _match_vma(kernel, x), padding, prec)
   else:
-    y = _conv_xla(x, kernel, padding)
+    y = _conv_xla(x, kernel, padding, prec)
   if bias is not None:
     y = y + bias
   return y

@@ -15,6 +15,7 @@ SCRIPTS = {
   "train_step": ("results",),
   "matching_options": ("results",),
   "pair_batching": ("results",),
+  "device": ("results",),
 }
 
 

@@ -163,3 +163,23 @@ def test_cross_device_bn_axis_name_matches_global_batch(tiny_model):
   b = [l[0] for l in jax.tree_util.tree_leaves(st2)]
   for u, v in zip(a, b):
     np.testing.assert_allclose(np.asarray(v), np.asarray(u), atol=1e-5, rtol=1e-5)
+
+
+def test_precision_option_is_checked_and_float32_on_the_cpu():
+  import dataclasses
+
+  from ddl_jax import ops
+
+  assert ops.precision_name("auto") == "highest"  # the CPU backend
+  assert ops.resolve_precision("High") == jax.lax.Precision.HIGH
+  with pytest.raises(ValueError, match="precision must be one of"):
+    ops.precision_name("fp8")
+  model = ddl_jax.FCDenseNet(**TINY)
+  variables = ddl_jax.init_variables(model, seed=0)
+  x = jax.random.uniform(jax.random.PRNGKey(1), (1, 32, 32, 3))
+  ref = model.apply(variables, x)
+  for p in ("highest", "default"):  # XLA:CPU computes float32 products either way
+    out = dataclasses.replace(model, precision=p).apply(variables, x)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-6)
+  with pytest.raises(ValueError, match="precision"):
+    dataclasses.replace(model, precision="fp8").apply(variables, x)

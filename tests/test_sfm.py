@@ -439,7 +439,8 @@ def test_numpy_matcher_agrees_with_ddl_jax(toy_seq):
   np.testing.assert_array_equal(np.asarray(got["points_b"][0])[v], ref["points_b"][v])
 
 
-def test_match_dense_with_default_jax_matcher(toy_seq, tmp_path):
+@pytest.mark.parametrize("matcher", ["fast", "exhaustive"])
+def test_match_dense_with_default_jax_matcher(toy_seq, tmp_path, matcher):
   import jax.numpy as jnp
 
   oracle = oracle_describe_fn(toy_seq)
@@ -452,7 +453,7 @@ def test_match_dense_with_default_jax_matcher(toy_seq, tmp_path):
     pairs,
     tmp_path / "jax.h5",
     describe_fn=lambda im: jnp.asarray(oracle(im)),
-    conf=MatchConf(pair_batch_size=2),
+    conf=MatchConf(pair_batch_size=2, matcher=matcher),
     descriptor_tag="oracle",
   )
   raw_np = sfm.match_dense(
@@ -471,6 +472,8 @@ def test_match_dense_with_default_jax_matcher(toy_seq, tmp_path):
     assert len(a[k]["points0"]) > 0.5 * a[k]["n_query"]
     # same float16 storage and float32 matching: identical matches
     np.testing.assert_array_equal(a[k]["points1"], b[k]["points1"])
+  stamp = json.loads(sfm.common.stamp_path(raw_jax).read_text())["params"]
+  assert stamp["matcher"] == matcher and stamp["precision"] == "highest"
 
 
 # ----------------------------------------------------------------------------- baselines
@@ -945,6 +948,11 @@ def test_mapper_progress_counts_the_images_of_the_model_being_built():
 
 
 def test_confs_are_frozen_replaceable_and_checked():
+  from ddl_jax import ops
+  from ddl_jax.sfm import conf as conf_module
+
+  assert conf_module.PRECISIONS == ops.PRECISIONS  # one list, kept importable without jax
+  assert SfMConf.from_flat({"matcher": "exhaustive"}).matching.matcher == "exhaustive"
   conf = SfMConf.named("video")
   assert conf == sfm.CONFS["video"] and conf.keypoints.method == "grid"
   assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (3, True, 2)
@@ -965,6 +973,8 @@ def test_confs_are_frozen_replaceable_and_checked():
     (dict(keypoints="sift"), "keypoints.method"),
     (dict(mapper="glomap"), "mapper"),
     (dict(windw=3), "unknown SfM option"),
+    (dict(matcher="approximate"), "matching.matcher"),
+    (dict(precision="float16"), "matching.precision"),
   ):
     with pytest.raises(ConfigError, match=match):
       SfMConf.from_flat(bad)

@@ -38,6 +38,10 @@ from ddl_jax.sfm.refine import RefineConf
 
 #: mapping engines of `run_mapping`
 MAPPERS = ("incremental", "global")
+#: dense matchers of `match_dense` (`ddl_jax.fast_dense_match`, `ddl_jax.dense_match`)
+MATCHERS = ("fast", "exhaustive")
+#: product precisions (`ddl_jax.ops.PRECISIONS`; kept here so confs load without jax)
+PRECISIONS = ("auto", "highest", "high", "default")
 #: methods of `run_sfm`
 METHODS = ("dense", "dense_sift", "sift", "colmap_sift")
 
@@ -116,8 +120,11 @@ class PairConf:
 class MatchConf:
   """Stage 3 (`match_dense`, `match_sift`): matching of the pairs.
 
-  Dense: cycle_threshold (px, strict) of the cycle-consistency check; subpixel: targets
-  refined to sub-pixel precision; target_mask_margin: drop matches whose target lies within
+  Dense: matcher: 'fast' (`ddl_jax.fast_dense_match`: exhaustive matching's answers for
+  a fraction of the work, `benchmarks/sfm_matching.py`) or 'exhaustive' (`dense_match`);
+  precision: the matrix products' ('auto': float32 on the CPU, TF32/bf16 on GPU/TPU;
+  'highest', 'high', 'default'); cycle_threshold (px, strict) of the cycle-consistency
+  check; subpixel: targets refined to sub-pixel precision; target_mask_margin: drop matches whose target lies within
   that many px of the field-of-view rim; adaptive (+ adaptive_max_extra): the authors'
   search for further frames beyond the window. Speed and memory only (the matches do not
   depend on them): pair_batch_size, describe_batch_size, storage_dtype, match_dtype,
@@ -125,6 +132,8 @@ class MatchConf:
   'bfloat16'}). SIFT: sift_ratio (Lowe's ratio test on top of the mutual nearest neighbour).
   """
 
+  matcher: str = "fast"
+  precision: str = "auto"
   cycle_threshold: float = 3.0
   subpixel: bool = False
   target_mask_margin: int = 0
@@ -140,6 +149,10 @@ class MatchConf:
   sift_ratio: float | None = None
 
   def __post_init__(self):
+    _check(self.matcher in MATCHERS, "matching.matcher", self.matcher, f"one of {MATCHERS}")
+    _check(
+      self.precision in PRECISIONS, "matching.precision", self.precision, f"one of {PRECISIONS}"
+    )
     _check(self.cycle_threshold > 0, "matching.cycle_threshold", self.cycle_threshold, "> 0")
     _check_int("target_mask_margin", self.target_mask_margin, 0)
     _check_int("matching.adaptive_max_extra", self.adaptive_max_extra, 0)

@@ -49,11 +49,19 @@ from .pairs import AdaptiveSearch, read_pairs
 STAGE = "dense_matches"
 
 
-def default_match_fns():
-  """(dense_match, dense_match_batched) of ddl_jax.matching (imported on first use: jax)."""
-  from ddl_jax import matching
+def default_match_fns(matcher: str = "fast"):
+  """(match_fn, match_batched_fn) of `matcher` (`MatchConf.matcher`): 'fast'
+  (`ddl_jax.fast_dense_match`, the same answers as exhaustive matching) or 'exhaustive'
+  (`ddl_jax.dense_match`). Imported on first use (jax)."""
+  if matcher == "fast":
+    from ddl_jax import fast_matching
 
-  return matching.dense_match, matching.dense_match_batched
+    return fast_matching.fast_dense_match, fast_matching.fast_dense_match_batched
+  if matcher == "exhaustive":
+    from ddl_jax import matching
+
+    return matching.dense_match, matching.dense_match_batched
+  raise ValueError(f"matcher must be 'fast' or 'exhaustive', got {matcher!r}")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -190,8 +198,9 @@ def match_dense(
   names = list_images(seq, allow_gaps=allow_gaps)
   if describe_fn is None:
     raise ValueError("match_dense needs describe_fn(images (B,H,W,3) uint8) -> (B,H,W,C)")
-  if match_fn is None and match_batched_fn is None:
-    match_fn, match_batched_fn = default_match_fns()
+  builtin = match_fn is None and match_batched_fn is None
+  if builtin:
+    match_fn, match_batched_fn = default_match_fns(conf.matcher)
   pairs = read_pairs(pairs_path, names)
   tag = (
     descriptor_tag
@@ -210,6 +219,11 @@ def match_dense(
     params["subpixel"] = True
   if target_mask_margin:
     params["target_mask_margin"] = int(target_mask_margin)
+  if builtin:
+    from ddl_jax.ops import precision_name
+
+    params["matcher"] = conf.matcher
+    params["precision"] = precision_name(conf.precision)
   if is_done(out_path, STAGE, params, overwrite):
     return out_path
   remove_output(out_path)
@@ -236,6 +250,8 @@ def match_dense(
   )
   kw = dict(match_kwargs or {})
   kw["cycle_threshold"] = cycle_threshold
+  if builtin:
+    kw.setdefault("precision", conf.precision)
 
   def run_batch(i: int, targets: list[int]) -> list[dict]:
     """Match frame i's queries into `targets`; list of per-target numpy result dicts."""

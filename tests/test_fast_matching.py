@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import ddl_jax
-from ddl_jax import coarse_to_fine as c2f
+from ddl_jax import fast_matching as fm
 from ddl_jax.errors import DDLError
 
 KEYS = {"points_b", "valid", "cycle_error", "score", "points_a_back"}
@@ -50,7 +50,7 @@ def test_agrees_with_dense_match_on_smooth_maps(seed):
   a, b, pts = _smooth_pair(seed)
   ref = ddl_jax.dense_match(a, b, pts)
   assert 0.2 < ref["valid"].mean() < 1.0  # both decisions occur
-  o = c2f.fast_dense_match(a, b, pts, return_certified=True)
+  o = fm.fast_dense_match(a, b, pts, return_certified=True)
   assert set(o) == KEYS | {"certified"}
   assert o["certified"].mean() > 0.9  # most queries need no exhaustive search
   _same(o, ref)
@@ -62,7 +62,7 @@ def test_certificate_and_fallback():
   a, b, pts = _smooth_pair(2, noise=1.0)
   ref = ddl_jax.dense_match(a, b, pts)
   loose = dict(rank=16, groups=4, tile=2, pixels=6, return_certified=True)
-  bare = c2f.fast_dense_match(a, b, pts, fallback=False, **loose)
+  bare = fm.fast_dense_match(a, b, pts, fallback=False, **loose)
   cert = bare["certified"]
   assert 0.05 < cert.mean() < 0.95, cert.mean()
   for k in ("points_b", "valid", "points_a_back"):
@@ -70,7 +70,7 @@ def test_certificate_and_fallback():
   # without the fallback some uncertified answers are wrong, with it none is
   wrong = np.any(bare["points_b"] != ref["points_b"], 1) | (bare["valid"] != ref["valid"])
   assert wrong.any()
-  full = c2f.fast_dense_match(a, b, pts, **loose)
+  full = fm.fast_dense_match(a, b, pts, **loose)
   np.testing.assert_array_equal(full["certified"], cert)
   _same(full, ref)
 
@@ -88,7 +88,7 @@ def test_agrees_on_a_rendered_pair(tmp_path, tiny_model):
   pts = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float32)
   pts = np.concatenate([pts, pts[-5:]])  # repeated queries (the SfM stage pads so)
   ref = ddl_jax.dense_match(d[0], d[1], pts)
-  o = c2f.fast_dense_match(d[0], d[1], pts, return_certified=True)
+  o = fm.fast_dense_match(d[0], d[1], pts, return_certified=True)
   assert o["certified"].mean() > 0.5
   _same(o, ref)
 
@@ -101,31 +101,31 @@ def test_ties_go_to_the_lowest_index_and_odd_sizes():
   b[25:, :] = b[0, 0]  # a constant band: many exact ties
   pts = np.concatenate([pts, [[5, 3], [0, 0], [36, 28]]]).astype(np.float32)
   ref = ddl_jax.dense_match(a, b, pts)
-  _same(c2f.fast_dense_match(a, b, pts, tile=3, pixel_block=100), ref)
+  _same(fm.fast_dense_match(a, b, pts, tile=3, pixel_block=100), ref)
 
 
 def test_batched_options_and_dtypes():
   pairs = [_smooth_pair(s) for s in (4, 5)]
   da, db, pts = (np.stack(v) for v in zip(*pairs))
   ref = ddl_jax.dense_match_batched(da, db, pts, cycle_threshold=2.0)
-  out = c2f.fast_dense_match_batched(da, db, pts, cycle_threshold=2.0, chunk_size=64)
+  out = fm.fast_dense_match_batched(da, db, pts, cycle_threshold=2.0, chunk_size=64)
   assert out["points_b"].shape == (2, 400, 2)
   _same(out, ref)
   # float16 maps (as stored by the SfM stage) and other precisions
   a, b = da[0].astype(np.float16), db[0].astype(np.float16)
-  _same(c2f.fast_dense_match(a, b, pts[0], precision="default"), ddl_jax.dense_match(a, b, pts[0]))
+  _same(fm.fast_dense_match(a, b, pts[0], precision="default"), ddl_jax.dense_match(a, b, pts[0]))
   # bfloat16 products: the same arithmetic as dense_match's bfloat16 option
   r16 = ddl_jax.dense_match(a, b, pts[0], compute_dtype="bfloat16")
-  o16 = c2f.fast_dense_match(a, b, pts[0], compute_dtype="bfloat16")
+  o16 = fm.fast_dense_match(a, b, pts[0], compute_dtype="bfloat16")
   assert np.mean(np.all(o16["points_b"] == r16["points_b"], 1)) > 0.98
-  empty = c2f.fast_dense_match(a, b, np.zeros((0, 2)))
+  empty = fm.fast_dense_match(a, b, np.zeros((0, 2)))
   assert empty["points_b"].shape == (0, 2) and empty["valid"].shape == (0,)
-  assert c2f.fast_dense_match_batched(da, db, np.zeros((2, 0, 2)))["score"].shape == (2, 0)
+  assert fm.fast_dense_match_batched(da, db, np.zeros((2, 0, 2)))["score"].shape == (2, 0)
 
 
 def test_bad_inputs_raise_clear_errors():
   a, b, pts = _smooth_pair(6, h=12, w=14, c=8)
-  f = c2f.fast_dense_match
+  f = fm.fast_dense_match
   with pytest.raises(DDLError, match=r"desc_a must be \(H, W, C\)"):
     f(a[0], b, pts)
   with pytest.raises(DDLError, match="differ in shape"):
@@ -135,14 +135,14 @@ def test_bad_inputs_raise_clear_errors():
   with pytest.raises(ValueError, match="points_a: .* outside the 12x14 image"):
     f(a, b, pts + 100)
   with pytest.raises(DDLError, match=r"desc_b must be \(P, H, W, C\)"):
-    c2f.fast_dense_match_batched(a[None], b, pts[None])
+    fm.fast_dense_match_batched(a[None], b, pts[None])
   with pytest.raises(DDLError, match=r"points_a must be \(P, N, 2\)"):
-    c2f.fast_dense_match_batched(a[None], b[None], pts)
+    fm.fast_dense_match_batched(a[None], b[None], pts)
   for bad in (dict(rank=0), dict(groups=-1), dict(tile=1.5), dict(pixels=0)):
     with pytest.raises(DDLError, match=f"{next(iter(bad))} must be an integer >= 1"):
       f(a, b, pts, **bad)
   with pytest.raises(DDLError, match=r"unknown options \['radius'\]"):
-    c2f.fast_dense_match_batched(a[None], b[None], pts[None], radius=2)
+    fm.fast_dense_match_batched(a[None], b[None], pts[None], radius=2)
   with pytest.raises(DDLError, match="precision must be one of"):
     f(a, b, pts, precision="fast")
   with pytest.raises(DDLError, match="chunk_size"):
