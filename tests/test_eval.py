@@ -255,12 +255,14 @@ def test_sfm_task_ddl_window_is_ddl_only(seq, tmp_path):
     window=2,
     ddl_window=3,
     bidirectional=True,
+    matcher="exhaustive",
   )
   params = {
     m: json.loads((tmp_path / "sfm" / Path(seq).name / m / "stats.json").read_text())["params"]
     for m in ("ddl", "sift")
   }
   assert params["ddl"]["window"] == 3 and params["sift"]["window"] == 2
+  assert params["ddl"]["matcher"] == "exhaustive"
   pairs = (tmp_path / "sfm" / Path(seq).name / "ddl" / "pairs.txt").read_text().splitlines()
   n_fwd = sum(min(3, 5 - i) for i in range(5))  # 6 frames, every pair <= 3 apart
   assert len(pairs) == 2 * n_fwd  # bidirectional: each pair both ways (ddl only)
@@ -270,6 +272,10 @@ def test_sfm_task_ddl_window_is_ddl_only(seq, tmp_path):
   with pytest.raises(E.EvalError, match="ddl_window"):
     E.sfm_task(
       [seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path, ddl_window=-1
+    )
+  with pytest.raises(E.EvalError, match="matching.matcher"):
+    E.sfm_task(
+      [seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path, matcher="knn"
     )
 
 

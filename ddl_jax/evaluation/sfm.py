@@ -34,6 +34,8 @@ _DENSE = (
   "keyframes",
   "keyframe_motion",
   "refine",
+  "matcher",
+  "precision",
 )
 _SIFT = ("colmap_preset",)
 
@@ -43,8 +45,9 @@ def sfm_options(name: str = "paper") -> dict:
 
   `window` is the SIFT baselines' pair window, `ddl_window` (> 0) the learned descriptor's
   own when it differs; `keypoints`, `grid_step`, `cycle_threshold`, `subpixel`,
-  `bidirectional`, `keyframes`, `keyframe_motion` and `refine` (featuremetric keypoint
-  adjustment, `ddl_jax.sfm.refine`) apply to the learned descriptor; `max_keypoints` 0 is all
+  `bidirectional`, `keyframes`, `keyframe_motion`, `refine` (featuremetric keypoint
+  adjustment, `ddl_jax.sfm.refine`), `matcher` ('fast' or 'exhaustive') and `precision`
+  (of the matching products) apply to the learned descriptor; `max_keypoints` 0 is all
   of them.
   """
   dense, sift = SfMConf.named(name, "dense").flat(), SfMConf.named(name, "sift").flat()
@@ -63,6 +66,8 @@ def sfm_options(name: str = "paper") -> dict:
     keyframes=dense["keyframes"],
     keyframe_motion=dense["keyframe_motion"],
     refine=dense["refine"],
+    matcher=dense["matcher"],
+    precision=dense["precision"],
     mapper=dense["mapper"],
     mapping_retries=dense["mapping_retries"],
   )

@@ -273,6 +273,8 @@ def run_sfm(
     window=pc.window,
     adaptive=mc.adaptive,
     cycle_threshold=mc.cycle_threshold,
+    matcher=mc.matcher,
+    precision=mc.precision,
     seed=conf.seed,
     num_threads=conf.num_threads,
     intrinsics_fixed=fix,
