@@ -15,9 +15,13 @@ check and lies within 5 px of its true target; queries without a true target are
 out), and, where a method's answer differs from `dense_match`'s, which of the two is
 correct. Methods: `dense_match`, `fast_dense_match` (default options), the same without its
 exhaustive fallback (certified answers only guaranteed), and the earlier pooled
-single-candidate `coarse_to_fine_match`.
+single-candidate `coarse_to_fine_match`; with `--precision-emulation`, also the fast
+matcher as an accelerator's one-pass products would run it: on inputs rounded to TF32 (a
+GPU's precision 'default') and with bf16 products (a TPU's).
 
   python benchmarks/sfm_matching.py --out benchmarks/results/sfm_matching.json
+  python benchmarks/sfm_matching.py --sizes 128x160 --seeds 6000,6001,6002,6003 \
+      --precision-emulation --out benchmarks/results/sfm_matching_precision.json
   python benchmarks/sfm_matching.py --quick --out /tmp/s.json   # smoke run, tiny network
 """
 
@@ -41,16 +45,30 @@ SETTINGS = {  # query setting -> keypoints, frame gaps of the timed pairs
 PAIRS_PER_SEQUENCE = {"demo": None, "paper": 190}  # paper: 20 frames, 30-frame window
 
 
-def _methods():
+def round_tf32(x) -> np.ndarray:
+  """float32 rounded to TF32's 10-bit mantissa (nearest, ties to even): the inputs of one
+  TF32 tensor-core pass, i.e. what precision 'default' multiplies on a recent GPU."""
+  u = np.ascontiguousarray(np.asarray(x, np.float32)).view(np.uint32)
+  u = (u + np.uint32(0xFFF) + ((u >> np.uint32(13)) & np.uint32(1))) & np.uint32(0xFFFFE000)
+  return u.view(np.float32)
+
+
+def _methods(precision_emulation: bool = False):
   from ddl_jax import coarse_to_fine, fast_matching, matching
 
   fast = fast_matching.fast_dense_match
-  return {
+  out = {
     "dense_match": matching.dense_match,
     "fast": fast,
     "fast, no fallback": lambda a, b, q: fast(a, b, q, fallback=False),
     "pooled 1 candidate": coarse_to_fine.coarse_to_fine_match,
   }
+  if precision_emulation:  # one-pass accelerator products, emulated in float32 on the CPU
+    out["fast, TF32 products (emulated)"] = lambda a, b, q: fast(
+      round_tf32(a), round_tf32(b), q, precision="default"
+    )
+    out["fast, bf16 products"] = lambda a, b, q: fast(a, b, q, compute_dtype="bfloat16")
+  return out
 
 
 def _queries(kind: str, image, mask):
@@ -163,7 +181,7 @@ def _run_size(root: Path, seed: int, size, model, variables, a) -> list[dict]:
       pts, valid = dense_correspondences(seq, 0, gap)
       truth, has_truth = pts[qi[:, 1], qi[:, 0]].astype(np.float64), valid[qi[:, 1], qi[:, 0]]
       da, db = jnp.asarray(desc[0]), jnp.asarray(desc[gap])  # float16, as the SfM stage stores
-      for r in _pair(_methods(), da, db, q, truth, has_truth, a, compiled):
+      for r in _pair(_methods(a.precision_emulation), da, db, q, truth, has_truth, a, compiled):
         r.update(seed=seed, size=f"{h}x{w}", setting=setting, gap=gap, queries=len(q))
         rows.append(r)
         print(
@@ -255,6 +273,11 @@ def main(argv=None):
   p.add_argument("--settings", default="demo,paper", help=f"query settings of {sorted(SETTINGS)}")
   p.add_argument("--repeats", type=int, default=1, help="timed calls per method and pair")
   p.add_argument("--data", default=None, help="folder for the rendered sequences (kept)")
+  p.add_argument(
+    "--precision-emulation",
+    action="store_true",
+    help="also the fast matcher on TF32-rounded inputs and with bf16 products",
+  )
   p.add_argument("--quick", "--tiny", dest="quick", action="store_true", help="smoke run")
   p.add_argument("--out", default=None)
   a = p.parse_args(argv)
