@@ -16,6 +16,7 @@ SCRIPTS = {
   "matching_options": ("results",),
   "pair_batching": ("results",),
   "device": ("results",),
+  "sfm_fast": ("results",),
 }
 
 
@@ -35,7 +36,12 @@ def test_benchmark_tiny_run_writes_json(name, tmp_path):
   )
   assert p.returncode == 0, p.stderr[-3000:]
   # (torch.compile's own cache, torchinductor_<user>, is shared by design and not the script's)
-  left = [q.name for q in scratch.iterdir() if not q.name.startswith("torchinductor_")]
+  # (nor are glog's log files, `.HOST.USER.log.LEVEL.*`, which COLMAP's mapper writes there)
+  left = [
+    q.name
+    for q in scratch.iterdir()
+    if not q.name.startswith("torchinductor_") and ".log." not in q.name
+  ]
   assert not left, f"{name} left temporary files: {left}"
   data = json.loads(out.read_text())
   assert data["benchmark"] == name and data["tiny"] is True
