@@ -2,6 +2,10 @@ r"""Train a dense descriptor. Thin entry point: flags -> ddl_jax.train.train_and
 
 python train.py --config=configs/synthetic.py:quick --workdir=/tmp/run
 python train.py --config=configs/default.py --workdir=runs/endo --config.optim.lr_max=1e-3
+python train.py --config=configs/adapt.py --workdir=runs/adapt --config.adapt.sequences=V1,V2
+
+A config with an `adapt` section runs ddl_jax.adapt.adapt (self-supervised rounds on
+frames-only videos) instead.
 
 Bad input (a config value or variant, sequences, frames, checkpoints) prints one line
 `error: ...` naming it and exits with status 2.
@@ -49,8 +53,16 @@ def main(argv):
   from ddl_jax.errors import DDLError
   from ddl_jax.train import train_and_evaluate
 
+  config = flags.FLAGS.config
   try:
-    out = train_and_evaluate(flags.FLAGS.config, flags.FLAGS.workdir)
+    if "adapt" in config:
+      from ddl_jax.adapt import adapt, round_line
+
+      out = adapt(config, flags.FLAGS.workdir)
+      print(f"done: {len(out['rounds'])} rounds, model {out['model']}")
+      print("last " + round_line(out["rounds"][-1]))
+      return
+    out = train_and_evaluate(config, flags.FLAGS.workdir)
   except (DDLError, FileNotFoundError) as e:
     # bad input (config, sequences, frames, reconstructions, checkpoints): the message names it
     _fail(str(e))
