@@ -1,0 +1,218 @@
+"""Candidate video SfM confs on the geometry test bed and on synthetic endoscopy.
+
+Sequences: the textured-planes presets (`ddl_jax.data.synthetic.planes`: slow, planar, pause)
+and development endoscopy sequences (`ddl_jax.data.synthetic.generate_sequence`, seeds
+6000-6023), rendered once into `--data` and reused. Per sequence, `run_sfm` of each candidate
+conf (`CANDIDATES`, dense method with the shipped model) and of COLMAP's own pipeline
+(method 'colmap_sift' as the eval runs it: COLMAP's thresholds, sequential overlap 10); runs
+live in `--data/<sequence>/runs/<candidate>` and re-runs skip finished stages (and finished
+runs). Per run: registered views, 3D points, rotation error (mean after the best global
+rotation alignment, deg), pairs, keyframes, seconds.
+
+  python benchmarks/sfm_geometry.py --data /tmp/geometry --out benchmarks/results/sfm_geometry.json
+  python benchmarks/sfm_geometry.py --quick --data /tmp/geometry_quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+EVALUATION_SEEDS = set(range(5000, 5003)) | set(range(7000, 7005))
+_GRID2 = dict(keypoints="grid", grid_step=2)
+_GRID4 = dict(keypoints="grid", grid_step=4)
+#: candidate -> flat options (`SfMConf.from_flat`) on the paper conf ("colmap": COLMAP's own
+#: pipeline). "video": the former video conf (2-px grid, window 3, both ways); "w10g4": the
+#: video conf now (`SfMConf.named("video")`: 4-px grid, window 10, one way)
+CANDIDATES = {
+  "video": dict(_GRID2, window=3, bidirectional=True),
+  "video+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
+  "w10g4": dict(_GRID4, window=10),
+  "w10g4bi": dict(_GRID4, window=10, bidirectional=True),
+  "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
+  "colmap": None,
+}
+
+
+def _seeds(text: str, endoscopy: bool) -> list[int]:
+  out = []
+  for part in filter(None, text.split(",")):
+    lo, _, hi = part.partition("-")
+    out += list(range(int(lo), int(hi or lo) + 1))
+  bad = sorted(set(out) & EVALUATION_SEEDS) if endoscopy else []
+  if bad:
+    raise SystemExit(f"error: seeds {bad} are evaluation seeds; use development seeds 6000-6023")
+  return out
+
+
+def candidate_conf(name: str):
+  """The `SfMConf` of candidate `name` (`CANDIDATES`)."""
+  from ddl_jax.evaluation.sfm import method_conf, sfm_options
+  from ddl_jax.sfm.conf import SfMConf
+
+  if CANDIDATES[name] is None:
+    return method_conf(sfm_options("video"), "colmap_sift")
+  return SfMConf.from_flat(CANDIDATES[name], base=SfMConf.paper())
+
+
+def render(data: Path, domain: str, seed: int, a) -> Path:
+  """The sequence folder of (domain, seed), rendered unless it exists."""
+  from ddl_jax.data import synthetic
+  from ddl_jax.data.synthetic import planes
+
+  if domain == "endoscopy":
+    seq = data / f"endoscopy{seed}_{a.endo_frames}_{a.endo_height}x{a.endo_width}"
+  else:
+    seq = data / f"{domain}{seed}_{a.frames}_{a.height}x{a.width}"
+  if (seq / "ground_truth.npz").exists():
+    return seq
+  if domain == "endoscopy":
+    synthetic.generate_sequence(
+      seq,
+      seed=seed,
+      frames=a.endo_frames,
+      height=a.endo_height,
+      width=a.endo_width,
+      num_points=200,
+      overwrite=True,
+    )
+  else:
+    planes.main(
+      [str(seq), "--seed", str(seed), "--preset", domain, "--frames", str(a.frames)]
+      + ["--height", str(a.height), "--width", str(a.width), "--num-points", "200"]
+      + ["--overwrite"]
+    )
+  return seq
+
+
+def _finite(v):
+  return None if v is None or v != v else round(float(v), 3)
+
+
+def run_one(seq: Path, name: str, describe_fn, tag) -> dict:
+  """One run (or its stats.json when it finished before)."""
+  from ddl_jax.sfm.pipeline import run_sfm
+
+  run = seq / "runs" / name
+  done = run / "stats.json"
+  if done.is_file():
+    st = json.loads(done.read_text())
+  else:
+    conf = candidate_conf(name)
+    t0 = time.perf_counter()
+    st = run_sfm(
+      seq,
+      run,
+      method="colmap_sift" if CANDIDATES[name] is None else "dense",
+      conf=conf,
+      describe_fn=None if CANDIDATES[name] is None else describe_fn,
+      descriptor_tag=None if CANDIDATES[name] is None else tag,
+      export=False,
+      progress=False,
+    )
+    st["wall_s"] = round(time.perf_counter() - t0, 1)
+    done.write_text(json.dumps(st, default=str))
+  return dict(
+    candidate=name,
+    registered=st["registered"],
+    total=st["total"],
+    points=st["points"],
+    rotation_error_deg=_finite(st.get("rotation_error_deg_rotation_aligned")),
+    pairs=st.get("pairs"),
+    keyframes=st.get("keyframes"),
+    mapping_init=st.get("mapping_init") or None,
+    seconds=st.get("wall_s") or round(sum(st.get("timings", {}).values()), 1),
+  )
+
+
+def summary_rows(results: list[dict], names: list[str]) -> tuple[list[str], list[list]]:
+  """Markdown rows: per domain and candidate, views, points and rotation errors per seed."""
+  headers = ["geometry", "conf", "views", "points", "rot. error (deg) per seed", "s/run"]
+  rows = []
+  for domain in dict.fromkeys(r["domain"] for r in results):
+    for name in names:
+      sel = [r for r in results if r["domain"] == domain and r["candidate"] == name]
+      if not sel:
+        continue
+      rot = "/".join(
+        "-" if r["rotation_error_deg"] is None else f"{r['rotation_error_deg']:.2f}" for r in sel
+      )
+      rows.append(
+        [
+          domain,
+          name,
+          f"{sum(r['registered'] for r in sel)}/{sum(r['total'] for r in sel)}",
+          sum(r["points"] for r in sel),
+          rot,
+          round(sum(r["seconds"] for r in sel) / len(sel), 1),
+        ]
+      )
+  return headers, rows
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  ap.add_argument("--data", required=True, help="sequences and runs (reused)")
+  ap.add_argument("--slow", default="0-2", help="planes seeds of the slow preset")
+  ap.add_argument("--planar", default="0-2", help="planes seeds of the planar preset")
+  ap.add_argument("--pause", default="0", help="planes seeds of the pause preset")
+  ap.add_argument("--endoscopy", default="6000-6001", help="development seeds (6000-6023)")
+  ap.add_argument("--frames", type=int, default=40)
+  ap.add_argument("--height", type=int, default=120)
+  ap.add_argument("--width", type=int, default=160)
+  ap.add_argument("--endo-frames", type=int, default=20)
+  ap.add_argument("--endo-height", type=int, default=128)
+  ap.add_argument("--endo-width", type=int, default=160)
+  ap.add_argument("--candidates", default=",".join(CANDIDATES))
+  ap.add_argument("--model", default="pretrained")
+  ap.add_argument("--quick", action="store_true", help="one tiny sequence per geometry")
+  ap.add_argument("--out")
+  a = ap.parse_args(argv)
+  if a.quick:
+    a.slow, a.planar, a.pause, a.endoscopy = "0", "0", "0", "6000"
+    a.frames, a.height, a.width, a.endo_frames = 12, 48, 64, 8
+    a.endo_height, a.endo_width = 64, 80
+  os.environ.setdefault("DDL_SFM_NO_PROGRESS", "1")
+  names = [n.strip() for n in a.candidates.split(",") if n.strip()]
+  bad = sorted(set(names) - set(CANDIDATES))
+  if bad:
+    raise SystemExit(f"error: unknown candidates {bad}; choose among {list(CANDIDATES)}")
+  from ddl_jax.describers import describe_fns
+
+  ddl = describe_fns(["ddl"], a.model)["ddl"]
+  tag = getattr(ddl, "descriptor_tag", a.model)
+  data = Path(a.data)
+  jobs = [(d, s) for d in ("slow", "planar", "pause") for s in _seeds(getattr(a, d), False)]
+  jobs += [("endoscopy", s) for s in _seeds(a.endoscopy, True)]
+  results = []
+  for domain, seed in jobs:
+    seq = render(data, domain, seed, a)
+    for name in names:
+      r = dict(domain=domain, seed=seed, **run_one(seq, name, ddl, tag))
+      results.append(r)
+      print(json.dumps(r), flush=True)
+  headers, rows = summary_rows(results, names)
+  table = C.print_table(headers, rows)
+  C.write_json(
+    a.out,
+    dict(
+      benchmark="sfm_geometry",
+      quick=a.quick,
+      machine=C.machine_info(),
+      args=vars(a),
+      candidates={n: CANDIDATES[n] for n in names},
+      results=results,
+      table_md=table,
+    ),
+  )
+
+
+if __name__ == "__main__":
+  main()
