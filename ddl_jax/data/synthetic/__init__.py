@@ -16,7 +16,10 @@ vessel-like curves, all functions of the 3D surface point, so texture is attache
 to the surface), co-located point light with inverse-square fall-off, Lambert +
 wet specular lobes, vignetting, a circular field-of-view mask, mild optical blur
 and sensor noise.  ``texture_scarcity`` in ``[0, 1]`` scales the albedo contrast
-(1 = almost uniform tissue).
+(1 = almost uniform tissue).  The palette, vessels, texture scale, light power and
+specular strength are a ``domain.Appearance``; ``--domain NAME`` picks a named domain
+(``domain.DOMAINS``: appearance, field of view and camera speed), e.g. ``stained``, one the
+shipped model never saw.
 
 Output layout (docs/CONVENTIONS.md)::
 
@@ -46,6 +49,7 @@ from ddl_jax.data.synthetic.camera import (
   sample_bilinear,
   visible_in,
 )
+from ddl_jax.data.synthetic.domain import DOMAINS, Appearance, Domain, get_domain
 from ddl_jax.data.synthetic.noise import fbm3, make_lattice, value_noise2_periodic, value_noise3
 from ddl_jax.data.synthetic.render import (
   exposure_gain,
@@ -78,6 +82,10 @@ from ddl_jax.data.synthetic.sequence import (
 from ddl_jax.data.synthetic.sparse import add_sfm_noise, sample_surface_points, write_colmap_model
 
 __all__ = [
+  "DOMAINS",
+  "Appearance",
+  "Domain",
+  "get_domain",
   "fbm3",
   "make_lattice",
   "value_noise2_periodic",

@@ -102,13 +102,15 @@ def surface_normals(
 
 
 def tissue_albedo(scene: TubeScene, p: np.ndarray):
-  """Surface-attached appearance. p (N, 3) world points -> albedo (N, 3) linear RGB, wetness (N,)."""
-  lat, ts = scene.lattice, scene.texture_strength
-  base = np.array([0.80, 0.30, 0.20])
-  pale = np.array([0.85, 0.45, 0.30])
-  red = np.array([0.66, 0.14, 0.10])
-  mott = fbm3(lat, p * 1.3, 0, octaves=4) - 0.5  # large soft blotches
-  fine = fbm3(lat, p * 9.0, 20, octaves=2) - 0.5  # mucosal grain
+  """Surface-attached appearance. p (N, 3) world points -> albedo (N, 3) linear RGB, wetness (N,).
+
+  The palette, texture scale and vessels are `scene.appearance`'s (`domain.Appearance`).
+  """
+  lat, ts, look = scene.lattice, scene.texture_strength, scene.appearance
+  base, pale, red = (np.array(c) for c in look.palette)
+  f = 1.0 / look.texture_scale
+  mott = fbm3(lat, p * (1.3 * f), 0, octaves=4) - 0.5  # large soft blotches
+  fine = fbm3(lat, p * (9.0 * f), 20, octaves=2) - 0.5  # mucosal grain
   amp = 0.1 + 1.2 * ts
   a = (
     base[None]
@@ -116,15 +118,15 @@ def tissue_albedo(scene: TubeScene, p: np.ndarray):
     + amp * np.clip(-mott, 0, None)[:, None] * (red - base)[None]
   )
   a = a * (1.0 + (0.04 + 0.3 * ts) * fine)[:, None]
-  warp = np.stack([fbm3(lat, p * 0.9, 30 + 3 * j, octaves=2) for j in range(3)], 1) - 0.5
+  warp = np.stack([fbm3(lat, p * (0.9 * f), 30 + 3 * j, octaves=2) for j in range(3)], 1) - 0.5
   vessel = np.zeros(len(p))
   for freq, width, off in ((1.4, 0.05, 45), (3.2, 0.04, 47)):
-    n = value_noise3(lat, (p + 0.6 * warp) * freq, off)
+    n = value_noise3(lat, (p + 0.6 * warp) * (freq * look.vessel_density * f), off)
     vessel = np.maximum(vessel, np.clip(1.0 - np.abs(n - 0.5) / width, 0.0, 1.0) ** 2)
-  presence = np.clip(2.5 * (fbm3(lat, p * 0.7, 50, octaves=2) - 0.4), 0.0, 1.0)
-  v = (0.12 + 0.55 * ts) * vessel * presence
+  presence = np.clip(2.5 * (fbm3(lat, p * (0.7 * f), 50, octaves=2) - 0.4), 0.0, 1.0)
+  v = np.minimum((0.12 + 0.55 * ts) * look.vessel_contrast * vessel * presence, 1.0)
   a = a * (1.0 - v[:, None] * np.array([0.3, 0.75, 0.65])[None])
-  wet = 0.55 + 1.2 * (fbm3(lat, p * 2.0, 57, octaves=2) - 0.5)
+  wet = 0.55 + 1.2 * (fbm3(lat, p * (2.0 * f), 57, octaves=2) - 0.5)
   return np.clip(a, 0.0, 1.0), np.clip(wet, 0.05, 1.0)
 
 
@@ -146,7 +148,8 @@ def _micro_normals(
 def shade(
   scene: TubeScene, p: np.ndarray, n: np.ndarray, view: np.ndarray, dist: np.ndarray
 ) -> np.ndarray:
-  """Linear radiance (N, 3) for a point light at the camera.
+  """Linear radiance (N, 3) for a point light at the camera (power and specular strength:
+  `scene.appearance`).
 
   p surface points (N, 3); n normals (N, 3); view unit vectors surface->camera (N, 3);
   dist camera distance (N,).
@@ -159,9 +162,10 @@ def shade(
   diffuse = albedo * (cos_i * fall)[:, None]
   # far glints are smaller than a pixel: damp them (a crude anti-aliasing)
   glint = 8.0 * cos_m**300 / (1.0 + (dist / 1.2) ** 2)
-  spec = wet * (glint + 0.08 * cos_i**10) * fall
+  spec = wet * (glint + 0.08 * cos_i**10) * fall * scene.appearance.specular
   ambient = 0.01 * albedo
-  return diffuse + spec[:, None] * np.array([1.0, 0.97, 0.93])[None] + ambient
+  lamp = scene.appearance.light_power
+  return lamp * (diffuse + spec[:, None] * np.array([1.0, 0.97, 0.93])[None]) + ambient
 
 
 def _coarse_start(t_coarse: np.ndarray, step: int, height: int, width: int, factor: float = 0.8):

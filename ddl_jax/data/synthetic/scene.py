@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 
+from ddl_jax.data.synthetic.domain import Appearance
 from ddl_jax.data.synthetic.noise import make_lattice, value_noise2_periodic
 
 _UP = np.array([0.0, 1.0, 0.0])
@@ -27,6 +28,7 @@ class TubeScene:
   ellipse: (5,) ``[amplitude, w_amp, w_axis, phase_amp, phase_axis]`` of the
   slowly varying elliptic cross-section.
   lattice: (64**3,) noise lattice (bumps, texture).
+  appearance: tissue and light parameters (`domain.Appearance`).
   """
 
   length: float
@@ -43,6 +45,7 @@ class TubeScene:
   bump_amp: float
   lattice: np.ndarray
   texture_strength: float
+  appearance: Appearance = Appearance()
 
 
 def make_scene(rng: np.random.Generator, length: float, texture_scarcity: float) -> TubeScene:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -20,6 +21,7 @@ from ddl_jax.data.synthetic.camera import (
   intrinsics,
   visible_in,
 )
+from ddl_jax.data.synthetic.domain import DOMAINS, Appearance, get_domain
 from ddl_jax.data.synthetic.render import exposure_gain, finish_image, render_frame, vignette
 from ddl_jax.data.synthetic.scene import make_scene
 from ddl_jax.data.synthetic.sparse import add_sfm_noise, sample_surface_points, write_colmap_model
@@ -87,11 +89,13 @@ def generate_sequence(
   texture_scarcity: float = 0.7,
   num_points: int = 3000,
   sfm_noise: bool = False,
-  fov_deg: float = 100.0,
-  speed: float = 0.05,
+  fov_deg: float | None = None,
+  speed: float | None = None,
   occlusion_tol: float = DEFAULT_OCCLUSION_TOL,
   overwrite: bool = False,
   progress: bool = False,
+  domain: str = "default",
+  appearance: Appearance | None = None,
 ) -> pathlib.Path:
   """Render a synthetic endoscopy sequence into ``out_dir`` (layout: module docstring).
 
@@ -101,9 +105,15 @@ def generate_sequence(
   with ``occlusion_tol``, a relative depth tolerance).
   sfm_noise: jitter points (1% of scene depth), perturb poses (0.25 deg, 0.01),
   add ~2% outlier points with wrong tracks; ``ground_truth.npz`` keeps the truth.
-  speed: mean camera advance per frame in tube radii.
+  speed: mean camera advance per frame in tube radii; fov_deg: horizontal field of view.
+  domain: a name of `domain.DOMAINS` (its appearance, field of view and speed; `fov_deg`,
+  `speed` and `appearance` given here win over it).
   Writes to a temporary sibling folder and renames it at the end.  Returns the path.
   """
+  dom = get_domain(domain)
+  fov_deg = dom.fov_deg if fov_deg is None else fov_deg
+  speed = dom.speed if speed is None else speed
+  appearance = dom.appearance if appearance is None else appearance
   _check_args(
     seed, frames, height, width, texture_scarcity, num_points, fov_deg, speed, occlusion_tol
   )
@@ -126,6 +136,8 @@ def generate_sequence(
       float(speed),
       float(occlusion_tol),
       progress,
+      domain,
+      appearance,
     )
     if out_dir.exists():
       shutil.rmtree(out_dir)
@@ -136,14 +148,22 @@ def generate_sequence(
   return out_dir
 
 
-def build_scene(seed: int, frames: int, texture_scarcity: float = 0.7, speed: float = 0.05):
+def build_scene(
+  seed: int,
+  frames: int,
+  texture_scarcity: float = 0.7,
+  speed: float = 0.05,
+  appearance: Appearance | None = None,
+):
   """The scene and true trajectory of a sequence: (TubeScene, cam_from_world (N, 3, 4), u (N,)).
 
-  Deterministic in its arguments (independent of the image size).
+  Deterministic in its arguments (independent of the image size and of `appearance`).
   """
   rng = np.random.default_rng([seed, 0])
   u_start = 2.0
   scene = make_scene(rng, u_start + speed * frames * 1.6 + 14.0, texture_scarcity)
+  if appearance is not None:
+    scene = dataclasses.replace(scene, appearance=appearance)
   poses, u_cam = camera_path(scene, rng, frames, speed, u_start)
   return scene, poses, u_cam
 
@@ -161,9 +181,11 @@ def _generate_into(
   speed,
   occlusion_tol,
   progress,
+  domain,
+  appearance,
 ) -> None:
   """Do the work of generate_sequence inside ``root`` (an empty folder)."""
-  scene, poses, u_cam = build_scene(seed, frames, texture_scarcity, speed)
+  scene, poses, u_cam = build_scene(seed, frames, texture_scarcity, speed, appearance)
   K = intrinsics(height, width, fov_deg)
   mask = fov_mask(height, width)
   vig = vignette(height, width)
@@ -221,6 +243,8 @@ def _generate_into(
     "fov_deg": fov_deg,
     "speed": speed,
     "occlusion_tol": occlusion_tol,
+    "domain": domain,
+    "appearance": appearance.to_dict(),
     "depth": "float32 camera z, 0 outside mask.png or where no surface",
     "pixel_convention": "integer (x, y) = pixel centre; COLMAP xy = ours + 0.5",
     "units": "mean tube radius = 1",
@@ -357,8 +381,15 @@ def _parser() -> argparse.ArgumentParser:
   )
   p.add_argument("--num-points", type=int, default=3000)
   p.add_argument("--sfm-noise", action="store_true", help="add SfM-like noise to sparse/0")
-  p.add_argument("--fov-deg", type=float, default=100.0, help="horizontal field of view")
-  p.add_argument("--speed", type=float, default=0.05, help="mean advance per frame (tube radii)")
+  p.add_argument(
+    "--domain",
+    default="default",
+    choices=sorted(DOMAINS),
+    help="appearance, field of view and speed (ddl_jax.data.synthetic.domain); 'stained': a "
+    "domain the shipped model never saw",
+  )
+  p.add_argument("--fov-deg", type=float, help="horizontal field of view (default: the domain's)")
+  p.add_argument("--speed", type=float, help="mean advance per frame in tube radii (the domain's)")
   p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
   p.add_argument("--preview", metavar="PNG", help="also write a two-frame correspondence preview")
   return p
@@ -382,6 +413,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       speed=args.speed,
       overwrite=args.overwrite,
       progress=True,
+      domain=args.domain,
     )
   except (ValueError, FileExistsError) as e:
     parser.error(str(e))
