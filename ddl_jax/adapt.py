@@ -41,6 +41,7 @@ from ddl_jax.sequences import list_images
 FORMAT_VERSION = 1
 ROUND_RECORD = "round.json"
 ROUNDS_LOG = "rounds.jsonl"
+_EVAL_STEPS: dict = {}
 SFM_KEYS = ("registered", "total", "points", "track_length", "mean_reprojection_error")
 
 
@@ -235,7 +236,10 @@ def reconstruction_pck(spec: str, config, val_dirs: list[str]) -> dict:
     seed=0,
     max_pairs=int(d.val_max_pairs) or None,
   )
-  step = jax.jit(functools.partial(eval_step, model=model))
+  key = json.dumps(model.config(), sort_keys=True)
+  if key not in _EVAL_STEPS:  # one compiled step per network, for every round
+    _EVAL_STEPS[key] = jax.jit(functools.partial(eval_step, model=model))
+  step = _EVAL_STEPS[key]
   thresholds = metrics_lib.DEFAULT_PCK_THRESHOLDS
   total, count = np.zeros(len(thresholds)), 0.0
   for batch in pairs.batches(int(d.val_batch_size)):
