@@ -11,7 +11,7 @@ rotation error (mean after the best global rotation alignment, deg); registered 
 track length; the refinement's and the dense matching's seconds (stats.json timings).
 Summary rows per domain: the median of the per-sequence medians and the mean of the means.
 
-  python benchmarks/refine_sfm.py --out benchmarks/results/refine_sfm.json
+  python benchmarks/refine_sfm.py --set grid_step=4 --out benchmarks/results/refine_sfm.json
   python benchmarks/refine_sfm.py --quick --out /tmp/refine_sfm.json
 """
 
@@ -147,12 +147,12 @@ def main(argv=None):
   ap.add_argument("--seeds", default="6000-6005", help="development endoscopy seeds (6000-6023)")
   ap.add_argument("--planes-seeds", default="0-2", help="planes test-bed seeds")
   ap.add_argument("--planes-preset", default="slow", choices=("slow", "planar", "pause"))
-  ap.add_argument("--frames", type=int, default=20)
+  ap.add_argument("--frames", type=int, default=12)
   ap.add_argument("--height", type=int, default=128)
   ap.add_argument("--width", type=int, default=160)
-  ap.add_argument("--planes-frames", type=int, default=20)
-  ap.add_argument("--planes-height", type=int, default=192)
-  ap.add_argument("--planes-width", type=int, default=256)
+  ap.add_argument("--planes-frames", type=int, default=12)
+  ap.add_argument("--planes-height", type=int, default=128)
+  ap.add_argument("--planes-width", type=int, default=160)
   ap.add_argument("--conf", default="video", choices=("video", "paper"))
   ap.add_argument("--set", action="append", default=[], help="eval sfm option=value (JSON)")
   ap.add_argument("--methods", default=",".join(METHODS))
