@@ -36,6 +36,7 @@ CANDIDATES = {
   "video+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
   "w10g4": dict(_GRID4, window=10),
   "w10g4bi": dict(_GRID4, window=10, bidirectional=True),
+  "w10g2": dict(_GRID2, window=10),
   "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
   "colmap": None,
 }

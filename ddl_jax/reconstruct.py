@@ -210,10 +210,10 @@ def main(argv=None) -> int:
     "--grid-step",
     type=int,
     default=None,
-    help="px between source points (default 2; larger is faster and sparser)",
+    help="px between source points (default 4; 2 gives 4x the points, slower)",
   )
   p.add_argument(
-    "--window", type=int, default=None, help="match frames at most this many apart (default 3)"
+    "--window", type=int, default=None, help="match frames at most this many apart (default 10)"
   )
   p.add_argument(
     "--refine",

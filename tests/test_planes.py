@@ -205,3 +205,30 @@ def test_cli(tmp_path, capsys):
   assert "wrote" in capsys.readouterr().out
   assert json.loads((out / "meta.json").read_text())["preset"] == "planar"
   assert pathlib.Path(out / "sparse" / "0" / "points3D.bin").is_file()
+
+
+@pytest.mark.parametrize("preset, seed", [("slow", 0), ("planar", 0), ("pause", 1)])
+def test_video_conf_registers_every_frame(preset, seed, tmp_path):
+  """SfMConf.named("video") on each geometry of the test bed: every frame registered, with
+  the true rotations (oracle descriptor: ground-truth matches, so the pairs and the mapper's
+  initialisation are what is tested). The former video conf (2-px grid, pairs at most 3
+  apart) made no model on the slow preset at this size (seed 1, 14 frames)."""
+  from sfm_toy import oracle_describe_fn
+
+  from ddl_jax.sfm import SfMConf, run_sfm
+
+  frames = 16
+  seq = _gen(tmp_path / "seq", seed=seed, preset=preset, frames=frames, height=60, width=80)
+  conf = SfMConf.named("video").replace(num_threads=1)  # deterministic mapping
+  st = run_sfm(
+    seq,
+    tmp_path / "out",
+    "dense",
+    conf,
+    oracle_describe_fn(seq),
+    descriptor_tag="oracle",
+    export=False,
+    progress=False,
+  )
+  assert st["registered"] == frames, st["mapping_init"]
+  assert st["rotation_error_deg_rotation_aligned"] < 2.0

@@ -955,14 +955,14 @@ def test_confs_are_frozen_replaceable_and_checked():
   assert SfMConf.from_flat({"matcher": "exhaustive"}).matching.matcher == "exhaustive"
   conf = SfMConf.named("video")
   assert conf == sfm.CONFS["video"] and conf.keypoints.method == "grid"
-  assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (3, True, 2)
+  assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (10, False, 4)
   sift = SfMConf.named("video", "sift")
   assert sift.pairs.window == 4 and sift.keypoints.method == "dog" and not sift.pairs.bidirectional
   assert SfMConf.named("paper") == SfMConf.paper() and SfMConf.paper().pairs.window == 30
   with pytest.raises(dataclasses.FrozenInstanceError):
     conf.seed = 1
   c2 = conf.replace(seed=3, pairs=dict(window=5))
-  assert c2.seed == 3 and c2.pairs == PairConf(window=5, bidirectional=True)
+  assert c2.seed == 3 and c2.pairs == PairConf(window=5, bidirectional=False)
   assert SfMConf.from_flat({"window": 5, "bidirectional": True, "keypoints": "grid"}) == (
     SfMConf(keypoints=KeypointConf(method="grid"), pairs=PairConf(5, True))
   )
