@@ -33,7 +33,11 @@ sys.path.insert(0, str(ROOT / "configs"))
 import _common as C  # noqa: E402
 
 DEV_SEEDS = range(6000, 6024)
-PCK_OPTIONS = {"interval": 10, "max_pairs": 60, "max_points": 300}  # the demo's
+PCK_OPTIONS = {
+  "interval": 10,
+  "max_pairs": 60,
+  "max_points": 300,
+}  # the demo's (pairs: --pck-pairs)
 
 
 def _say(text):
@@ -108,14 +112,14 @@ def _colmap_sift(frames: list[Path], work: Path) -> list[str]:
   return out
 
 
-def _pck(seqs: list[Path], model: str, workdir: Path) -> dict:
+def _pck(seqs: list[Path], model: str, workdir: Path, max_pairs: int) -> dict:
   from ddl_jax.evaluation import evaluate, get_config
 
   if (workdir / "results.json").is_file():
     return json.loads((workdir / "results.json").read_text())["methods"]["ddl"]
   c = get_config("pck")
   c.sequences, c.model, c.methods = ",".join(str(s) for s in seqs), model, "ddl"
-  for k, v in PCK_OPTIONS.items():
+  for k, v in {**PCK_OPTIONS, "max_pairs": max_pairs}.items():
     c.pck[k] = v
   return evaluate(c, workdir)["methods"]["ddl"]
 
@@ -132,6 +136,7 @@ def main(argv=None):
   p.add_argument("--size", default="128x160", help="HxW")
   p.add_argument("--steps", type=int, default=60, help="fine-tuning steps per round")
   p.add_argument("--rounds", type=int, default=1)
+  p.add_argument("--pck-pairs", type=int, default=60, help="PCK pairs per sequence at most")
   p.add_argument("--work", required=True)
   p.add_argument("--out", default=None)
   a = p.parse_args(argv)
@@ -171,8 +176,8 @@ def main(argv=None):
   results = {}
   for name, spec in models.items():
     results[name] = {
-      "shifted": _pck(eval_seqs, spec, work / "pck" / f"{name}_shifted"),
-      "original": _pck(orig_seqs, spec, work / "pck" / f"{name}_original"),
+      "shifted": _pck(eval_seqs, spec, work / "pck" / f"{name}_shifted", a.pck_pairs),
+      "original": _pck(orig_seqs, spec, work / "pck" / f"{name}_original", a.pck_pairs),
     }
     _say(f"{name}: {results[name]}")
   rows = [
@@ -186,7 +191,7 @@ def main(argv=None):
   payload = {
     "experiment": "adapt_claim",
     "machine": C.machine_info(),
-    "config": {**vars(a), **seeds, "pck": PCK_OPTIONS},
+    "config": {**vars(a), **seeds, "pck": {**PCK_OPTIONS, "max_pairs": a.pck_pairs}},
     "adaptation_rounds": adapted["rounds"],
     "colmap_sift_sequences": len(sift_dirs),
     "results": results,
