@@ -29,8 +29,8 @@ EVALUATION_SEEDS = set(range(5000, 5003)) | set(range(7000, 7005))
 _GRID2 = dict(keypoints="grid", grid_step=2)
 _GRID4 = dict(keypoints="grid", grid_step=4)
 #: candidate -> flat options (`SfMConf.from_flat`) on the paper conf ("colmap": COLMAP's own
-#: pipeline). "video": the former video conf (2-px grid, window 3, both ways); "w10g4": the
-#: video conf now (`SfMConf.named("video")`: 4-px grid, window 10, one way)
+#: pipeline). "video": the former video conf (2-px grid, window 3, both ways); "w10g2": the
+#: video conf now (`SfMConf.named("video")`: 2-px grid, window 10, one way)
 CANDIDATES = {
   "video": dict(_GRID2, window=3, bidirectional=True),
   "video+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
@@ -174,6 +174,7 @@ def main(argv=None):
   ap.add_argument("--candidates", default=",".join(CANDIDATES))
   ap.add_argument("--model", default="pretrained")
   ap.add_argument("--quick", action="store_true", help="one tiny sequence per geometry")
+  ap.add_argument("--cached", action="store_true", help="report finished runs only, run nothing")
   ap.add_argument("--out")
   a = ap.parse_args(argv)
   if a.quick:
@@ -196,6 +197,8 @@ def main(argv=None):
   for domain, seed in jobs:
     seq = render(data, domain, seed, a)
     for name in names:
+      if a.cached and not (seq / "runs" / name / "stats.json").is_file():
+        continue
       r = dict(domain=domain, seed=seed, **run_one(seq, name, ddl, tag))
       results.append(r)
       print(json.dumps(r), flush=True)

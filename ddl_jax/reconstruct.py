@@ -210,7 +210,7 @@ def main(argv=None) -> int:
     "--grid-step",
     type=int,
     default=None,
-    help="px between source points (default 4; 2 gives 4x the points, slower)",
+    help="px between source points (default 2; larger is faster and sparser)",
   )
   p.add_argument(
     "--window", type=int, default=None, help="match frames at most this many apart (default 10)"

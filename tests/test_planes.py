@@ -219,7 +219,8 @@ def test_video_conf_registers_every_frame(preset, seed, tmp_path):
 
   frames = 16
   seq = _gen(tmp_path / "seq", seed=seed, preset=preset, frames=frames, height=60, width=80)
-  conf = SfMConf.named("video").replace(num_threads=1)  # deterministic mapping
+  # one COLMAP thread: deterministic; a 4-px grid on frames this small (the pairs are the default's)
+  conf = SfMConf.named("video").replace(num_threads=1, keypoints=dict(grid_step=4))
   st = run_sfm(
     seq,
     tmp_path / "out",

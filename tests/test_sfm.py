@@ -955,7 +955,7 @@ def test_confs_are_frozen_replaceable_and_checked():
   assert SfMConf.from_flat({"matcher": "exhaustive"}).matching.matcher == "exhaustive"
   conf = SfMConf.named("video")
   assert conf == sfm.CONFS["video"] and conf.keypoints.method == "grid"
-  assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (10, False, 4)
+  assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (10, False, 2)
   sift = SfMConf.named("video", "sift")
   assert sift.pairs.window == 4 and sift.keypoints.method == "dog" and not sift.pairs.bidirectional
   assert SfMConf.named("paper") == SfMConf.paper() and SfMConf.paper().pairs.window == 30

@@ -16,7 +16,7 @@ Named confs (`CONFS`, `SfMConf.named(name, method)`):
 
 * `"paper"`: the paper's protocol, the evaluation's default (`eval.py --config.task=sfm`):
   DoG keypoints, every pair at most 30 frames apart, COLMAP's SIFT with the paper's DoG settings.
-* `"video"`: the settings for a video (the demo's and `ddl_jax.reconstruct`'s): a 4-px grid of
+* `"video"`: the settings for a video (the demo's and `ddl_jax.reconstruct`'s): a 2-px grid of
   source points, pairs at most 10 frames apart, one way, for the dense methods (4 for SIFT).
 
 Flat names (`SfMConf.from_flat`, `SfMConf.flat`): every stage field by its own name, except
@@ -365,13 +365,13 @@ class SfMConf:
 
   @classmethod
   def video(cls, method: str = "dense") -> SfMConf:
-    """Videos (the demo's, the one-command reconstruction's settings): a 4-px grid of source
+    """Videos (the demo's, the one-command reconstruction's settings): a 2-px grid of source
     points, pairs at most 10 frames apart matched one way (dense methods), so that a slowly
     moving camera still gives the mapper's initial pair enough parallax
     (`benchmarks/sfm_geometry.py`); SIFT keeps its DoG keypoints, pairs at most 4 apart."""
     if method in ("dense", "dense_sift"):
       return cls.paper(method).replace(
-        keypoints=dict(method="grid", grid_step=4), pairs=dict(window=10, bidirectional=False)
+        keypoints=dict(method="grid", grid_step=2), pairs=dict(window=10, bidirectional=False)
       )
     return cls.paper(method).replace(pairs=dict(window=4))
 
