@@ -24,6 +24,7 @@ run continues when the same command is run again. Outputs carry `format_version`
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import math
 import os
@@ -41,7 +42,6 @@ from ddl_jax.sequences import list_images
 FORMAT_VERSION = 1
 ROUND_RECORD = "round.json"
 ROUNDS_LOG = "rounds.jsonl"
-_EVAL_STEPS: dict = {}
 SFM_KEYS = ("registered", "total", "points", "track_length", "mean_reprojection_error")
 
 
@@ -211,20 +211,26 @@ def finetune(config, round_dir: Path, init_spec: str, summary: Path) -> Path:
   return wd
 
 
+@functools.cache
+def _jitted_eval_step():
+  """`ddl_jax.train.eval_step` jitted with the network static (flax modules hash by their
+  fields): one compiled step per architecture, reused across rounds (jax imported lazily)."""
+  import jax
+
+  from ddl_jax.train import eval_step
+
+  return jax.jit(eval_step, static_argnames=("model",))
+
+
 def reconstruction_pck(spec: str, config, val_dirs: list[str]) -> dict:
   """PCK of model `spec` on the validation split of the reconstructions (heatmap arg-max,
   the training's validation protocol): `{"pck@5": ..., ...}`; empty without one."""
   if not val_dirs:
     return {}
-  import functools
-
-  import jax
-
   from ddl_jax import metrics as metrics_lib
   from ddl_jax.data.colmap import load_sequences
   from ddl_jax.data.pairs import ValidationPairs
   from ddl_jax.inputs import _processing
-  from ddl_jax.train import eval_step
 
   model, variables = checkpoints.load(spec)
   d = config.data
@@ -236,14 +242,10 @@ def reconstruction_pck(spec: str, config, val_dirs: list[str]) -> dict:
     seed=0,
     max_pairs=int(d.val_max_pairs) or None,
   )
-  key = json.dumps(model.config(), sort_keys=True)
-  if key not in _EVAL_STEPS:  # one compiled step per network, for every round
-    _EVAL_STEPS[key] = jax.jit(functools.partial(eval_step, model=model))
-  step = _EVAL_STEPS[key]
   thresholds = metrics_lib.DEFAULT_PCK_THRESHOLDS
   total, count = np.zeros(len(thresholds)), 0.0
   for batch in pairs.batches(int(d.val_batch_size)):
-    c, n = step(variables, batch)
+    c, n = _jitted_eval_step()(variables, batch, model=model)
     total, count = total + np.asarray(c), count + float(n)
   return {
     f"pck@{t:g}": float(total[k] / count) if count else None for k, t in enumerate(thresholds)
