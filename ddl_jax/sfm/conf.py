@@ -123,8 +123,8 @@ class MatchConf:
   a fraction of the work, `benchmarks/sfm_matching.py`) or 'exhaustive' (`dense_match`);
   precision: the matrix products' ('auto': float32 on the CPU, TF32/bf16 on GPU/TPU;
   'highest', 'high', 'default'); cycle_threshold (px, strict) of the cycle-consistency
-  check; subpixel: targets refined to sub-pixel precision; target_mask_margin: drop matches whose target lies within
-  that many px of the field-of-view rim; adaptive (+ adaptive_max_extra): the authors'
+  check; subpixel: targets refined to sub-pixel precision; target_mask_margin: drop
+  matches whose target lies within that many px of the field-of-view rim; adaptive (+ adaptive_max_extra): the authors'
   search for further frames beyond the window. Speed and memory only (the matches do not
   depend on them): pair_batch_size, describe_batch_size, storage_dtype, match_dtype,
   point_bucket, cache_size; match_kwargs go to the matcher (e.g. {'compute_dtype':
