@@ -119,6 +119,7 @@ def main(argv=None):
 
   if a.quick:
     a.height, a.width, a.queries, a.repeats = 64, 64, 200, 1
+    a.precisions = a.precisions.split(",")[0]
     model = ddl_jax.FCDenseNet(**C.TINY_MODEL)
     variables = ddl_jax.init_variables(model, seed=0)
   else:

@@ -16,7 +16,6 @@ SCRIPTS = {
   "matching_options": ("results",),
   "pair_batching": ("results",),
   "device": ("results",),
-  "sfm_fast": ("results",),
 }
 
 
