@@ -14,9 +14,8 @@ os.environ.setdefault(
 )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # XLA's CPU backend without LLVM's optimisation passes, in the workers and in the subprocesses the
-# tests start: the tests' programs are small, so compiling them is most of the suite's time. A
-# fresh clone's suite took 6 min 47 s with it and 8 min 47 s without, back to back on a 2-core
-# x86 VM (CPU only); both passed. DDL_TEST_XLA_OPT=1 runs the suite at XLA's default.
+# tests start: the tests' programs are small, so compiling them is most of the suite's time.
+# DDL_TEST_XLA_OPT=1 runs the suite at XLA's default.
 if os.environ.get(
   "DDL_TEST_XLA_OPT"
 ) != "1" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
