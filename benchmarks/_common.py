@@ -236,3 +236,19 @@ def pair_queries(src: np.ndarray, n: int, seed: int = 1):
   tb = np.stack([pick % w, pick // w], -1)
   qa = src.reshape(-1, 2)[pick]
   return qa.astype(np.float32), tb.astype(np.float32)
+
+
+#: held-out evaluation seeds: never rendered by a benchmark (development seeds: 6000-6023)
+EVALUATION_SEEDS = frozenset(range(5000, 5003)) | frozenset(range(7000, 7005))
+
+
+def parse_seeds(text: str, endoscopy: bool = True) -> list[int]:
+  """Seeds from "6000,6002-6005"; endoscopy seeds may not be evaluation seeds (exit 2)."""
+  out = []
+  for part in filter(None, text.split(",")):
+    lo, _, hi = part.partition("-")
+    out += list(range(int(lo), int(hi or lo) + 1))
+  bad = sorted(set(out) & EVALUATION_SEEDS) if endoscopy else []
+  if bad:
+    raise SystemExit(f"error: seeds {bad} are evaluation seeds; use development seeds 6000-6023")
+  return out

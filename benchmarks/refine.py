@@ -36,18 +36,6 @@ VARIANTS = {
   "ka single descriptor": {"patch": 1, "channels": None, "interpolation": "bilinear"},
   "ka reference": {"strategy": "reference"},
 }
-EVALUATION_SEEDS = set(range(5000, 5003)) | set(range(7000, 7005))
-
-
-def _seeds(text: str) -> list[int]:
-  out = []
-  for part in text.split(","):
-    lo, _, hi = part.partition("-")
-    out += list(range(int(lo), int(hi or lo) + 1))
-  bad = sorted(set(out) & EVALUATION_SEEDS)
-  if bad:
-    raise SystemExit(f"error: seeds {bad} are evaluation seeds; use development seeds 6000-6023")
-  return out
 
 
 def build_matches(seq, model, variables, grid_step: int, window: int):
@@ -182,7 +170,7 @@ def main(argv=None):
   model, variables = ddl_jax.load(a.model)
   results, rows, pooled = [], [], {}
   with tempfile.TemporaryDirectory(prefix="ddl_refine_") as tmp:
-    for seed in _seeds(a.seeds):
+    for seed in C.parse_seeds(a.seeds):
       seq = synthetic.generate_sequence(
         Path(tmp) / f"s{seed}",
         seed=seed,

@@ -27,21 +27,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-EVALUATION_SEEDS = set(range(5000, 5003)) | set(range(7000, 7005))
 METHODS = ("ddl", "ddl+refine", "sift", "colmap_sift")
 #: stage files `ddl+refine` takes over from `ddl` (same options, so they are skipped)
 SHARED = ("keypoints.h5", "pairs.txt", "dense_matches.h5")
-
-
-def _seeds(text: str, endoscopy: bool) -> list[int]:
-  out = []
-  for part in filter(None, text.split(",")):
-    lo, _, hi = part.partition("-")
-    out += list(range(int(lo), int(hi or lo) + 1))
-  bad = sorted(set(out) & EVALUATION_SEEDS) if endoscopy else []
-  if bad:
-    raise SystemExit(f"error: seeds {bad} are evaluation seeds; use development seeds 6000-6023")
-  return out
 
 
 def relative_rotation_errors(seq, sparse) -> list[float]:
@@ -185,8 +173,8 @@ def main(argv=None):
   results, rows = [], []
   tmp = None if a.workdir else tempfile.TemporaryDirectory(prefix="ddl_refine_sfm_")
   root = Path(a.workdir or tmp.name)
-  jobs = [("endoscopy", s) for s in _seeds(a.seeds, True)]
-  jobs += [("planes", s) for s in _seeds(a.planes_seeds, False)]
+  jobs = [("endoscopy", s) for s in C.parse_seeds(a.seeds, True)]
+  jobs += [("planes", s) for s in C.parse_seeds(a.planes_seeds, False)]
   for domain, seed in jobs:
     seq = root / f"{domain}{seed}" / "seq"
     if not (seq / "ground_truth.npz").exists():

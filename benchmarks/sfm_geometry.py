@@ -25,7 +25,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-EVALUATION_SEEDS = set(range(5000, 5003)) | set(range(7000, 7005))
 _GRID2 = dict(keypoints="grid", grid_step=2)
 _GRID4 = dict(keypoints="grid", grid_step=4)
 #: candidate -> flat options (`SfMConf.from_flat`) on the paper conf ("colmap": COLMAP's own
@@ -40,17 +39,6 @@ CANDIDATES = {
   "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
   "colmap": None,
 }
-
-
-def _seeds(text: str, endoscopy: bool) -> list[int]:
-  out = []
-  for part in filter(None, text.split(",")):
-    lo, _, hi = part.partition("-")
-    out += list(range(int(lo), int(hi or lo) + 1))
-  bad = sorted(set(out) & EVALUATION_SEEDS) if endoscopy else []
-  if bad:
-    raise SystemExit(f"error: seeds {bad} are evaluation seeds; use development seeds 6000-6023")
-  return out
 
 
 def candidate_conf(name: str):
@@ -191,8 +179,8 @@ def main(argv=None):
   ddl = describe_fns(["ddl"], a.model)["ddl"]
   tag = getattr(ddl, "descriptor_tag", a.model)
   data = Path(a.data)
-  jobs = [(d, s) for d in ("slow", "planar", "pause") for s in _seeds(getattr(a, d), False)]
-  jobs += [("endoscopy", s) for s in _seeds(a.endoscopy, True)]
+  jobs = [(d, s) for d in ("slow", "planar", "pause") for s in C.parse_seeds(getattr(a, d), False)]
+  jobs += [("endoscopy", s) for s in C.parse_seeds(a.endoscopy, True)]
   results = []
   for domain, seed in jobs:
     seq = render(data, domain, seed, a)
