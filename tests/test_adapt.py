@@ -127,9 +127,13 @@ def test_two_rounds_killed_and_resumed(videos, tmp_path, monkeypatch):
   # the reliable points: tracks of >= 3 images, as a COLMAP sequence the training path reads
   from ddl_jax.data.colmap import load_sequence
 
-  seq = load_sequence(work / "round_1" / "data" / "train" / videos[0].name)
-  assert seq.num_observations() > 0
-  assert np.bincount(seq.obs_point).min() >= 2
+  train_seq = work / "round_1" / "data" / "train" / videos[0].name
+  assert load_sequence(train_seq).num_observations() > 0
+  import pycolmap
+
+  written = pycolmap.Reconstruction(str(train_seq / "sparse" / "0"))
+  assert written.num_points3D() > 0  # each written point seen by >= 2 of the split's images
+  assert min(len({e.image_id for e in p.track.elements}) for p in written.points3D.values()) >= 2
   w1 = _weights(work)
   np.testing.assert_array_equal(w1, _weights(work / "round_1" / "model"))
   assert not np.array_equal(w1, w0)
