@@ -28,8 +28,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 METHODS = ("ddl", "ddl+refine", "sift", "colmap_sift")
-#: stage files `ddl+refine` takes over from `ddl` (same options, so they are skipped)
-SHARED = ("keypoints.h5", "pairs.txt", "dense_matches.h5")
+#: stage files `ddl+refine` takes over from `ddl` (same options, so they are skipped): with
+#: the default `refine_verify="merged"`, the verified database too
+SHARED = (
+  "keypoints.h5",
+  "pairs.txt",
+  "dense_matches.h5",
+  "database.db",
+  "database.db.verified",
+  "features.h5",
+  "matches.h5",
+)
 
 
 def relative_rotation_errors(seq, sparse) -> list[float]:

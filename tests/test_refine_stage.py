@@ -7,6 +7,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -15,12 +17,13 @@ import pytest
 from sfm_toy import numpy_dense_match, oracle_describe_fn, write_toy_sequence
 
 from ddl_jax import reconstruct, sfm
-from ddl_jax.errors import ConfigError
+from ddl_jax.errors import ConfigError, SequenceError
 from ddl_jax.evaluation.sfm import method_conf, sfm_options
 from ddl_jax.sequences import list_images
 from ddl_jax.sfm import KeypointConf, PairConf, SfMConf
+from ddl_jax.sfm.database import database_summary
 from ddl_jax.sfm.refine import RefineConf
-from ddl_jax.sfm.refine_stage import refine_matches
+from ddl_jax.sfm.refine_stage import refine_matches, refined_database
 
 os.environ.setdefault("DDL_SFM_NO_PROGRESS", "1")
 REFINE = RefineConf(enabled=True, max_shift=1.5, chunk_nodes=512, chunk_edges=1024)
@@ -122,7 +125,7 @@ def test_run_sfm_refines_records_its_time_and_a_rerun_skips(seq, tmp_path, monke
   assert st["params"]["refine"] is True and "refine" in st["timings"]
   assert st["refine"]["nodes"] > 0 and st["refine"]["seconds"] > 0
   assert json.loads((tmp_path / "stats.json").read_text())["refine"] == st["refine"]
-  files = ["refined_keypoints.h5", "database.db", "mapping.done"]
+  files = ["refined_keypoints.h5", "database.db", "database_refined.db", "mapping.done"]
   mtimes = {f: (tmp_path / f).stat().st_mtime_ns for f in files}
 
   def boom(*a, **k):
@@ -132,12 +135,61 @@ def test_run_sfm_refines_records_its_time_and_a_rerun_skips(seq, tmp_path, monke
   st2 = sfm.run_sfm(seq, tmp_path, describe_fn=boom, export=False, **kw)
   assert {f: (tmp_path / f).stat().st_mtime_ns for f in files} == mtimes
   assert st2["points"] == st["points"]
-  # other refine options: the refinement and the database are recomputed
+  # other refine options: the refinement and the mapper's database are recomputed; the verified
+  # database (of the unrefined keypoints) stays
   monkeypatch.undo()
   kw["conf"] = conf.replace(refine=dict(max_shift=1.0))
   sfm.run_sfm(seq, tmp_path, describe_fn=oracle_describe_fn(seq), export=False, **kw)
-  assert (tmp_path / "refined_keypoints.h5").stat().st_mtime_ns > mtimes["refined_keypoints.h5"]
-  assert (tmp_path / "database.db").stat().st_mtime_ns > mtimes["database.db"]
+  new = {f: (tmp_path / f).stat().st_mtime_ns for f in files}
+  assert new["refined_keypoints.h5"] > mtimes["refined_keypoints.h5"]
+  assert new["database_refined.db"] > mtimes["database_refined.db"]
+  assert new["database.db"] == mtimes["database.db"]
+  # verify="refined": the verification sees the refined keypoints (no mapper's copy)
+  kw["conf"] = conf.replace(refine=dict(verify="refined"))
+  out = tmp_path / "verify_refined"
+  st3 = sfm.run_sfm(seq, out, describe_fn=oracle_describe_fn(seq), export=False, **kw)
+  assert st3["registered"] >= 2 and not (out / "database_refined.db").exists()
+  kps, _ = _db_keypoints(out / "database.db")
+  with h5py.File(out / "refined_keypoints.h5", "r") as f:
+    for n, k in kps.items():
+      np.testing.assert_allclose(f[n]["refined"][()], k, atol=1e-4)
+
+
+def test_refined_database_keeps_the_verified_geometry_and_moves_the_keypoints(stages, tmp_path):
+  names, db_refined, db0, refined = stages
+  db = Path(shutil.copy(db0, tmp_path / "database.db"))
+  with pytest.raises(FileNotFoundError, match="not verified"):
+    refined_database(db, refined, tmp_path / "mapping.db")
+  sfm.verify_database(db, num_threads=1)
+  out = refined_database(db, refined, tmp_path / "mapping.db")
+  kps, matches = _db_keypoints(out)
+  want, matches0 = _db_keypoints(db_refined)
+  assert matches.keys() == matches0.keys()
+  for n in names:
+    np.testing.assert_allclose(kps[n], want[n], atol=1e-4)
+  assert database_summary(out)["verified_pairs"] == database_summary(db)["verified_pairs"]
+  geoms = []
+  for path in (db, out):
+    d = pycolmap.Database.open(path)
+    try:
+      ims = {im.name: im.image_id for im in d.read_all_images()}
+      g = d.read_two_view_geometry(ims[names[0]], ims[names[1]])
+      geoms.append((int(g.config), np.asarray(g.inlier_matches).copy()))
+    finally:
+      d.close()
+  assert geoms[0][0] == geoms[1][0] and len(geoms[0][1]) > 0
+  np.testing.assert_array_equal(geoms[0][1], geoms[1][1])
+  mtime = out.stat().st_mtime_ns
+  assert refined_database(db, refined, out) == out and out.stat().st_mtime_ns == mtime  # skips
+  # refined keypoints of other keypoints: a clear error, nothing written
+  other = tmp_path / "other.h5"
+  with h5py.File(refined, "r") as src, h5py.File(other, "w") as dst:
+    for n in src:
+      dst.create_dataset(f"{n}/keypoints", data=src[n]["keypoints"][()] + 1)
+      dst.create_dataset(f"{n}/refined", data=src[n]["refined"][()])
+  with pytest.raises(SequenceError, match="do not match image"):
+    refined_database(db, other, tmp_path / "bad.db")
+  assert not (tmp_path / "bad.db").exists() and not (tmp_path / "bad.db.tmp").exists()
 
 
 def test_refine_options_by_flat_name_eval_and_command_line():

@@ -48,7 +48,7 @@ from .mapping import (
   verify_database,
 )
 from .pairs import make_pairs, pairs_info
-from .refine_stage import refine_matches
+from .refine_stage import refine_matches, refined_database
 from .sift import colmap_sift_database, match_sift
 
 
@@ -143,6 +143,7 @@ def run_sfm(
     return r
 
   db = out / "database.db"
+  mapping_db = db  # the refined copy when the verification saw the unrefined keypoints
   if method == "colmap_sift":
     timed(
       "colmap_sift",
@@ -214,7 +215,7 @@ def run_sfm(
       *paths,
       camera=camera,
       conf=conf.database,
-      refined_path=refined,
+      refined_path=refined if conf.refine.verify == "refined" else None,
       **common,
     )
     timed(
@@ -226,10 +227,13 @@ def run_sfm(
       options=verification_options,
       **colmap,
     )
+    if refined is not None and conf.refine.verify == "merged":
+      mapping_db = out / "database_refined.db"
+      timed("refined database", refined_database, db, refined, mapping_db, overwrite=overwrite)
   sparse = timed(
     "mapping",
     run_mapping,
-    db,
+    mapping_db,
     seq / "images",
     out,
     seed=conf.seed,

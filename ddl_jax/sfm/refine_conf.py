@@ -10,6 +10,7 @@ from ddl_jax.errors import ConfigError
 
 _CHOICES = dict(
   strategy=("edges", "reference"),
+  verify=("merged", "refined"),
   loss=("cauchy", "huber", "l2"),
   interpolation=("bilinear", "bicubic"),
   dtype=("float32", "bfloat16", "float16"),
@@ -31,7 +32,11 @@ class RefineConf:
   interpolation: "bicubic" (Catmull-Rom) or "bilinear"; iterations: LM iterations;
   cg_iterations: conjugate-gradient iterations per step; damping: initial LM damping
   (relative to the diagonal); dtype: the maps' dtype on the device (bfloat16 or float16
-  halve their memory; the arithmetic is float32); chunk_nodes, chunk_edges: per compiled chunk.
+  halve their memory; the arithmetic is float32); chunk_nodes, chunk_edges: per compiled chunk;
+  verify: the keypoints `run_sfm`'s geometric verification sees ("merged": the ones before the
+  adjustment, so the verified pairs and their two-view geometry are the unrefined run's, and
+  the mapper then gets the refined keypoints of the same inlier matches; "refined": the
+  adjusted ones for both).
   """
 
   enabled: bool = False
@@ -50,6 +55,7 @@ class RefineConf:
   dtype: str = "float32"
   chunk_nodes: int = 2048
   chunk_edges: int = 4096
+  verify: str = "merged"
 
   def __post_init__(self):
     def number(v):

@@ -4,7 +4,8 @@ Between matching and `build_database`: the keypoints and one-to-one matches the 
 would get (`database.merged_graph`, the same `DatabaseConf`) are refined by
 `ddl_jax.sfm.refine.adjust_keypoints` against the descriptor maps of `describe_fn`; the
 database then stores the refined (float) keypoints in place of the merged ones
-(`build_database(refined_path=...)`).
+(`build_database(refined_path=...)`), or, with `RefineConf.verify="merged"`, a copy of the
+verified database gets them for the mapper (`refined_database`).
 
 Output file (HDF5, "refined_keypoints.h5"): one group per image name with
   keypoints (K, 2) float32  the merged keypoints (x, y) the refinement started from
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Callable
@@ -24,6 +26,7 @@ from typing import Callable
 import h5py
 import numpy as np
 
+from ddl_jax.errors import SequenceError
 from ddl_jax.sequences import load_image
 
 from .common import FORMAT_KEY, FORMAT_VERSION, is_done, logger, remove_output, write_stamp
@@ -34,6 +37,7 @@ from .output import bar
 from .refine import FeatureStore, RefineConf, adjust_keypoints
 
 STAGE = "refine"
+MAPPING_DB_STAGE = "refined_database"
 
 
 def graph_rows(graph: dict) -> tuple[list, np.ndarray, np.ndarray]:
@@ -83,7 +87,8 @@ def refine_matches(
   tag = (
     tag or f"{getattr(describe_fn, '__module__', '')}.{getattr(describe_fn, '__qualname__', '')}"
   )
-  options = {k: v for k, v in dataclasses.asdict(conf).items() if k != "enabled"}
+  # `enabled` and `verify` are run_sfm's: they do not change the refined keypoints
+  options = {k: v for k, v in dataclasses.asdict(conf).items() if k not in ("enabled", "verify")}
   params = dict(
     refine=options,
     database=dict(
@@ -123,3 +128,57 @@ def refine_matches(
   write_stamp(out_path, STAGE, params, stats=stats)
   logger.info("refine %s: %s", out_path, stats)
   return out_path
+
+
+def refined_database(db_path, refined_path, out_path, overwrite: bool = False) -> Path:
+  """Stage 5a': a copy of the verified database `db_path` with the refined keypoints.
+
+  The copy keeps the matches and the two-view geometries (inlier matches, configuration)
+  verified on the merged keypoints; only the keypoint positions become the `refine_matches`
+  output's `refined` ones (SequenceError naming the file if its `keypoints` are not the
+  database's). Written atomically; skips when done. Returns out_path (for `run_mapping`).
+  """
+  db_path, out_path = Path(db_path), Path(out_path)
+  verified = db_path.with_name(db_path.name + ".verified")
+  if not verified.is_file():
+    raise FileNotFoundError(f"{db_path} is not verified yet (no {verified.name})")
+  params = dict(database=upstream_params(verified), refined=upstream_params(refined_path))
+  if is_done(out_path, MAPPING_DB_STAGE, params, overwrite):
+    return out_path
+  remove_output(out_path)
+  tmp = out_path.with_name(out_path.name + ".tmp")
+  shutil.copyfile(db_path, tmp)
+  try:
+    moved = _move_keypoints(tmp, refined_path, db_path)
+  except BaseException:
+    tmp.unlink(missing_ok=True)
+    raise
+  os.replace(tmp, out_path)
+  write_stamp(out_path, MAPPING_DB_STAGE, params, moved_keypoints=moved)
+  logger.info("refined database %s: %d keypoints moved", out_path, moved)
+  return out_path
+
+
+def _move_keypoints(db_file: Path, refined_path, db_path: Path) -> int:
+  """Replace the keypoints of db_file (a copy of db_path) by the refined ones; the count moved."""
+  from .database import open_database
+
+  db = open_database(db_file)
+  moved = 0
+  try:
+    with h5py.File(refined_path, "r") as f:
+      for image in db.read_all_images():
+        if image.name not in f:
+          raise SequenceError(f"refined keypoints {refined_path} have no image {image.name}")
+        start = f[image.name]["keypoints"][()].astype(np.float32) + 0.5  # COLMAP convention
+        stored = np.asarray(db.read_keypoints(image.image_id), np.float32)[:, :2]
+        if stored.shape != start.shape or not np.allclose(stored, start, atol=1e-3):
+          raise SequenceError(
+            f"refined keypoints {refined_path} do not match image {image.name} of {db_path}"
+          )
+        refined = f[image.name]["refined"][()].astype(np.float32) + 0.5
+        moved += int(np.any(refined != start, axis=1).sum())
+        db.update_keypoints(image.image_id, refined)
+  finally:
+    db.close()
+  return moved
