@@ -36,6 +36,7 @@ _DENSE = (
   "refine",
   "matcher",
   "precision",
+  "window_falloff",
 )
 _SIFT = ("colmap_preset",)
 
@@ -46,8 +47,9 @@ def sfm_options(name: str = "paper") -> dict:
   `window` is the SIFT baselines' pair window, `ddl_window` (> 0) the learned descriptor's
   own when it differs; `keypoints`, `grid_step`, `cycle_threshold`, `subpixel`,
   `bidirectional`, `keyframes`, `keyframe_motion`, `refine` (featuremetric keypoint
-  adjustment, `ddl_jax.sfm.refine`), `matcher` ('fast' or 'exhaustive') and `precision`
-  (of the matching products) apply to the learned descriptor; `max_keypoints` 0 is all
+  adjustment, `ddl_jax.sfm.refine`), `matcher` ('fast' or 'exhaustive'), `precision`
+  (of the matching products) and `window_falloff` (`MatchConf`) apply to the learned
+  descriptor; `max_keypoints` 0 is all
   of them.
   """
   dense, sift = SfMConf.named(name, "dense").flat(), SfMConf.named(name, "sift").flat()
@@ -68,6 +70,7 @@ def sfm_options(name: str = "paper") -> dict:
     refine=dense["refine"],
     matcher=dense["matcher"],
     precision=dense["precision"],
+    window_falloff=dense["window_falloff"],
     mapper=dense["mapper"],
     mapping_retries=dense["mapping_retries"],
   )
@@ -103,6 +106,7 @@ def method_conf(options: dict, method: str, seed: int = 0) -> SfMConf:
     flat["keyframes"] = bool(flat["keyframes"])
     flat["refine"] = bool(flat["refine"])
     flat["keyframe_motion"] = float(flat["keyframe_motion"])
+    flat["window_falloff"] = float(flat["window_falloff"])
   if method == "colmap_sift":
     flat.update(window=max(flat["window"], COLMAP_SEQUENTIAL_OVERLAP), threshold_scale="colmap")
   try:

@@ -125,7 +125,10 @@ class MatchConf:
   'highest', 'high', 'default'); cycle_threshold (px, strict) of the cycle-consistency
   check; subpixel: targets refined to sub-pixel precision; target_mask_margin: drop
   matches whose target lies within that many px of the field-of-view rim; adaptive (+ adaptive_max_extra): the authors'
-  search for further frames beyond the window. Speed and memory only (the matches do not
+  search for further frames beyond the window; window_falloff (0: off): each frame's pairs
+  end at the first target, nearest first, whose cycle-consistent share is below that fraction
+  of the nearest target's (`match_dense`), so a window is as long as the frames still
+  overlap (the full window on slow or planar footage). Speed and memory only (the matches do not
   depend on them): pair_batch_size, describe_batch_size, storage_dtype, match_dtype,
   point_bucket, cache_size; match_kwargs go to the matcher (e.g. {'compute_dtype':
   'bfloat16'}). SIFT: sift_ratio (Lowe's ratio test on top of the mutual nearest neighbour).
@@ -138,6 +141,7 @@ class MatchConf:
   target_mask_margin: int = 0
   adaptive: bool = False
   adaptive_max_extra: int = 30
+  window_falloff: float = 0.0
   pair_batch_size: int = 2
   describe_batch_size: int = 4
   storage_dtype: str | None = "float16"
@@ -155,6 +159,12 @@ class MatchConf:
     _check(self.cycle_threshold > 0, "matching.cycle_threshold", self.cycle_threshold, "> 0")
     _check_int("target_mask_margin", self.target_mask_margin, 0)
     _check_int("matching.adaptive_max_extra", self.adaptive_max_extra, 0)
+    _check(
+      isinstance(self.window_falloff, (int, float)) and 0 <= self.window_falloff < 1,
+      "matching.window_falloff",
+      self.window_falloff,
+      "in [0, 1)",
+    )
     _check_int("matching.pair_batch_size", self.pair_batch_size, 1)
     _check_int("matching.describe_batch_size", self.describe_batch_size, 1)
     _check_int("matching.point_bucket", self.point_bucket, 0)

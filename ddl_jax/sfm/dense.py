@@ -182,6 +182,10 @@ def match_dense(
   jitted matchers compile once per shape and little is matched twice; the default 2 was the
   fastest of 1, 2 and 4 in `benchmarks/pair_batching.py`, and the matches do not depend on
   it). `adaptive=True` extends each source frame's pairs past the window (`AdaptiveSearch`).
+  `window_falloff` > 0 is the opposite schedule: each source frame's targets are matched
+  nearest first, and the first one whose cycle-consistent share falls below `window_falloff`
+  times that of the nearest target ends the frame's pairs (it and the farther ones are not
+  stored; the stamp's `num_pairs` counts the stored ones).
   Descriptors are passed to the matcher in `storage_dtype` unless `match_dtype` is given
   (ddl_jax.dense_match casts to its compute dtype inside the jitted program).
   subpixel=True refines each kept target to sub-pixel precision (a parabola through the
@@ -192,6 +196,7 @@ def match_dense(
   conf = conf or MatchConf()
   cycle_threshold, subpixel, adaptive = conf.cycle_threshold, conf.subpixel, conf.adaptive
   adaptive_max_extra, target_mask_margin = conf.adaptive_max_extra, conf.target_mask_margin
+  falloff = conf.window_falloff
   pair_batch_size, describe_batch_size = conf.pair_batch_size, conf.describe_batch_size
   point_bucket, match_dtype, match_kwargs = conf.point_bucket, conf.match_dtype, conf.match_kwargs
   seq, out_path = Path(seq_dir), Path(out_path)
@@ -219,6 +224,8 @@ def match_dense(
     params["subpixel"] = True
   if target_mask_margin:
     params["target_mask_margin"] = int(target_mask_margin)
+  if falloff:
+    params["window_falloff"] = float(falloff)
   if builtin:
     from ddl_jax.ops import precision_name
 
@@ -326,24 +333,38 @@ def match_dense(
     pbar = bar(progress, total=len(pairs), desc="dense matching", unit="pair")
     for i in sorted(by_source):
       targets = by_source[i]
+      if falloff:  # nearest first: the schedule stops at the first pair whose matches fell off
+        targets = sorted(targets, key=lambda j, i=i: (abs(j - i), j))
       search = AdaptiveSearch(adaptive_max_extra)
-      todo = []
-      for j in targets:
-        key = pair_key(names[i], names[j])
-        if key in f:
-          search.add(float(f[key].attrs["inlier_ratio"]))
+      first, kept = None, 0
+      step = pair_batch_size if falloff else len(targets)
+      for start in range(0, len(targets), max(step, 1)):
+        chunk = targets[start : start + step]
+        missing = [j for j in chunk if pair_key(names[i], names[j]) not in f]
+        computed = {}
+        for s in range(0, len(missing), pair_batch_size):
+          batch = missing[s : s + pair_batch_size]
+          computed.update(zip(batch, run_batch(i, batch)))
+        for j in chunk:
+          if j in computed:
+            data, attrs = keep(i, computed[j])
+            ratio = attrs["inlier_ratio"]
+          else:
+            ratio = float(f[pair_key(names[i], names[j])].attrs["inlier_ratio"])
+          if falloff and first is not None and ratio < falloff * first:
+            break
+          first = ratio if first is None else first
+          if j in computed:
+            _write_pair(f, names[i], names[j], data, attrs)
+          search.add(ratio)
+          kept += 1
           pbar.update(1)
         else:
-          todo.append(j)
-      for s in range(0, len(todo), pair_batch_size):
-        batch = todo[s : s + pair_batch_size]
-        for j, res in zip(batch, run_batch(i, batch)):
-          data, attrs = keep(i, res)
-          _write_pair(f, names[i], names[j], data, attrs)
-          search.add(attrs["inlier_ratio"])
-          pbar.update(1)
-      n_pairs += len(targets)
-      if adaptive and targets:
+          continue
+        break  # the matches fell off: frame i's later targets are left out
+      pbar.update(len(targets) - kept)
+      n_pairs += kept
+      if adaptive and targets and kept == len(targets):
         j = max(targets) + 1
         stop = False
         while not stop and j < len(names):

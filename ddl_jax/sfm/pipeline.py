@@ -276,6 +276,7 @@ def run_sfm(
     grid_step=kc.grid_step,
     window=pc.window,
     adaptive=mc.adaptive,
+    window_falloff=mc.window_falloff,
     cycle_threshold=mc.cycle_threshold,
     matcher=mc.matcher,
     precision=mc.precision,

@@ -1,0 +1,121 @@
+"""The pair schedule of `MatchConf.window_falloff`: each frame's pairs end where its matches fall
+off, nearest target first, for pairs listed either way; reruns and resumes give the same pairs."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from ddl_jax import sfm
+from ddl_jax.errors import ConfigError
+from ddl_jax.evaluation.sfm import method_conf, sfm_options
+from ddl_jax.sequences import list_images, load_image
+from ddl_jax.sfm import KeypointConf, MatchConf, PairConf, SfMConf
+
+#: the fake matcher's cycle-consistent share by frame distance: 0.6 of the nearest pair's
+#: (0.9) is 0.54, so with window_falloff=0.6 the pairs end before distance 3; 0.7 at distance 4
+#: would pass again, which a schedule must not look at
+SHARE = {1: 0.9, 2: 0.6, 3: 0.5, 4: 0.7}
+
+
+@pytest.fixture()
+def stages(tmp_path):
+  """8 random 16x16 frames whose descriptors carry the frame index; a fake matcher."""
+  seq = tmp_path / "seq"
+  (seq / "images").mkdir(parents=True)
+  rng = np.random.default_rng(0)
+  for i in range(8):
+    image = rng.integers(0, 255, (16, 16, 3), dtype=np.uint8)
+    cv2.imwrite(str(seq / "images" / f"{i:08d}.png"), image)
+  names = list_images(seq)
+  frame_of = {load_image(seq, n).tobytes(): i for i, n in enumerate(names)}
+  calls = []
+
+  def describe(images):
+    out = np.zeros(images.shape[:3] + (2,), np.float32)
+    for b, im in enumerate(images):
+      out[b, ..., 0] = frame_of[im.tobytes()]
+    return out
+
+  def match(desc_a, desc_b, points_a, cycle_threshold=3.0):
+    gap = abs(int(round(float(desc_b[0, 0, 0]) - float(desc_a[0, 0, 0]))))
+    calls.append(gap)
+    n = len(points_a)
+    return dict(
+      points_b=np.asarray(points_a, np.int32),
+      valid=np.arange(n) < int(round(SHARE.get(gap, 0.0) * n)),
+      cycle_error=np.zeros(n, np.float32),
+      score=np.ones(n, np.float32),
+    )
+
+  kp = sfm.extract_keypoints(
+    seq, tmp_path / "kp.h5", KeypointConf(method="grid", grid_step=1, mask_margin=0)
+  )
+
+  def run(out, falloff, bidirectional=False, batch=2):
+    pairs = sfm.make_pairs(
+      names, out.with_suffix(".txt"), PairConf(window=4, bidirectional=bidirectional)
+    )
+    conf = MatchConf(window_falloff=falloff, pair_batch_size=batch, point_bucket=0)
+    kw = dict(describe_fn=describe, conf=conf, match_fn=match, descriptor_tag="fake")
+    raw = sfm.match_dense(seq, kp, pairs, out, **kw)
+    stored = {(int(r["name0"][:8]), int(r["name1"][:8])) for r in sfm.dense.read_raw_matches(raw)}
+    return stored, json.loads(sfm.common.stamp_path(raw).read_text())
+
+  return names, run, calls
+
+
+def _expected(n: int, max_gap: int, bidirectional: bool) -> set:
+  pairs = {(i, j) for i in range(n) for j in range(i + 1, min(n, i + max_gap + 1))}
+  return pairs | {(j, i) for i, j in pairs} if bidirectional else pairs
+
+
+def test_each_frames_pairs_end_where_the_matches_fall_off(stages, tmp_path):
+  names, run, calls = stages
+  stored, stamp = run(tmp_path / "off.h5", 0.0)
+  assert stored == _expected(8, 4, False)  # off: the whole window
+  stored, stamp = run(tmp_path / "f6.h5", 0.6)
+  assert stored == _expected(8, 2, False)
+  assert stamp["num_pairs"] == len(stored) and stamp["params"]["window_falloff"] == 0.6
+  for batch in (1, 3):  # the pair batches change the work, not the pairs
+    assert run(tmp_path / f"b{batch}.h5", 0.6, batch=batch)[0] == stored
+  both, _ = run(tmp_path / "bi.h5", 0.6, bidirectional=True)
+  assert both == _expected(8, 2, True)  # the later frame's pairs back, nearest first too
+  assert run(tmp_path / "f4.h5", 0.4)[0] == _expected(8, 4, False)  # 0.5 >= 0.4 * 0.9
+  n = len(calls)
+  assert run(tmp_path / "f6.h5", 0.6)[0] == stored and len(calls) == n  # skipped when done
+
+
+def test_a_resumed_schedule_stores_the_same_pairs(stages, tmp_path, monkeypatch):
+  names, run, calls = stages
+  want, _ = run(tmp_path / "whole.h5", 0.6)
+  real_write = sfm.dense._write_pair
+  written = []
+
+  def killed(f, name0, name1, data, attrs):
+    if len(written) == 5:
+      raise KeyboardInterrupt("killed")
+    written.append(name0)
+    real_write(f, name0, name1, data, attrs)
+
+  monkeypatch.setattr(sfm.dense, "_write_pair", killed)
+  with pytest.raises(KeyboardInterrupt):
+    run(tmp_path / "resumed.h5", 0.6)
+  with h5py.File(tmp_path / "resumed.h5.partial", "r") as f:
+    assert 0 < sum(1 for k in f) < len(want)
+  monkeypatch.undo()
+  assert run(tmp_path / "resumed.h5", 0.6)[0] == want
+
+
+def test_window_falloff_option_and_errors():
+  assert MatchConf().window_falloff == 0.0 and "window_falloff" in SfMConf().flat()
+  conf = method_conf(dict(sfm_options("video"), window_falloff=0.6), "ddl")
+  assert conf.matching.window_falloff == 0.6
+  for bad in (1.0, -0.1, "half"):
+    with pytest.raises(ConfigError, match="window_falloff") as e:
+      MatchConf(window_falloff=bad)
+    assert "\n" not in str(e.value)
