@@ -11,10 +11,12 @@ and on default-domain sequences (`--original-seeds`: what the adaptation costs t
   (d) the paper's recipe: fine-tuned for the same steps on COLMAP-SIFT reconstructions of
       their frames (the sequences COLMAP reconstructs at all).
 
+`--sfm` adds, per model, the SfM of the same sequences (`SFM_OPTIONS`: views, points, rotation
+error) and the dense-flow table (matching score), and COLMAP's own pipeline on them.
 Development seeds (6000-6023) only. Every stage keeps its output under `--work` and is
-skipped when rerun. Writes JSON with the table and `gap_closed` = (b - a) / (c - a) at PCK@5.
+skipped when rerun. Writes JSON with the tables and `gap_closed` = (b - a) / (c - a) at PCK@5.
 
-  python experiments/adapt_claim.py --work /tmp/claim --out benchmarks/results/adapt_claim.json
+  python experiments/adapt_claim.py --work /tmp/claim --pck-pairs 20 --sfm --out benchmarks/results/adapt_claim.json
 """
 
 from __future__ import annotations
@@ -124,6 +126,49 @@ def _pck(seqs: list[Path], model: str, workdir: Path, max_pairs: int) -> dict:
   return evaluate(c, workdir)["methods"]["ddl"]
 
 
+#: the SfM tables' settings: the video conf with ddl's pairs up to 10 apart, one way
+SFM_OPTIONS = dict(bidirectional=False, window_falloff=0.0)
+
+
+def _sfm(seqs: list[Path], model: str, workdir: Path, method: str = "ddl") -> dict:
+  """SfM of each sequence (`SFM_OPTIONS`): views registered and rotation error per sequence.
+
+  Returns registered, total, points (sums) and rotation_error_deg (the mean over the
+  sequences with a model; the per-sequence values in `per_sequence`).
+  """
+  from ddl_jax.evaluation import evaluate, get_config
+
+  if not (workdir / "results.json").is_file():
+    c = get_config("sfm,video")
+    c.sequences, c.model, c.methods = ",".join(str(s) for s in seqs), model, method
+    c.sfm.update(SFM_OPTIONS)
+    evaluate(c, workdir)
+  per_seq = {}
+  for s in seqs:
+    st = json.loads((workdir / "sfm" / s.name / method / "stats.json").read_text())
+    per_seq[s.name] = {
+      k: st.get(k) for k in ("registered", "total", "points", "rotation_error_deg_rotation_aligned")
+    }
+  errs = [v["rotation_error_deg_rotation_aligned"] for v in per_seq.values()]
+  errs = [e for e in errs if e is not None]
+  return {
+    **{k: int(sum(v[k] or 0 for v in per_seq.values())) for k in ("registered", "total", "points")},
+    "rotation_error_deg": float(sum(errs) / len(errs)) if errs else None,
+    "per_sequence": per_seq,
+  }
+
+
+def _flow(seqs: list[Path], model: str, workdir: Path) -> dict:
+  """The dense-flow table (putative ratio, precision, matching score) of the ddl descriptor."""
+  from ddl_jax.evaluation import evaluate, get_config
+
+  if (workdir / "results.json").is_file():
+    return json.loads((workdir / "results.json").read_text())["methods"]["ddl"]
+  c = get_config("flow")
+  c.sequences, c.model, c.methods = ",".join(str(s) for s in seqs), model, "ddl"
+  return evaluate(c, workdir)["methods"]["ddl"]
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(
     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -137,6 +182,9 @@ def main(argv=None):
   p.add_argument("--steps", type=int, default=60, help="fine-tuning steps per round")
   p.add_argument("--rounds", type=int, default=1)
   p.add_argument("--pck-pairs", type=int, default=60, help="PCK pairs per sequence at most")
+  p.add_argument(
+    "--sfm", action="store_true", help="also the SfM (video conf) and flow tables per model"
+  )
   p.add_argument("--work", required=True)
   p.add_argument("--out", default=None)
   a = p.parse_args(argv)
@@ -179,13 +227,35 @@ def main(argv=None):
       "shifted": _pck(eval_seqs, spec, work / "pck" / f"{name}_shifted", a.pck_pairs),
       "original": _pck(orig_seqs, spec, work / "pck" / f"{name}_original", a.pck_pairs),
     }
+    if a.sfm:
+      results[name]["sfm_shifted"] = _sfm(eval_seqs, spec, work / "sfm" / f"{name}_shifted")
+      results[name]["sfm_original"] = _sfm(orig_seqs, spec, work / "sfm" / f"{name}_original")
+      results[name]["flow_shifted"] = _flow(eval_seqs, spec, work / "flow" / f"{name}_shifted")
     _say(f"{name}: {results[name]}")
+  if a.sfm:  # COLMAP's own pipeline on the same frames, for reference
+    results["colmap_sift"] = {
+      f"sfm_{k}": _sfm(v, "pretrained", work / "sfm" / f"colmap_sift_{k}", "colmap_sift")
+      for k, v in (("shifted", eval_seqs), ("original", orig_seqs))
+    }
   rows = [
     [name, r["shifted"]["pck@5"], r["shifted"]["pck@10"], r["shifted"]["pck@20"],
      r["original"]["pck@5"]]
-    for name, r in results.items()
+    for name, r in results.items() if "shifted" in r
   ]  # fmt: skip
   table = C.print_table(["model", "shifted PCK@5", "@10", "@20", "original-domain PCK@5"], rows)
+  if a.sfm:
+
+    def views(r, k):
+      return f"{r[k]['registered']}/{r[k]['total']}"
+
+    rows = [
+      [name, views(r, "sfm_shifted"), r["sfm_shifted"]["rotation_error_deg"],
+       r["sfm_shifted"]["points"], r.get("flow_shifted", {}).get("matching_score"),
+       views(r, "sfm_original"), r["sfm_original"]["rotation_error_deg"]]
+      for name, r in results.items()
+    ]  # fmt: skip
+    header = ["model", "shifted views", "rot err deg", "points", "flow MS", "original views", "rot"]
+    table += "\n\n" + C.print_table(header, rows)
   pa, pb = results["a_shipped"]["shifted"]["pck@5"], results["b_adapted"]["shifted"]["pck@5"]
   pc = results["c_oracle"]["shifted"]["pck@5"]
   payload = {
