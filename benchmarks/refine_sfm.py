@@ -12,6 +12,7 @@ track length; the refinement's and the dense matching's seconds (stats.json timi
 Summary rows per domain: the median of the per-sequence medians and the mean of the means.
 
   python benchmarks/refine_sfm.py --set grid_step=4 --out benchmarks/results/refine_sfm.json
+  python benchmarks/refine_sfm.py --heldout --set grid_step=4 --out benchmarks/results/refine_sfm_heldout.json
   python benchmarks/refine_sfm.py --quick --out /tmp/refine_sfm.json
 """
 
@@ -28,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 METHODS = ("ddl", "ddl+refine", "sift", "colmap_sift")
+HELDOUT_SEEDS = tuple(range(7000, 7005))  # `--heldout`: evaluation seeds (`_common`)
 #: stage files `ddl+refine` takes over from `ddl` (same options, so they are skipped): with
 #: the default `refine_verify="merged"`, the verified database too
 SHARED = (
@@ -155,6 +157,12 @@ def main(argv=None):
   ap.add_argument("--methods", default=",".join(METHODS))
   ap.add_argument("--model", default="pretrained")
   ap.add_argument("--workdir", help="keep the sequences and runs here (default: a temp folder)")
+  ap.add_argument(
+    "--heldout",
+    action="store_true",
+    help="the final check: held-out endoscopy seeds 7000-7004 in place of --seeds, no planes "
+    "(for reporting, never for choosing options)",
+  )
   ap.add_argument("--quick", "--tiny", action="store_true", help="one tiny sequence per domain")
   ap.add_argument("--out")
   a = ap.parse_args(argv)
@@ -182,8 +190,11 @@ def main(argv=None):
   results, rows = [], []
   tmp = None if a.workdir else tempfile.TemporaryDirectory(prefix="ddl_refine_sfm_")
   root = Path(a.workdir or tmp.name)
-  jobs = [("endoscopy", s) for s in C.parse_seeds(a.seeds, True)]
-  jobs += [("planes", s) for s in C.parse_seeds(a.planes_seeds, False)]
+  if a.heldout:
+    jobs = [("endoscopy", s) for s in HELDOUT_SEEDS]
+  else:
+    jobs = [("endoscopy", s) for s in C.parse_seeds(a.seeds, True)]
+    jobs += [("planes", s) for s in C.parse_seeds(a.planes_seeds, False)]
   for domain, seed in jobs:
     seq = root / f"{domain}{seed}" / "seq"
     if not (seq / "ground_truth.npz").exists():
