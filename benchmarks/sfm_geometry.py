@@ -28,12 +28,12 @@ import _common as C  # noqa: E402
 _GRID2 = dict(keypoints="grid", grid_step=2)
 _GRID4 = dict(keypoints="grid", grid_step=4)
 #: candidate -> flat options (`SfMConf.from_flat`) on the paper conf ("colmap": COLMAP's own
-#: pipeline). "video": the former video conf (2-px grid, window 3, both ways); "w10g2": the
-#: video conf now (`SfMConf.named("video")`: 2-px grid, window 10, one way); "f6": pairs end
-#: where the matches fall below 0.6 of the nearest pair's (`MatchConf.window_falloff`)
+#: pipeline): wNgK = pairs up to N frames apart, a K-px grid of source points; "bi": matched both
+#: ways; "f6": each frame's pairs end where the matches fall below 0.6 of the nearest pair's
+#: (`MatchConf.window_falloff`); "kf": keyframes. "w10g2f6bi" is `SfMConf.named("video")`.
 CANDIDATES = {
-  "video": dict(_GRID2, window=3, bidirectional=True),
-  "video+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
+  "w3g2bi": dict(_GRID2, window=3, bidirectional=True),
+  "w3g2bi+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
   "w10g4": dict(_GRID4, window=10),
   "w10g4bi": dict(_GRID4, window=10, bidirectional=True),
   "w10g2": dict(_GRID2, window=10),

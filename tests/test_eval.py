@@ -191,7 +191,8 @@ def test_evaluate_is_the_cli_as_a_library_call(seq, tmp_path):
   paper, video = E.get_config("sfm").sfm, E.get_config("sfm,video").sfm
   assert paper.window == 30 and paper.keypoints == "dog" and paper.ddl_window == 0
   assert (video.window, video.ddl_window, video.keypoints, video.grid_step) == (4, 10, "grid", 2)
-  assert not video.bidirectional and not paper.bidirectional
+  assert video.bidirectional and not paper.bidirectional
+  assert (video.window_falloff, paper.window_falloff) == (0.6, 0.0)
   assert E.method_conf(dict(video), "ddl") == SfMConf.named("video", "dense")
   assert E.method_conf(dict(video), "sift") == SfMConf.named("video", "sift")
   assert E.method_conf(dict(paper), "ddl") == SfMConf.named("paper", "dense")

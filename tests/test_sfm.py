@@ -955,14 +955,15 @@ def test_confs_are_frozen_replaceable_and_checked():
   assert SfMConf.from_flat({"matcher": "exhaustive"}).matching.matcher == "exhaustive"
   conf = SfMConf.named("video")
   assert conf == sfm.CONFS["video"] and conf.keypoints.method == "grid"
-  assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (10, False, 2)
+  assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (10, True, 2)
+  assert conf.matching.window_falloff == 0.6 and SfMConf.paper().matching.window_falloff == 0
   sift = SfMConf.named("video", "sift")
   assert sift.pairs.window == 4 and sift.keypoints.method == "dog" and not sift.pairs.bidirectional
   assert SfMConf.named("paper") == SfMConf.paper() and SfMConf.paper().pairs.window == 30
   with pytest.raises(dataclasses.FrozenInstanceError):
     conf.seed = 1
   c2 = conf.replace(seed=3, pairs=dict(window=5))
-  assert c2.seed == 3 and c2.pairs == PairConf(window=5, bidirectional=False)
+  assert c2.seed == 3 and c2.pairs == PairConf(window=5, bidirectional=True)
   assert SfMConf.from_flat({"window": 5, "bidirectional": True, "keypoints": "grid"}) == (
     SfMConf(keypoints=KeypointConf(method="grid"), pairs=PairConf(5, True))
   )

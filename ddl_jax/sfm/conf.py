@@ -376,12 +376,16 @@ class SfMConf:
   @classmethod
   def video(cls, method: str = "dense") -> SfMConf:
     """Videos (the demo's, the one-command reconstruction's settings): a 2-px grid of source
-    points, pairs at most 10 frames apart matched one way (dense methods), so that a slowly
-    moving camera still gives the mapper's initial pair enough parallax
-    (`benchmarks/sfm_geometry.py`); SIFT keeps its DoG keypoints, pairs at most 4 apart."""
+    points, pairs at most 10 frames apart matched both ways (dense methods), each frame's
+    ending where its matches fall below 0.6 of the nearest pair's (`window_falloff`): a
+    slowly moving camera keeps the whole window, so the mapper's initial pair has parallax,
+    and a fast one only the frames it still overlaps (`benchmarks/sfm_geometry.py`). SIFT
+    keeps its DoG keypoints, pairs at most 4 apart."""
     if method in ("dense", "dense_sift"):
       return cls.paper(method).replace(
-        keypoints=dict(method="grid", grid_step=2), pairs=dict(window=10, bidirectional=False)
+        keypoints=dict(method="grid", grid_step=2),
+        pairs=dict(window=10, bidirectional=True),
+        matching=dict(window_falloff=0.6),
       )
     return cls.paper(method).replace(pairs=dict(window=4))
 
