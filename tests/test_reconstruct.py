@@ -39,7 +39,9 @@ def test_video_to_model_and_resume(synth_video, tmp_path, capfd):
   captured = capfd.readouterr()
   summary = json.loads((out / "summary.json").read_text())
   assert summary["frames"] == 8 and summary["size"] == [96, 128]
-  assert summary["registered"] >= 0.9 * summary["frames"], summary
+  # all but at most one frame: on this 8-frame 96x128 video the mapper may leave the first one
+  # out, depending on the last bits of the descriptors (XLA's optimisation level changes it)
+  assert summary["registered"] >= summary["frames"] - 1, summary
   assert summary["points"] > 100 and summary["track_length"] > 2
   assert len(summary["model_digest"]) == 16
   for name in ("cameras.bin", "images.bin", "points3D.bin"):
