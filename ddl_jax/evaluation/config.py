@@ -7,8 +7,9 @@ r"""The evaluation's configuration: the paper's PCK, dense-flow and SfM tables.
 Variants (`--config=configs/eval.py:VARIANT`, comma-separated): a task (`pck`, `flow`,
 `sfm`) and/or a named SfM conf for `config.sfm` (`ddl_jax.sfm.CONFS`): `paper` (the paper's
 protocol, the default) or `video` (the settings for videos that the demo uses: a 2-px
-grid of source points, pairs at most 10 frames apart for ddl, matched one way, and 4 for
-SIFT), e.g. `--config=configs/eval.py:sfm,video`.
+grid of source points, pairs at most 10 frames apart for ddl, matched both ways, each frame's
+ending where its matches fall off (`window_falloff` 0.6), and 4 for SIFT), e.g.
+`--config=configs/eval.py:sfm,video`.
 
 --config.model: "pretrained" (the shipped model), an original PyTorch .pt checkpoint, a
 NAME.msgpack, a converted model directory (python -m ddl_jax.convert) or a training workdir

@@ -17,7 +17,8 @@ Named confs (`CONFS`, `SfMConf.named(name, method)`):
 * `"paper"`: the paper's protocol, the evaluation's default (`eval.py --config.task=sfm`):
   DoG keypoints, every pair at most 30 frames apart, COLMAP's SIFT with the paper's DoG settings.
 * `"video"`: the settings for a video (the demo's and `ddl_jax.reconstruct`'s): a 2-px grid of
-  source points, pairs at most 10 frames apart, one way, for the dense methods (4 for SIFT).
+  source points, pairs at most 10 frames apart, both ways, with `window_falloff` 0.6 for the
+  dense methods (4 for SIFT).
 
 Flat names (`SfMConf.from_flat`, `SfMConf.flat`): every stage field by its own name, except
 `keypoints` (KeypointConf.method), `mapping_retries` (MappingConf.retries) and

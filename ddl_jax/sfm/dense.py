@@ -336,9 +336,11 @@ def match_dense(
       if falloff:  # nearest first: the schedule stops at the first pair whose matches fell off
         targets = sorted(targets, key=lambda j, i=i: (abs(j - i), j))
       search = AdaptiveSearch(adaptive_max_extra)
-      first, kept = None, 0
-      step = pair_batch_size if falloff else len(targets)
-      for start in range(0, len(targets), max(step, 1)):
+      first, kept, ended = None, 0, False
+      step = pair_batch_size if falloff else len(targets)  # falloff: decide after each batch
+      for start in range(0, len(targets), step):
+        if ended:  # the matches fell off: frame i's farther targets are left out
+          break
         chunk = targets[start : start + step]
         missing = [j for j in chunk if pair_key(names[i], names[j]) not in f]
         computed = {}
@@ -352,6 +354,7 @@ def match_dense(
           else:
             ratio = float(f[pair_key(names[i], names[j])].attrs["inlier_ratio"])
           if falloff and first is not None and ratio < falloff * first:
+            ended = True
             break
           first = ratio if first is None else first
           if j in computed:
@@ -359,9 +362,6 @@ def match_dense(
           search.add(ratio)
           kept += 1
           pbar.update(1)
-        else:
-          continue
-        break  # the matches fell off: frame i's later targets are left out
       pbar.update(len(targets) - kept)
       n_pairs += kept
       if adaptive and targets and kept == len(targets):
