@@ -29,7 +29,7 @@ venv: $(STAMP)
 demo: $(CORE)
 	$(PY) -m ddl_jax.demo --out demo_out
 
-## The test suite (CPU; about 8 minutes on a 2-core x86 VM, the test extra's installation included)
+## The test suite (CPU; about 9 minutes on a 2-core x86 VM, the test extra's installation included)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
