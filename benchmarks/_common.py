@@ -252,3 +252,44 @@ def parse_seeds(text: str, endoscopy: bool = True) -> list[int]:
   if bad:
     raise SystemExit(f"error: seeds {bad} are evaluation seeds; use development seeds 6000-6023")
   return out
+
+
+#: the planes test bed's photographs (Debian's opencv-doc): the benchmarks render with these
+#: only, so their sequences are the same on every machine that has them
+PLANES_TEXTURES = "/usr/share/doc/opencv-doc/examples/data"
+
+
+def planes_textures(folder: str = PLANES_TEXTURES) -> str:
+  """`folder` if it holds photographs, else exit 2 naming it (install opencv-doc)."""
+  if not Path(folder).is_dir():
+    raise SystemExit(
+      f"error: no texture photographs at {folder}: install Debian's opencv-doc, "
+      "or pass --textures DIR"
+    )
+  return folder
+
+
+#: stage files a refinement run takes over from the same conf's run without it (same options,
+#: so they are skipped): with the default `refine_verify="merged"`, the verified database too
+REFINE_SHARED = (
+  "keypoints.h5",
+  "pairs.txt",
+  "dense_matches.h5",
+  "database.db",
+  "database.db.verified",
+  "features.h5",
+  "matches.h5",
+)
+
+
+def share_stage_files(src: Path, dst: Path, names=REFINE_SHARED) -> None:
+  """Copy the finished stage files `names` (and their stamps) of run `src` into run `dst`."""
+  import shutil
+
+  if not Path(src).is_dir():
+    return
+  Path(dst).mkdir(parents=True, exist_ok=True)
+  for f in names:
+    for g in (f, f + ".meta.json"):
+      if (Path(src) / g).exists() and not (Path(dst) / g).exists():
+        shutil.copy2(Path(src) / g, Path(dst) / g)

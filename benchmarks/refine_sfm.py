@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -30,17 +29,6 @@ import _common as C  # noqa: E402
 
 METHODS = ("ddl", "ddl+refine", "sift", "colmap_sift")
 HELDOUT_SEEDS = tuple(range(7000, 7005))  # `--heldout`: evaluation seeds (`_common`)
-#: stage files `ddl+refine` takes over from `ddl` (same options, so they are skipped): with
-#: the default `refine_verify="merged"`, the verified database too
-SHARED = (
-  "keypoints.h5",
-  "pairs.txt",
-  "dense_matches.h5",
-  "database.db",
-  "database.db.verified",
-  "features.h5",
-  "matches.h5",
-)
 
 
 def relative_rotation_errors(seq, sparse) -> list[float]:
@@ -75,12 +63,8 @@ def run_sequence(seq, work: Path, methods, options, describe_fn, tag) -> list[di
     if m == "ddl+refine":
       conf = conf.replace(refine=dict(enabled=True))
     run = work / m
-    if m == "ddl+refine" and (work / "ddl").is_dir():
-      run.mkdir(parents=True, exist_ok=True)
-      for f in SHARED:
-        for g in (f, f + ".meta.json"):
-          if (work / "ddl" / g).exists() and not (run / g).exists():
-            shutil.copy2(work / "ddl" / g, run / g)
+    if m == "ddl+refine":  # the same matches and verified database as "ddl"
+      C.share_stage_files(work / "ddl", run)
     st = run_sfm(
       seq,
       run,
@@ -156,6 +140,10 @@ def main(argv=None):
   ap.add_argument("--set", action="append", default=[], help="eval sfm option=value (JSON)")
   ap.add_argument("--methods", default=",".join(METHODS))
   ap.add_argument("--model", default="pretrained")
+  ap.add_argument(
+    "--textures",
+    help=f"the planes' photographs (default {C.PLANES_TEXTURES}; --quick: whatever is found)",
+  )
   ap.add_argument("--workdir", help="keep the sequences and runs here (default: a temp folder)")
   ap.add_argument(
     "--heldout",
@@ -169,6 +157,7 @@ def main(argv=None):
   if a.quick:
     a.seeds, a.planes_seeds, a.frames, a.planes_frames = "6000", "0", 6, 6
     a.height, a.width, a.planes_height, a.planes_width = 64, 80, 64, 96
+  textures = a.textures or ("auto" if a.quick else C.planes_textures())
   import json
 
   os.environ.setdefault("DDL_SFM_NO_PROGRESS", "1")
@@ -206,7 +195,7 @@ def main(argv=None):
         planes.main(
           [str(seq), "--seed", str(seed), "--preset", a.planes_preset, "--frames"]
           + [str(a.planes_frames), "--height", str(a.planes_height), "--width"]
-          + [str(a.planes_width), "--num-points", "200", "--overwrite"]
+          + [str(a.planes_width), "--num-points", "200", "--textures", textures, "--overwrite"]
         )
     for r in run_sequence(seq, seq.parent / "runs", methods, options, ddl, tag):
       r.update(domain=domain, seed=seed)

@@ -30,7 +30,9 @@ _GRID4 = dict(keypoints="grid", grid_step=4)
 #: candidate -> flat options (`SfMConf.from_flat`) on the paper conf ("colmap": COLMAP's own
 #: pipeline): wNgK = pairs up to N frames apart, a K-px grid of source points; "bi": matched both
 #: ways; "f6": each frame's pairs end where the matches fall below 0.6 of the nearest pair's
-#: (`MatchConf.window_falloff`); "kf": keyframes. "w10g2f6bi" is `SfMConf.named("video")`.
+#: (`MatchConf.window_falloff`); "kf": keyframes; "+ref": featuremetric keypoint adjustment
+#: (`RefineConf`; the matches and verified database are the run's without it, when that ran
+#: first). "w10g2f6bi" is `SfMConf.named("video")`.
 CANDIDATES = {
   "w3g2bi": dict(_GRID2, window=3, bidirectional=True),
   "w3g2bi+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
@@ -39,6 +41,7 @@ CANDIDATES = {
   "w10g2": dict(_GRID2, window=10),
   "w10g2f6": dict(_GRID2, window=10, window_falloff=0.6),
   "w10g2f6bi": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True),
+  "w10g2f6bi+ref": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True, refine=True),
   "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
   "colmap": None,
 }
@@ -79,6 +82,7 @@ def render(data: Path, domain: str, seed: int, a) -> Path:
     planes.main(
       [str(seq), "--seed", str(seed), "--preset", domain, "--frames", str(a.frames)]
       + ["--height", str(a.height), "--width", str(a.width), "--num-points", "200"]
+      + ["--textures", a.textures]
       + ["--overwrite"]
     )
   return seq
@@ -98,6 +102,8 @@ def run_one(seq: Path, name: str, describe_fn, tag) -> dict:
     st = json.loads(done.read_text())
   else:
     conf = candidate_conf(name)
+    if name.endswith("+ref"):
+      C.share_stage_files(seq / "runs" / name[: -len("+ref")], run)
     t0 = time.perf_counter()
     st = run_sfm(
       seq,
@@ -121,6 +127,8 @@ def run_one(seq: Path, name: str, describe_fn, tag) -> dict:
     keyframes=st.get("keyframes"),
     mapping_init=st.get("mapping_init") or None,
     seconds=st.get("wall_s") or round(sum(st.get("timings", {}).values()), 1),
+    matching_s=st.get("timings", {}).get("matching"),
+    refine_s=st.get("timings", {}).get("refine"),
   )
 
 
@@ -164,6 +172,10 @@ def main(argv=None):
   ap.add_argument("--endo-width", type=int, default=160)
   ap.add_argument("--candidates", default=",".join(CANDIDATES))
   ap.add_argument("--model", default="pretrained")
+  ap.add_argument(
+    "--textures",
+    help=f"the planes' photographs (default {C.PLANES_TEXTURES}; --quick: whatever is found)",
+  )
   ap.add_argument("--quick", action="store_true", help="one tiny sequence per geometry")
   ap.add_argument("--cached", action="store_true", help="report finished runs only, run nothing")
   ap.add_argument("--out")
@@ -172,6 +184,7 @@ def main(argv=None):
     a.slow, a.planar, a.pause, a.endoscopy = "0", "0", "0", "6000"
     a.frames, a.height, a.width, a.endo_frames = 12, 48, 64, 8
     a.endo_height, a.endo_width = 64, 80
+  a.textures = a.textures or ("auto" if a.quick else C.planes_textures())
   os.environ.setdefault("DDL_SFM_NO_PROGRESS", "1")
   names = [n.strip() for n in a.candidates.split(",") if n.strip()]
   bad = sorted(set(names) - set(CANDIDATES))

@@ -18,7 +18,7 @@ from sfm_toy import numpy_dense_match, oracle_describe_fn, world_points, write_t
 from ddl_jax import describers, sfm
 from ddl_jax.errors import ConfigError, SequenceError
 from ddl_jax.sequences import list_images, load_ground_truth, load_image, load_mask
-from ddl_jax.sfm import DatabaseConf, KeypointConf, MatchConf, PairConf, SfMConf
+from ddl_jax.sfm import DatabaseConf, KeypointConf, MappingConf, MatchConf, PairConf, SfMConf
 from ddl_jax.sfm import keypoints as kp_mod
 
 os.environ.setdefault("DDL_SFM_NO_PROGRESS", "1")
@@ -891,6 +891,53 @@ def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(
   assert [s for s, _ in seeds] == [3]
   with pytest.raises(ValueError, match="retries"):
     sfm.run_mapping(out / "database.db", toy_seq / "images", out, retries=-1)
+
+
+def test_mapper_is_retried_when_its_model_registers_too_few_images(
+  oracle_run, toy_seq, tmp_path, monkeypatch
+):
+  """A model of fewer than `retry_below` of the images counts as a failed attempt: the mapper
+  runs again (next seed, relaxed initial pair), and the best attempt is kept."""
+  src, _ = oracle_run
+  real, seeds, limits = pycolmap.incremental_mapping, [], []
+  names = sorted(p.name for p in (toy_seq / "images").iterdir())
+
+  def restricted(db, images, out, opts, **kw):  # attempt k maps only the first limits[k] images
+    seeds.append(opts.random_seed)
+    if len(seeds) <= len(limits):
+      opts.image_names = names[: limits[len(seeds) - 1]]
+    return real(db, images, out, opts, **kw)
+
+  kw = dict(
+    method="dense",
+    describe_fn=oracle_describe_fn(toy_seq),
+    match_fn=numpy_dense_match,
+    descriptor_tag="oracle",
+  )
+  out = tmp_path / "out"
+  shutil.copytree(src, out)
+  monkeypatch.setattr(pycolmap, "incremental_mapping", restricted)
+
+  def run(limit_list, **mapping):
+    seeds.clear()
+    limits[:] = limit_list
+    (out / "mapping.done").unlink(missing_ok=True)  # map again, whatever the stamp
+    conf = ORACLE_CONF.replace(seed=3, mapping=dict(retries=2, **mapping))
+    return sfm.run_sfm(toy_seq, out, conf=conf, **kw)
+
+  r = run([3])  # 3 of 8 < half: retried, and the second attempt maps them all
+  assert seeds == [3, 4] and r["registered"] == 8
+  assert r["mapping_seed"] == 4 and r["mapping_attempts"] == 2
+  assert r["mapping_init"]["mapper.init_min_tri_angle"] == 8.0
+  r = run([2, 3, 3])  # never enough: every attempt runs, the best (first with 3) is kept
+  assert seeds == [3, 4, 5] and r["registered"] == 3
+  assert r["mapping_seed"] == 4 and r["mapping_attempts"] == 3
+  assert not (out / "models.attempt").exists()
+  assert sum(1 for _ in (out / "models").iterdir()) == 1  # the kept attempt's models only
+  r = run([3], retry_below=0.0)  # any model will do: COLMAP's first answer
+  assert seeds == [3] and r["registered"] == 3 and r["mapping_attempts"] == 1
+  with pytest.raises(ConfigError, match="retry_below"):
+    MappingConf(retry_below=1.5)
 
 
 def test_a_short_last_pair_batch_is_padded_to_the_next_power_of_two():

@@ -92,7 +92,7 @@ def method_conf(options: dict, method: str, seed: int = 0) -> SfMConf:
 
   `ddl` gets `ddl_window` (when > 0) as its window; `colmap_sift` is COLMAP's own pipeline as
   a COLMAP user runs it: COLMAP's pixel thresholds and a sequential overlap of at least
-  COLMAP's default (10).
+  COLMAP's default (10), retried (`mapping_retries`) only when it makes no model at all.
   """
   keys = _COMMON + (_DENSE if method == "ddl" else _SIFT)
   flat = {k: options[k] for k in keys}
@@ -107,8 +107,10 @@ def method_conf(options: dict, method: str, seed: int = 0) -> SfMConf:
     flat["refine"] = bool(flat["refine"])
     flat["keyframe_motion"] = float(flat["keyframe_motion"])
     flat["window_falloff"] = float(flat["window_falloff"])
-  if method == "colmap_sift":
-    flat.update(window=max(flat["window"], COLMAP_SEQUENTIAL_OVERLAP), threshold_scale="colmap")
+  if method == "colmap_sift":  # (retried only when it makes no model, as before)
+    flat.update(
+      window=max(flat["window"], COLMAP_SEQUENTIAL_OVERLAP), threshold_scale="colmap", retry_below=0
+    )
   try:
     return SfMConf.from_flat(flat, base=SfMConf.paper())
   except ConfigError as e:

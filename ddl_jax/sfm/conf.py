@@ -201,8 +201,9 @@ class MappingConf:
 
   mapper: "incremental" or "global" (GLOMAP); threshold_scale: COLMAP's pixel thresholds
   scaled to the image size ("auto"), by a number, or unchanged ("colmap"; see
-  `mapping.pixel_thresholds`); retries: when the mapper makes no model, run it again with
-  seed+1, ... (at most that many times); refine_intrinsics: refine known intrinsics too;
+  `mapping.pixel_thresholds`); retries: when the mapper makes no model, or its largest
+  registers fewer than `retry_below` of the images, run it again with seed+1, ... and a
+  relaxed initial pair (at most that many times; the best attempt is kept); refine_intrinsics: refine known intrinsics too;
   mapper_options / verification_options: dotted-name overrides of pycolmap's
   IncrementalPipelineOptions (GlobalPipelineOptions) / TwoViewGeometryOptions, which win
   over the scaled thresholds (e.g. {'mapper.init_min_tri_angle': 8.0}).
@@ -211,6 +212,7 @@ class MappingConf:
   mapper: str = "incremental"
   threshold_scale: str | float | None = "auto"
   retries: int = 2
+  retry_below: float = 0.5
   refine_intrinsics: bool = False
   mapper_options: Mapping[str, Any] | None = None
   verification_options: Mapping[str, Any] | None = None
@@ -218,6 +220,12 @@ class MappingConf:
   def __post_init__(self):
     _check(self.mapper in MAPPERS, "mapper", self.mapper, f"one of {MAPPERS}")
     _check_int("mapping retries", self.retries, 0)
+    _check(
+      isinstance(self.retry_below, (int, float)) and 0 <= self.retry_below <= 1,
+      "mapping.retry_below",
+      self.retry_below,
+      "in [0, 1]",
+    )
     s = self.threshold_scale
     _check(
       s in (None, "auto", "colmap") or (not isinstance(s, (str, bool)) and s > 0),

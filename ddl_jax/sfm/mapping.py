@@ -9,9 +9,10 @@
   copied to OUT/sparse. `mapper="global"` runs COLMAP's global SfM instead
   (`pycolmap.global_mapping`, GLOMAP: rotation averaging, global positioning, then bundle
   adjustment and retriangulation), seeded and with the same constant intrinsics.
-  `retries=N`: when the mapper returns no model at all, it runs again with seed+1, ...,
-  seed+N and the first attempt with any model is kept (attempts are never compared);
-  `mapping_info(OUT)` reads the seed used and the number of attempts.
+  `retries=N`: when the mapper returns no model, or one that registers fewer than
+  `retry_below` of the images, it runs again with seed+1, ..., seed+N and a relaxed initial
+  pair; the first attempt that registers enough is kept, else the best one (most registered
+  images, then points); `mapping_info(OUT)` reads the seed used and the number of attempts.
 * Pixel thresholds: COLMAP's defaults (RANSAC 4 px, absolute pose 12 px, reprojection
   filters 4 px) are meant for photographs of a thousand pixels and more. `pixel_thresholds`
   scales them with the image size: by max(H, W) / 640 below 640 px (so 1 px RANSAC and
@@ -321,15 +322,18 @@ def run_mapping(
   retries: int = 0,
   progress: bool = True,
   log_file=None,
+  retry_below: float = 0.0,
 ) -> Path:
   """Stage 5b: incremental or global mapping; returns OUT/sparse (largest model; may be absent if none).
 
   The database must be verified (verify_database, or COLMAP's matchers). options:
   dotted-name overrides of IncrementalPipelineOptions (mapper="incremental") or
-  GlobalPipelineOptions (mapper="global"). retries: when the mapper returns no model at
-  all (e.g. it finds no initial pair), run it again with seed+1, ..., seed+retries and a
-  relaxed initial pair (`relaxed_init`), and keep the first attempt that returns any model;
-  attempts are never compared. The stamp's `init_options` are the successful attempt's.
+  GlobalPipelineOptions (mapper="global"). retries: when the mapper returns no model (e.g.
+  it finds no initial pair), or its largest model registers fewer than `retry_below` (a
+  share, 0: any model will do) of the images, run it again with seed+1, ..., seed+retries and
+  a relaxed initial pair (`relaxed_init`); the first attempt that registers enough is kept,
+  else the attempt with the most registered images (then points), whose models are in
+  OUT/models. The stamp's `init_options` are the kept attempt's.
   OUT/mapping.done's stamp records `seed_used` and `attempts` (`mapping_info`). The progress
   bar counts the images registered in the model being built (incremental) or the one global
   run. COLMAP's output goes to `log_file` (default OUT/colmap.log) unless `verbose`. Skips when OUT/sparse's stamp
@@ -353,6 +357,10 @@ def run_mapping(
     params["mapper"] = mapper
   if retries:  # likewise
     params["retries"] = retries
+  if not 0 <= retry_below <= 1:
+    raise ValueError(f"mapping retry_below must be in [0, 1], got {retry_below!r}")
+  if retries and retry_below:  # likewise
+    params["retry_below"] = float(retry_below)
   summary = database_summary(db_path)  # read-only validation
   num_images = summary["images"]
   if summary["verified_pairs"] == 0:
@@ -362,15 +370,19 @@ def run_mapping(
     return best_dir
   for p in (best_dir, marker):
     remove_output(p)
+  models_dir, trial_dir = out_dir / "models", out_dir / "models.attempt"
+  remove_output(models_dir)  # no stale models of an earlier run
+  best = None  # (registered, points, attempt, init, models) of the best attempt so far
+  enough = max(1, int(-(-retry_below * num_images // 1)))  # ceil, at least one image
   for attempt in range(retries + 1):
-    remove_output(out_dir / "models")  # no stale models of an earlier run or attempt
-    (out_dir / "models").mkdir(parents=True, exist_ok=True)
+    remove_output(trial_dir)
+    trial_dir.mkdir(parents=True, exist_ok=True)
     init = relaxed_init(attempt, options) if mapper == "incremental" else {}
     models = _map_once(
       mapper,
       db_path,
       image_dir,
-      out_dir / "models",
+      trial_dir,
       seed + attempt,
       num_threads,
       fix_intrinsics,
@@ -380,16 +392,27 @@ def run_mapping(
       progress,
       log_file or out_dir / LOG_NAME,
     )
-    if models:
+    _, rec = largest_model(models)
+    score = (0, 0) if rec is None else (rec.num_reg_images(), rec.num_points3D())
+    if best is None or score > best[:2] or score == best[:2] == (0, 0):  # (none: the last)
+      remove_output(models_dir)
+      trial_dir.rename(models_dir)
+      best = (*score, attempt, init, models)
+    if models and score[0] >= enough:
       break
     if attempt < retries:
+      what = "no model" if not models else f"a model of {score[0]}/{num_images} images"
       logger.warning(
-        "mapping %s with seed %d produced no model: retrying with seed %d, %s",
+        "mapping %s with seed %d produced %s: retrying with seed %d, %s",
         db_path,
         seed + attempt,
+        what,
         seed + attempt + 1,
         relaxed_init(attempt + 1, options) or "the same initialisation",
       )
+  remove_output(trial_dir)
+  tried = attempt + 1
+  _, _, attempt, init, models = best
   k, rec = largest_model(models)
   info = dict(
     num_models=len(models),
@@ -397,7 +420,7 @@ def run_mapping(
     registered=0 if rec is None else rec.num_reg_images(),
     points=0 if rec is None else rec.num_points3D(),
     seed_used=seed + attempt,
-    attempts=attempt + 1,
+    attempts=tried,
     init_options=init,
   )
   if rec is not None:
@@ -407,9 +430,9 @@ def run_mapping(
     logger.warning(
       "mapping produced no model from %s (%d attempt(s), seeds %d-%d)",
       db_path,
-      attempt + 1,
+      tried,
       seed,
-      seed + attempt,
+      seed + tried - 1,
     )
   marker.write_text(str(info) + "\n")
   write_stamp(marker, MAP_STAGE, params, **info)

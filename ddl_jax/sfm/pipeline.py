@@ -242,6 +242,7 @@ def run_sfm(
     options=mapper_options,
     mapper=mapc.mapper,
     retries=mapc.retries,
+    retry_below=mapc.retry_below,
     **colmap,
   )
   rec = load_model(sparse)
