@@ -225,3 +225,36 @@ def test_refined_dense_matches_are_closer_to_the_ground_truth(tmp_path):
   )
   assert after.mean() < 0.95 * before.mean()
   assert np.median(after) < 0.9 * np.median(before)
+
+
+def test_large_components_are_cut_into_connected_pieces_that_keep_most_edges():
+  """split_components on a 40x40 lattice (one component, like dense matches merged per pixel)
+  with its nodes numbered at random, plus a small 3-node chain: pieces of at most 64 connected
+  nodes that keep most lattice edges (cutting in node order keeps few), the chain untouched."""
+  from scipy.sparse import coo_matrix
+  from scipy.sparse.csgraph import connected_components
+
+  from ddl_jax.sfm.refine_graph import split_components
+
+  n = 40
+  idx = np.random.default_rng(0).permutation(n * n).reshape(n, n)
+  ea = np.r_[idx[:, :-1].ravel(), idx[:-1, :].ravel(), n * n, n * n + 1]
+  eb = np.r_[idx[:, 1:].ravel(), idx[1:, :].ravel(), n * n + 1, n * n + 2]
+  track = np.r_[np.zeros(n * n, np.int64), np.ones(3, np.int64)]
+  label = split_components(ea, eb, track, 64)
+  sizes = np.bincount(label)
+  assert sizes.max() <= 64 and sizes.sum() == n * n + 3
+  assert len(set(label[n * n :])) == 1 and not set(label[n * n :]) & set(label[: n * n])
+  for k in np.unique(label):  # every piece is connected
+    nodes = np.flatnonzero(label == k)
+    inside = np.isin(ea, nodes) & np.isin(eb, nodes)
+    remap = {v: i for i, v in enumerate(nodes)}
+    m = len(nodes)
+    rows = [remap[v] for v in ea[inside]]
+    cols = [remap[v] for v in eb[inside]]
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), (m, m))
+    assert connected_components(graph, directed=False)[0] == 1, k
+  kept = (label[ea] == label[eb]).mean()
+  naive = (np.arange(n * n + 3)[ea] // 64 == np.arange(n * n + 3)[eb] // 64).mean()
+  assert kept > 0.7 and naive < 0.2, (kept, naive)
+  np.testing.assert_array_equal(label, split_components(ea, eb, track, 64))
