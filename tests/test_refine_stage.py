@@ -221,3 +221,33 @@ def test_refine_is_for_the_dense_methods(seq, tmp_path):
     assert "\n" not in str(e.value)
   with pytest.raises(ValueError, match="describe_fn"):
     refine_matches(seq, tmp_path / "k.h5", tmp_path / "m.h5", tmp_path / "r.h5", None)
+
+
+def test_refined_keypoints_that_map_too_few_frames_fall_back_to_the_unrefined(
+  seq, tmp_path, monkeypatch
+):
+  """When the mapper makes no model of the refined database, run_sfm maps the unrefined one
+  too and keeps it (stats.json: refine_fallback); when the refined one maps, no fallback."""
+  conf = SfMConf(
+    keypoints=KeypointConf(method="grid", grid_step=4),
+    pairs=PairConf(window=2),
+    refine=REFINE,
+    num_threads=2,
+    mapping=dict(retries=0),
+  )
+  kw = dict(method="dense", conf=conf, match_fn=numpy_dense_match, descriptor_tag="oracle")
+  real, dbs = pycolmap.incremental_mapping, []
+
+  def refined_fails(db, images, out, opts, **k):
+    dbs.append(Path(db).name)
+    return {} if Path(db).name == "database_refined.db" else real(db, images, out, opts, **k)
+
+  monkeypatch.setattr(pycolmap, "incremental_mapping", refined_fails)
+  st = sfm.run_sfm(seq, tmp_path, describe_fn=oracle_describe_fn(seq), export=False, **kw)
+  assert dbs == ["database_refined.db", "database.db"]
+  unrefined = sfm.mapping.mapping_info(tmp_path / "unrefined")["registered"]
+  assert st["refine_fallback"] is True and st["registered"] == unrefined >= 2
+  assert (tmp_path / "unrefined" / "sparse").is_dir() and (tmp_path / "sparse").is_dir()
+  monkeypatch.undo()
+  ok = sfm.run_sfm(seq, tmp_path / "ok", describe_fn=oracle_describe_fn(seq), export=False, **kw)
+  assert ok["refine_fallback"] is False and not (tmp_path / "ok" / "unrefined").exists()

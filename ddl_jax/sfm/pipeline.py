@@ -13,12 +13,17 @@ Files in OUT (each with a .meta.json stamp; re-runs skip finished stages):
   keypoints.h5, pairs.txt, dense_matches.h5 | sift_matches.h5, refined_keypoints.h5 (dense
   methods with `conf.refine.enabled`: featuremetric keypoint adjustment), database.db (+ .verified),
   features.h5 + matches.h5 (hloc layout), models/<k>/, sparse/ (largest model),
-  points.ply, reprojection.png, stats.json, colmap.log (COLMAP's output, unless verbose)
+  points.ply, reprojection.png, stats.json, colmap.log (COLMAP's output, unless verbose).
+  With refinement, when the refined keypoints register fewer than `mapping.retry_below` of
+  the frames, the unrefined database is mapped too (unrefined/); sparse/ is then the better
+  model, and stats.json's `refine_fallback` says whether it is the unrefined one.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -33,6 +38,7 @@ from .common import (
   FORMAT_VERSION,
   known_camera,
   logger,
+  remove_output,
   stamp_path,
 )
 from .conf import METHODS, KeypointConf, PairConf, SfMConf
@@ -230,12 +236,7 @@ def run_sfm(
     if refined is not None and conf.refine.verify == "merged":
       mapping_db = out / "database_refined.db"
       timed("refined database", refined_database, db, refined, mapping_db, overwrite=overwrite)
-  sparse = timed(
-    "mapping",
-    run_mapping,
-    mapping_db,
-    seq / "images",
-    out,
+  mapping_kw = dict(
     seed=conf.seed,
     num_threads=conf.num_threads,
     fix_intrinsics=fix,
@@ -245,8 +246,29 @@ def run_sfm(
     retry_below=mapc.retry_below,
     **colmap,
   )
-  rec = load_model(sparse)
+  sparse = timed("mapping", run_mapping, mapping_db, seq / "images", out, **mapping_kw)
   info = mapping_info(out)
+  fallback = None
+  if mapping_db != db and info.get("registered", 0) < max(
+    1, math.ceil(mapc.retry_below * len(names))
+  ):
+    # the refined keypoints registered too few frames: map the unrefined ones too, keep the better
+    alt = out / "unrefined"
+    timed("mapping, unrefined", run_mapping, db, seq / "images", alt, **mapping_kw)
+    alt_info = mapping_info(alt)
+    fallback = alt_info.get("registered", 0) > info.get("registered", 0)
+    if fallback:
+      logger.warning(
+        "%s: the refined keypoints registered %d/%d frames, the unrefined %d: keeping those",
+        seq,
+        info.get("registered", 0),
+        len(names),
+        alt_info["registered"],
+      )
+      remove_output(sparse)
+      shutil.copytree(alt / "sparse", sparse)
+      info = alt_info
+  rec = load_model(sparse)
   stats = reconstruction_stats(rec, len(names), load_ground_truth(seq))
   stats.update(
     method=method,
@@ -259,6 +281,7 @@ def run_sfm(
   )
   if method in ("dense", "dense_sift") and conf.refine.enabled:
     stats["refine"] = json.loads(stamp_path(out / "refined_keypoints.h5").read_text())["stats"]
+    stats["refine_fallback"] = bool(fallback)  # the model is the unrefined keypoints'
   if method != "colmap_sift":
     keys = pairs_info(out / "pairs.txt").get("keyframes")
     stats["keyframes"] = None if keys is None else len(keys)
