@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from ddl_jax.errors import SequenceError
@@ -308,6 +309,12 @@ def relaxed_init(attempt: int, options: dict | None = None) -> dict:
   return {k: v for k, v in out.items() if k not in (options or {})}
 
 
+def min_registered(retry_below: float, num_images: int) -> int:
+  """Images a model must register for `run_mapping` to keep it without a retry: the share
+  `retry_below` of `num_images`, rounded up, at least 1 (any model, for retry_below 0)."""
+  return max(1, math.ceil(retry_below * num_images))
+
+
 def run_mapping(
   db_path,
   image_dir,
@@ -373,7 +380,7 @@ def run_mapping(
   models_dir, trial_dir = out_dir / "models", out_dir / "models.attempt"
   remove_output(models_dir)  # no stale models of an earlier run
   best = None  # (registered, points, attempt, init, models) of the best attempt so far
-  enough = max(1, int(-(-retry_below * num_images // 1)))  # ceil, at least one image
+  enough = min_registered(retry_below, num_images)
   for attempt in range(retries + 1):
     remove_output(trial_dir)
     trial_dir.mkdir(parents=True, exist_ok=True)

@@ -22,7 +22,6 @@ Files in OUT (each with a .meta.json stamp; re-runs skip finished stages):
 from __future__ import annotations
 
 import json
-import math
 import shutil
 import time
 from dataclasses import asdict
@@ -49,6 +48,7 @@ from .keypoints import extract_keypoints
 from .mapping import (
   load_model,
   mapping_info,
+  min_registered,
   pixel_thresholds,
   run_mapping,
   verify_database,
@@ -249,9 +249,7 @@ def run_sfm(
   sparse = timed("mapping", run_mapping, mapping_db, seq / "images", out, **mapping_kw)
   info = mapping_info(out)
   fallback = None
-  if mapping_db != db and info.get("registered", 0) < max(
-    1, math.ceil(mapc.retry_below * len(names))
-  ):
+  if mapping_db != db and info.get("registered", 0) < min_registered(mapc.retry_below, len(names)):
     # the refined keypoints registered too few frames: map the unrefined ones too, keep the better
     alt = out / "unrefined"
     timed("mapping, unrefined", run_mapping, db, seq / "images", alt, **mapping_kw)

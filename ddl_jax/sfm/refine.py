@@ -9,7 +9,8 @@ interpolated at the `patch` x `patch` points p + spacing (i, j), each sample re-
 scaled so |F| = 1; rho: a robust loss; w_ab: the match score. Tracks are the connected
 components of the match graph, those over half a chunk cut into connected pieces (dense
 matches merged per pixel make one component of most keypoints); each track's node of highest
-summed score (its root) stays fixed. strategy="reference" compares every observation with its root alone.
+summed score (its root) stays fixed. strategy="reference" compares every observation with its
+root alone.
 
 Optimiser: jitted Levenberg-Marquardt, damping and step acceptance per track; the normal
 equations (2x2 blocks per node and per edge, segment sums) are solved by block-Jacobi
