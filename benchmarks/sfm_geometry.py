@@ -32,7 +32,8 @@ _GRID4 = dict(keypoints="grid", grid_step=4)
 #: ways; "f6": each frame's pairs end where the matches fall below 0.6 of the nearest pair's
 #: (`MatchConf.window_falloff`); "kf": keyframes; "+ref": featuremetric keypoint adjustment
 #: (`RefineConf`; the matches and verified database are the run's without it, when that ran
-#: first). "w10g2f6bi" is `SfMConf.named("video")`.
+#: first); "+tracks": the model of the run without it, adjusted after mapping on its tracks and
+#: bundle-adjusted (`ddl_jax.sfm.refine_model.adjust_model`). "w10g2f6bi" is `SfMConf.named("video")`.
 CANDIDATES = {
   "w3g2bi": dict(_GRID2, window=3, bidirectional=True),
   "w3g2bi+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
@@ -42,6 +43,10 @@ CANDIDATES = {
   "w10g2f6": dict(_GRID2, window=10, window_falloff=0.6),
   "w10g2f6bi": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True),
   "w10g2f6bi+ref": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True, refine=True),
+  "w10g2f6bi+tracks": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True),
+  "w10g2f6bi+ref+tracks": dict(
+    _GRID2, window=10, window_falloff=0.6, bidirectional=True, refine=True
+  ),
   "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
   "colmap": None,
 }
@@ -92,6 +97,34 @@ def _finite(v):
   return None if v is None or v != v else round(float(v), 3)
 
 
+def adjust_after_mapping(seq: Path, base: str, run: Path, describe_fn, tag) -> dict:
+  """Run `base`'s model adjusted on its tracks (`adjust_model`, the mapper's filter
+  threshold) -> its stats (written to run/stats.json, the model to run/sparse)."""
+  import pycolmap
+
+  from ddl_jax.sequences import load_ground_truth, load_image
+  from ddl_jax.sfm.evaluate import reconstruction_stats
+  from ddl_jax.sfm.refine_model import adjust_model
+
+  run_one(seq, base, describe_fn, tag)
+  first = json.loads((seq / "runs" / base / "stats.json").read_text())
+  rec = pycolmap.Reconstruction(str(seq / "runs" / base / "sparse"))
+  t0 = time.perf_counter()
+  opts = first["params"].get("mapper_options") or {}
+  adj = adjust_model(
+    rec,
+    lambda n: describe_fn(load_image(seq, n)[None])[0],
+    max_reproj_error=opts.get("mapper.filter_max_reproj_error", 4.0),
+  )
+  (run / "sparse").mkdir(parents=True, exist_ok=True)
+  rec.write(str(run / "sparse"))
+  st = reconstruction_stats(rec, first["total"], load_ground_truth(seq))
+  st.update(adjustment=adj, wall_s=round(time.perf_counter() - t0, 1))
+  st["timings"] = dict(first.get("timings", {}), refine_after_mapping=st["wall_s"])
+  (run / "stats.json").write_text(json.dumps(st, default=str))
+  return st
+
+
 def run_one(seq: Path, name: str, describe_fn, tag) -> dict:
   """One run (or its stats.json when it finished before)."""
   from ddl_jax.sfm.pipeline import run_sfm
@@ -100,6 +133,8 @@ def run_one(seq: Path, name: str, describe_fn, tag) -> dict:
   done = run / "stats.json"
   if done.is_file():
     st = json.loads(done.read_text())
+  elif name.endswith("+tracks"):
+    st = adjust_after_mapping(seq, name[: -len("+tracks")], run, describe_fn, tag)
   else:
     conf = candidate_conf(name)
     if name.endswith("+ref"):
@@ -129,6 +164,7 @@ def run_one(seq: Path, name: str, describe_fn, tag) -> dict:
     seconds=st.get("wall_s") or round(sum(st.get("timings", {}).values()), 1),
     matching_s=st.get("timings", {}).get("matching"),
     refine_s=st.get("timings", {}).get("refine"),
+    after_mapping_s=st.get("timings", {}).get("refine_after_mapping"),
   )
 
 

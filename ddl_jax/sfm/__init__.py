@@ -12,7 +12,8 @@ Stages (each returns the Path it wrote and skips work already on disk):
 Options: `SfMConf` (per-stage confs, `ddl_jax.sfm.conf`). Errors in the input:
 `SequenceError` naming the file or folder. The stage modules (`keypoints`, `pairs`, `dense`,
 `sift`, `refine`, `refine_stage`, `database`, `mapping`, `evaluate`) hold the helpers;
-`refine_matches` (featuremetric keypoint adjustment) runs when `conf.refine.enabled`.
+`refine_matches` (featuremetric keypoint adjustment) runs when `conf.refine.enabled`;
+`adjust_model` (`refine_model`) adjusts a finished model's tracks and bundle-adjusts it.
 """
 
 from ddl_jax.errors import SequenceError
@@ -36,6 +37,7 @@ from .keypoints import extract_keypoints
 from .mapping import run_mapping, verify_database
 from .pairs import make_pairs
 from .pipeline import run_sfm
+from .refine_model import adjust_model
 from .refine_stage import refine_matches
 from .sift import colmap_sift_database, match_sift
 
@@ -46,6 +48,7 @@ __all__ = [
   "match_dense",
   "match_sift",
   "refine_matches",
+  "adjust_model",
   "colmap_sift_database",
   "build_database",
   "verify_database",
