@@ -53,8 +53,8 @@ def _sequence(out: Path, seed: int, frames: int, height: int, width: int) -> Pat
   )
 
 
-def task_config(task: str, seq: Path, model: str, verbose: bool = False):
-  """The evaluation config the demo runs for `task` on `seq`."""
+def task_config(task: str, seq: Path, model: str, verbose: bool = False, extra=None):
+  """The evaluation config the demo runs for `task` on `seq` (`extra`: more changed values)."""
   from ddl_jax.errors import ConfigError
   from ddl_jax.evaluation import get_config
 
@@ -63,17 +63,18 @@ def task_config(task: str, seq: Path, model: str, verbose: bool = False):
   variant, changes = TASK_CONFIGS[task]
   c = get_config(variant)
   c.sequences, c.model, c.verbose = str(seq), model, verbose
-  for k, v in changes.items():
+  for k, v in {**changes, **(extra or {})}.items():
     c[task][k] = v
   return c
 
 
-def _run_task(task: str, seq: Path, out: Path, model: str, verbose: bool) -> dict:
+def _run_task(task: str, seq: Path, out: Path, model: str, verbose: bool, extra=None) -> dict:
   from ddl_jax.evaluation import evaluate
 
   wd = out / task
-  c = task_config(task, seq, model, verbose)
-  changed = ", ".join(f"{task}.{k}={v}" for k, v in TASK_CONFIGS[task][1].items())
+  c = task_config(task, seq, model, verbose, extra)
+  changes = {**TASK_CONFIGS[task][1], **(extra or {})}
+  changed = ", ".join(f"{task}.{k}={v}" for k, v in changes.items())
   print(
     f"[demo] {task}: evaluate(get_config({TASK_CONFIGS[task][0]!r})"
     + (f" with {changed}" if changed else "")
@@ -94,6 +95,7 @@ def main(argv=None) -> int:
   p.add_argument("--frames", type=int, default=20)
   p.add_argument("--size", default="128x160", help="HxW of the held-out sequence")
   p.add_argument("--tasks", default="pck,flow,sfm")
+  p.add_argument("--refine", action="store_true", help="SfM with keypoint adjustment (ddl)")
   p.add_argument(
     "-v", "--verbose", action="store_true", help="COLMAP's output on the terminal (else colmap.log)"
   )
@@ -117,7 +119,8 @@ def main(argv=None) -> int:
   ]
   for task in tasks:
     try:
-      res = _run_task(task, seq, out, args.model, args.verbose)
+      extra = {"refine": True} if task == "sfm" and args.refine else None
+      res = _run_task(task, seq, out, args.model, args.verbose, extra)
     except (DDLError, FileNotFoundError) as e:
       print(f"error: {e}", file=sys.stderr)
       return 2

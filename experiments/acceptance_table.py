@@ -2,7 +2,8 @@
 
 Reads OUT/seed<S>/{pck,flow,sfm}/results.json as written by `python -m ddl_jax.demo --seed S
 --out OUT/seed<S>` (or `experiments/acceptance.sh OUT "S1 S2 ..."`) and prints the markdown
-table of docs/results.md: PCK@5 against DoG+SIFT+MNN, matching score against dense SIFT,
+table of docs/results.md (then the rotation errors' mean / median; `--sfm-only`: that line alone,
+from the sfm results): PCK@5 against DoG+SIFT+MNN, matching score against dense SIFT,
 registered views and sparse points against COLMAP's SIFT, rotation error against DoG+SIFT+MNN
 (COLMAP's SIFT beside it), and on how many seeds each criterion is met. A seed whose SfM mapper needed a
 retry (no model at the first seed) is marked.
@@ -17,11 +18,13 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 
-def load(out: Path, seed: int) -> dict:
+
+def load(out: Path, seed: int, tasks=("pck", "flow", "sfm")) -> dict:
   """{task: methods dict} of one demo run; SystemExit naming the missing file."""
   res = {}
-  for task in ("pck", "flow", "sfm"):
+  for task in tasks:
     f = out / f"seed{seed}" / task / "results.json"
     if not f.is_file():
       raise SystemExit(
@@ -101,15 +104,38 @@ def table(out: Path, seeds: list[int]) -> str:
   return "\n".join(lines) + "\n"
 
 
+def rotation_summary(out: Path, seeds: list[int]) -> str:
+  """One line: mean / median rotation error of ddl and SIFT over the seeds, and on how many
+  ddl's is no worse (SIFT: where the runs have it)."""
+  errors = {m: [] for m in ("ddl", "sift")}
+  for s in seeds:
+    sfm = load(out, s, ("sfm",))["sfm"]
+    for m in errors:
+      if m in sfm:
+        errors[m].append(_rot(sfm[m]))
+  parts = []
+  for m, v in errors.items():
+    if v and None not in v:
+      parts.append(f"{m} {np.mean(v):.2f} / {np.median(v):.2f}")
+  line = f"rotation error (deg) over {len(seeds)} seeds, mean / median: " + ", ".join(parts)
+  if len(errors["sift"]) == len(seeds) and None not in errors["ddl"] + errors["sift"]:
+    no_worse = sum(d <= t for d, t in zip(errors["ddl"], errors["sift"]))
+    line += f"; ddl no worse than SIFT on {no_worse} of {len(seeds)}"
+  return line + "\n"
+
+
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   ap.add_argument("out", type=Path, help="folder holding seed<S>/ demo outputs")
   ap.add_argument("--seeds", required=True, help="comma-separated seeds")
+  ap.add_argument("--sfm-only", action="store_true", help="the rotation summary alone (sfm runs)")
   a = ap.parse_args(argv)
   seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
   if not seeds:
     raise SystemExit("error: --seeds is empty")
-  print(table(a.out, seeds), end="")
+  if not a.sfm_only:
+    print(table(a.out, seeds))
+  print(rotation_summary(a.out, seeds), end="")
   return 0
 
 

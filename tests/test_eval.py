@@ -198,6 +198,17 @@ def test_evaluate_is_the_cli_as_a_library_call(seq, tmp_path):
   assert E.method_conf(dict(paper), "ddl") == SfMConf.named("paper", "dense")
   with pytest.raises(ConfigError, match="variant 'nope'"):
     E.get_config("sfm,nope")
+  # the demo's SfM is the video conf; --refine adds the keypoint adjustment, nothing else
+  from ddl_jax import demo
+
+  plain = demo.task_config("sfm", tmp_path, "pretrained")
+  refined = demo.task_config("sfm", tmp_path, "pretrained", extra={"refine": True})
+  assert not plain.sfm.refine and refined.sfm.refine
+  refined.sfm.refine = False
+  assert (
+    refined.to_dict() == plain.to_dict()
+    and plain.sfm.to_dict() == E.get_config("sfm,video").sfm.to_dict()
+  )
 
 
 def test_descriptor_tag_follows_the_weights_behind_a_name(tmp_path):

@@ -199,6 +199,20 @@ def test_acceptance_table_judges_each_criterion_per_seed(tmp_path):
   )
   with pytest.raises(SystemExit, match="seed3"):
     acceptance_table.table(tmp_path, [1, 3])
+  # the rotation summary: seed 2 has no ddl model, so no mean for ddl over [1, 2]
+  assert "ddl" not in acceptance_table.rotation_summary(tmp_path, [1, 2]).split(": ")[1]
+  write(4, (0.5, 0.3), (0.7, 0.6), (20, 20), (900, 100), (2.0, 1.5))
+  write(5, (0.5, 0.3), (0.7, 0.6), (20, 20), (900, 100), (0.2, 0.4))
+  line = acceptance_table.rotation_summary(tmp_path, [1, 4, 5])
+  assert line == (
+    "rotation error (deg) over 3 seeds, mean / median: ddl 0.90 / 0.50, sift 0.97 / 1.00; "
+    "ddl no worse than SIFT on 2 of 3\n"
+  )
+  (tmp_path / "only" / "seed4" / "sfm").mkdir(parents=True)  # sfm runs of ddl alone
+  sfm = json.loads((tmp_path / "seed4" / "sfm" / "results.json").read_text())
+  del sfm["methods"]["sift"]
+  (tmp_path / "only" / "seed4" / "sfm" / "results.json").write_text(json.dumps(sfm))
+  assert acceptance_table.rotation_summary(tmp_path / "only", [4]).endswith(": ddl 2.00 / 2.00\n")
 
 
 def test_ship_model_exports_the_chosen_checkpoint_as_a_loadable_model(tmp_path):
