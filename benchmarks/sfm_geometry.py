@@ -108,6 +108,11 @@ def adjust_after_mapping(seq: Path, base: str, run: Path, describe_fn, tag) -> d
 
   run_one(seq, base, describe_fn, tag)
   first = json.loads((seq / "runs" / base / "stats.json").read_text())
+  run.mkdir(parents=True, exist_ok=True)
+  if first["registered"] < 2 or not first["points"]:  # nothing to adjust: the base's figures
+    st = dict(first, adjustment=None)
+    (run / "stats.json").write_text(json.dumps(st, default=str))
+    return st
   rec = pycolmap.Reconstruction(str(seq / "runs" / base / "sparse"))
   t0 = time.perf_counter()
   opts = first["params"].get("mapper_options") or {}
@@ -116,7 +121,7 @@ def adjust_after_mapping(seq: Path, base: str, run: Path, describe_fn, tag) -> d
     lambda n: describe_fn(load_image(seq, n)[None])[0],
     max_reproj_error=opts.get("mapper.filter_max_reproj_error", 4.0),
   )
-  (run / "sparse").mkdir(parents=True, exist_ok=True)
+  (run / "sparse").mkdir(exist_ok=True)
   rec.write(str(run / "sparse"))
   st = reconstruction_stats(rec, first["total"], load_ground_truth(seq))
   st.update(adjustment=adj, wall_s=round(time.perf_counter() - t0, 1))
