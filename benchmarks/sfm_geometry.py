@@ -120,6 +120,7 @@ def adjust_after_mapping(seq: Path, base: str, run: Path, describe_fn, tag) -> d
     rec,
     lambda n: describe_fn(load_image(seq, n)[None])[0],
     max_reproj_error=opts.get("mapper.filter_max_reproj_error", 4.0),
+    log_path=run / "colmap.log",
   )
   (run / "sparse").mkdir(exist_ok=True)
   rec.write(str(run / "sparse"))

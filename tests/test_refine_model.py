@@ -45,7 +45,7 @@ def test_track_graph_joins_the_observations_of_each_point():
   np.testing.assert_array_equal(where[2], np.arange(35))
 
 
-def test_adjusted_observations_agree_with_the_true_displacements():
+def test_adjusted_observations_agree_with_the_true_displacements(tmp_path):
   rec, truth = _plane_model()
   maps = smooth_maps(F * CENTRES / DEPTH).astype(np.float32)
   calls = []
@@ -54,7 +54,8 @@ def test_adjusted_observations_agree_with_the_true_displacements():
     calls.append(name)
     return maps[int(name[:2])]
 
-  stats = adjust_model(rec, features, max_reproj_error=4.0)
+  stats = adjust_model(rec, features, max_reproj_error=4.0, log_path=tmp_path / "colmap.log")
+  assert "Bundle adjustment report" in (tmp_path / "colmap.log").read_text()
   assert sorted(calls) == ["00.png", "01.png", "02.png"]
   obs = [np.array([p.xy for p in rec.images[k + 1].points2D]) for k in range(3)]
   for k in (1, 2):  # displacements against image 0 (each track's root stays where it was)

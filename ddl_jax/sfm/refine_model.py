@@ -17,6 +17,7 @@ from typing import Callable
 
 import numpy as np
 
+from .output import colmap_output
 from .refine import RefineConf, adjust_keypoints
 
 __all__ = ["track_graph", "adjust_model"]
@@ -63,6 +64,7 @@ def adjust_model(
   refine_intrinsics: bool = False,
   max_reproj_error: float | None = None,
   min_tri_angle: float = 1.5,
+  log_path=None,
 ) -> dict:
   """Adjust the observations of `rec` (pycolmap.Reconstruction, changed in place) and
   bundle-adjust it (module docs).
@@ -74,7 +76,8 @@ def adjust_model(
   angle under `min_tri_angle` (deg) are removed (as the mapper's filter) and the model is
   adjusted once more; None: none removed. Returns statistics: observations, edges,
   mean_shift and max_shift (px), reprojection error (px) and points before and after,
-  filtered observations, seconds.
+  filtered observations, seconds. log_path: COLMAP's messages appended to this file (None:
+  on standard error).
   """
   import pycolmap
 
@@ -102,12 +105,14 @@ def adjust_model(
     options.refine_focal_length = False
     options.refine_principal_point = False
     options.refine_extra_params = False
-  pycolmap.bundle_adjustment(rec, options)
   filtered = 0
-  if max_reproj_error is not None:
-    filtered = pycolmap.ObservationManager(rec).filter_all_points3D(max_reproj_error, min_tri_angle)
-    if filtered:
-      pycolmap.bundle_adjustment(rec, options)
+  with colmap_output(log_path, verbose=log_path is None, what="adjust_model"):
+    pycolmap.bundle_adjustment(rec, options)
+    if max_reproj_error is not None:
+      manager = pycolmap.ObservationManager(rec)
+      filtered = manager.filter_all_points3D(max_reproj_error, min_tri_angle)
+      if filtered:
+        pycolmap.bundle_adjustment(rec, options)
   rec.update_point_3d_errors()
   after = float(rec.compute_mean_reprojection_error())
   if not np.isfinite(after):
