@@ -9,7 +9,6 @@ functions, after zlib (see :mod:`ddl_jax.sequences` for why the order matters).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -160,17 +159,3 @@ def progress(iterable: Iterable | None = None, **kw):
   kw.setdefault("leave", False)
   kw.setdefault("dynamic_ncols", True)
   return tqdm(iterable, **kw)
-
-
-@contextlib.contextmanager
-def colmap_log_level(verbose: bool):
-  """Silence COLMAP's INFO logging (glog minloglevel=WARNING) unless verbose."""
-  import pycolmap
-
-  old = pycolmap.logging.minloglevel
-  if not verbose:
-    pycolmap.logging.minloglevel = max(old, 1)
-  try:
-    yield
-  finally:
-    pycolmap.logging.minloglevel = old
