@@ -929,7 +929,7 @@ def test_mapper_is_retried_when_its_model_registers_too_few_images(
   assert seeds == [3, 4] and r["registered"] == 8
   assert r["mapping_seed"] == 4 and r["mapping_attempts"] == 2
   assert r["mapping_init"]["mapper.init_min_tri_angle"] == 8.0
-  r = run([2, 3, 3])  # never enough: every attempt runs, the best (first with 3) is kept
+  r = run([2, 3, 2])  # never enough: every attempt runs, the best (the one with 3) is kept
   assert seeds == [3, 4, 5] and r["registered"] == 3
   assert r["mapping_seed"] == 4 and r["mapping_attempts"] == 3
   assert not (out / "models.attempt").exists()
