@@ -204,9 +204,10 @@ class MappingConf:
   `mapping.pixel_thresholds`); retries: when the mapper makes no model, or its largest
   registers fewer than `retry_below` of the images, run it again with seed+1, ... and a
   relaxed initial pair (at most that many times; the best attempt is kept);
-  refine_intrinsics: refine known intrinsics too; mapper_options / verification_options: dotted-name overrides of pycolmap's
-  IncrementalPipelineOptions (GlobalPipelineOptions) / TwoViewGeometryOptions, which win
-  over the scaled thresholds (e.g. {'mapper.init_min_tri_angle': 8.0}).
+  refine_intrinsics: refine known intrinsics too; mapper_options / verification_options:
+  dotted-name overrides of pycolmap's IncrementalPipelineOptions (GlobalPipelineOptions) /
+  TwoViewGeometryOptions, which win over the scaled thresholds (e.g.
+  {'mapper.init_min_tri_angle': 8.0}).
   """
 
   mapper: str = "incremental"
