@@ -10,7 +10,9 @@ INPUT: a video file OpenCV reads (mp4, avi, mov, ...) or a folder of frames. OUT
   points.ply       its 3D points, coloured
   reprojection.png one frame with the model's points reprojected into it
   summary.json     frames, registered, points, track length, reprojection error, seconds
-                   per stage, the model's weights digest
+                   per stage, the model's weights digest, stationary_filtered (COLMAP's
+                   verification crashed on matches that do not move, e.g. a static camera,
+                   and ran again without them)
   colmap.log       COLMAP's own messages (shown in the terminal with -v)
   sfm/             the pipeline's stage files (keypoints, matches, database; rerun skips them)
 
@@ -141,6 +143,7 @@ def reconstruct(
     "points": int(stats["points"]),
     "track_length": stats.get("track_length"),
     "mean_reprojection_error": stats.get("mean_reprojection_error"),
+    "stationary_filtered": bool(stats.get("stationary_filtered", False)),
     "seconds": timings,
     "total_seconds": round(time.perf_counter() - t0, 1),
     "paths": {"frames": str(frames_dir), **paths, "colmap_log": str(out / "colmap.log")},

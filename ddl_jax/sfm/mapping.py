@@ -41,6 +41,7 @@ from .common import (
 from .conf import MAPPERS
 from .database import check_database, database_summary, open_database
 from .dense import upstream_params
+from .isolated import ChildCrash, run_isolated
 from .output import LOG_NAME, bar, colmap_output
 
 #: COLMAP's default pixel thresholds: option -> default, per options object
@@ -116,6 +117,20 @@ def two_view_options(seed: int = 0, num_threads: int = 2, overrides: dict | None
   return _set_fields(opts, overrides, "TwoViewGeometryOptions")
 
 
+def _verify_worker(db_path: str, seed: int, num_threads: int, options: dict) -> None:
+  """Geometric verification of db_path in place (`verify_database` runs it in a child)."""
+  import pycolmap
+
+  pycolmap.set_random_seed(seed)
+  vopts = pycolmap.GeometricVerifierOptions()
+  vopts.num_threads = num_threads
+  pycolmap.geometric_verification(
+    db_path,
+    verifier_options=vopts,
+    two_view_geometry_options=two_view_options(seed, num_threads, options),
+  )
+
+
 def verify_database(
   db_path,
   seed: int = 0,
@@ -131,36 +146,58 @@ def verify_database(
   Writes db_path.verified as the done-marker (with its stamp). Existing two-view
   geometries are cleared first. SequenceError naming the file if the database is corrupt.
   COLMAP's output goes to `log_file` (default: colmap.log next to the database) unless
-  `verbose`.
+  `verbose`. COLMAP runs in a child process (`isolated`); if it crashes, verification is
+  retried without the stationary matches (TwoViewGeometryOptions.filter_stationary_matches,
+  threshold: the RANSAC error), and a second crash is a SequenceError. The marker's stats
+  say which ran (`stationary_filtered`).
   """
-  import pycolmap
-
   db_path = Path(db_path)
   marker = db_path.with_name(db_path.name + ".verified")
   params = dict(seed=seed, options=options or {}, database=upstream_params(db_path))
   check_database(db_path)  # validates (read-only) even when skipping
   if is_done(marker, VERIFY_STAGE, params, overwrite):
     return marker
-  db = open_database(db_path)
-  try:
-    db.clear_two_view_geometries()
-  finally:
-    db.close()
-  pycolmap.set_random_seed(seed)
-  vopts = pycolmap.GeometricVerifierOptions()
-  vopts.num_threads = num_threads
   log_file = log_file or db_path.parent / LOG_NAME
-  with colmap_output(log_file, verbose, "geometric verification") as term:
-    pbar = bar(progress, total=1, desc="geometric verification", file=term)
-    pycolmap.geometric_verification(
+  attempts = [options or {}]
+  if not (options or {}).get("filter_stationary_matches"):
+    # the retry after a crash in COLMAP drops the matches that do not move (the crash's trigger)
+    scale = float((options or {}).get("ransac.max_error", 4.0)) / 4.0
+    stationary = dict(filter_stationary_matches=True, stationary_matches_max_error=4.0 * scale)
+    attempts.append({**(options or {}), **stationary})
+  for tried, attempt in enumerate(attempts, 1):
+    db = open_database(db_path)
+    try:
+      db.clear_two_view_geometries()
+    finally:
+      db.close()
+    crashed = None
+    with colmap_output(log_file, verbose, "geometric verification") as term:
+      pbar = bar(progress, total=1, desc="geometric verification", file=term)
+      try:
+        run_isolated(
+          "ddl_jax.sfm.mapping:_verify_worker",
+          dict(db_path=str(db_path), seed=seed, num_threads=num_threads, options=attempt),
+        )
+      except ChildCrash as e:
+        crashed = e.signal_name
+      finally:
+        pbar.update(1)
+        pbar.close()
+    if crashed is None:
+      break
+    if tried == len(attempts):
+      raise SequenceError(
+        f"{db_path}: COLMAP's geometric verification crashed ({crashed}), also without the"
+        " stationary matches; the frames may barely move (take frames further apart)"
+      )
+    logger.warning(
+      "%s: COLMAP's geometric verification crashed (%s); retrying without stationary matches",
       db_path,
-      verifier_options=vopts,
-      two_view_geometry_options=two_view_options(seed, num_threads, options),
+      crashed,
     )
-    pbar.update(1)
-    pbar.close()
   summary = database_summary(db_path)
   stats = {k: summary[k] for k in ("verified_pairs", "inlier_matches", "matched_pairs")}
+  stats["stationary_filtered"] = tried > 1
   marker.write_text(str(stats) + "\n")
   write_stamp(marker, VERIFY_STAGE, params, **stats)
   logger.info("verification: %s", stats)

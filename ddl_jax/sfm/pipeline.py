@@ -277,6 +277,11 @@ def run_sfm(
     mapping_attempts=info.get("attempts", 1),
     mapping_init=info.get("init_options", {}),
   )
+  verified = stamp_path(db.with_name(db.name + ".verified"))
+  if verified.is_file():  # verification retried without stationary matches after a crash
+    stats["stationary_filtered"] = json.loads(verified.read_text()).get(
+      "stationary_filtered", False
+    )
   if method in ("dense", "dense_sift") and conf.refine.enabled:
     stats["refine"] = json.loads(stamp_path(out / "refined_keypoints.h5").read_text())["stats"]
     stats["refine_fallback"] = bool(fallback)  # the model is the unrefined keypoints'

@@ -1,0 +1,62 @@
+"""COLMAP calls in a child process: a crash inside COLMAP becomes an error, not the end of the program.
+
+Some of COLMAP's native solvers crash (segmentation fault) on degenerate input: the
+two-view geometry of frames that barely move (a static camera, frozen frames) can kill the
+process inside PoseLib's shared-focal relative-pose solver. `run_isolated` runs one
+function in a fresh Python process, which inherits the descriptors 1 and 2 (so
+`output.colmap_output` still sends its output to the log), and reports how it ended.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+_CHILD = """
+import importlib, json, sys
+module, name = sys.argv[1].split(":")
+try:
+  getattr(importlib.import_module(module), name)(**json.loads(sys.argv[2]))
+except BaseException as e:
+  with open(sys.argv[3], "w") as f:
+    f.write(f"{type(e).__name__}: {e}")
+  sys.exit(3)
+"""
+
+
+class ChildCrash(RuntimeError):
+  """The child process was killed by a signal (`signal_name`, e.g. 'SIGSEGV')."""
+
+  def __init__(self, target: str, returncode: int):
+    self.returncode = returncode
+    try:
+      self.signal_name = signal.Signals(-returncode).name
+    except ValueError:
+      self.signal_name = f"signal {-returncode}"
+    super().__init__(f"{target} crashed ({self.signal_name})")
+
+
+def run_isolated(target: str, kwargs: dict | None = None) -> None:
+  """Call `target` ('package.module:function') with `kwargs` (JSON values) in a child process.
+
+  Returns when it returned. Raises `ChildCrash` when a signal ended the child, and
+  RuntimeError with the child's exception ('TypeName: message') when it raised.
+  """
+  fd, err_path = tempfile.mkstemp(prefix="ddl_child_", suffix=".txt")
+  os.close(fd)
+  try:
+    proc = subprocess.run(
+      [sys.executable, "-c", _CHILD, target, json.dumps(kwargs or {}), err_path], check=False
+    )
+    if proc.returncode < 0:
+      raise ChildCrash(target, proc.returncode)
+    if proc.returncode != 0:
+      message = Path(err_path).read_text().strip() or f"exit status {proc.returncode}"
+      raise RuntimeError(f"{target}: {message}")
+  finally:
+    Path(err_path).unlink(missing_ok=True)
