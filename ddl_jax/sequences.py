@@ -165,6 +165,19 @@ def _size_text(shape) -> str:
   return f"{shape[1]}x{shape[0]}"
 
 
+def _truncated_jpeg(path) -> bool:
+  """A JPEG file whose last scan has no end-of-image marker after it (a cut-off file).
+
+  Inside a scan's entropy-coded data every 0xFF byte is stuffed, so the markers SOS (FFDA)
+  and EOI (FFD9) found there are real ones; data appended after the end is allowed."""
+  with open(path, "rb") as f:
+    if f.read(2) != b"\xff\xd8":
+      return False
+    data = f.read()
+  sos = data.rfind(b"\xff\xda")
+  return sos >= 0 and data.find(b"\xff\xd9", sos) < 0
+
+
 def read_image(path, shape: tuple[int, int] | None = None) -> np.ndarray:
   """An image file as ``(H, W, 3)`` uint8 RGB.
 
@@ -178,6 +191,8 @@ def read_image(path, shape: tuple[int, int] | None = None) -> np.ndarray:
   if img is None:
     why = "corrupt or not an image" if Path(path).is_file() else "no such file"
     raise SequenceError(f"cannot read image file {path} ({why})")
+  if _truncated_jpeg(path):  # OpenCV decodes those, greying out the missing rows
+    raise SequenceError(f"cannot read image file {path} (truncated JPEG: no end after its data)")
   if shape is not None and img.shape[:2] != tuple(shape):
     raise SequenceError(
       f"image {path} is {_size_text(img.shape)} pixels, the sequence's frames are "

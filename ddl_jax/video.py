@@ -99,10 +99,7 @@ def iter_frames(path, every: int = 1, max_frames: int = 0) -> Iterator[np.ndarra
   limit = int(max_frames) or None
   if path.is_dir():
     for n, f in enumerate(_folder_frames(path)[:: int(every)][:limit]):
-      img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-      if img is None:
-        raise SequenceError(f"cannot read frame {f} (missing or corrupt image)")
-      yield cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+      yield sequences.read_image(f)
     return
   if not path.is_file():
     raise SequenceError(f"{path}: no such video file or frames folder")

@@ -114,7 +114,16 @@ def test_errors_name_the_input(tmp_path):
   with pytest.raises(SequenceError, match="frame 1 is 96x64, the first frame 64x64"):
     video.extract_frames(mixed, tmp_path / "o", progress=False)
   (mixed / "a1.png").write_bytes(b"corrupt")
-  with pytest.raises(SequenceError, match="cannot read frame .*a1.png"):
+  with pytest.raises(SequenceError, match="cannot read image file .*a1.png"):
+    video.extract_frames(mixed, tmp_path / "o", progress=False)
+  (mixed / "a1.png").unlink()
+  noise = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+  jpeg = cv2.imencode(".jpg", noise)[1].tobytes()
+  (mixed / "a1.jpg").write_bytes(jpeg + b"appended after the end")
+  assert video.extract_frames(mixed, tmp_path / "ok", progress=False).is_dir()
+  (mixed / "a1.jpg").write_bytes(jpeg[: len(jpeg) * 2 // 3])  # OpenCV would decode it
+  assert cv2.imread(str(mixed / "a1.jpg")) is not None
+  with pytest.raises(SequenceError, match="cannot read image file .*a1.jpg .truncated JPEG"):
     video.extract_frames(mixed, tmp_path / "o", progress=False)
   with pytest.raises(SequenceError, match="--size 100x64: .* multiples of the network stride 32"):
     video.FrameConf(size=(100, 64)).check()
