@@ -1,6 +1,7 @@
 """COLMAP in a child process (`ddl_jax.sfm.isolated`): crashes become errors, results stay the same."""
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 from ddl_jax import sfm
 from ddl_jax.sfm.common import default_camera, stamp_path
 from ddl_jax.sfm.database import _write_colmap_db, database_summary
-from ddl_jax.sfm.isolated import ChildCrash, run_isolated
+from ddl_jax.sfm.isolated import ChildCrash, run_isolated, verify_isolated, without_stationary
 
 DATA = Path(__file__).parent / "data"
 
@@ -70,3 +71,24 @@ def test_verification_in_a_child_gives_the_same_geometry(tmp_path):
   stamp = json.loads(stamp_path(marker).read_text())
   assert not stamp["stationary_filtered"]
   assert stamp["verified_pairs"] == 1 and stamp["inlier_matches"] >= 390
+
+
+def test_a_crash_is_retried_once_without_stationary_matches(tmp_path, monkeypatch):
+  monkeypatch.setenv("PYTHONPATH", str(Path(__file__).parent), prepend=os.pathsep)
+  resets = []
+  marker = tmp_path / "options.json"
+  first = verify_isolated(
+    "crash_helpers:crash_unless_stationary_filtered",
+    dict(marker=str(marker)),
+    {"ransac.max_error": 1.0},
+    lambda: resets.append(1),
+  )
+  assert first == "SIGABRT" and resets == [1]
+  assert json.loads(marker.read_text()) == {
+    "ransac.max_error": 1.0,
+    "filter_stationary_matches": True,
+    "stationary_matches_max_error": 1.0,
+  }
+  with pytest.raises(ChildCrash):
+    verify_isolated("crash_helpers:always_crash", dict(marker=str(marker)), None, lambda: None)
+  assert without_stationary(None)["stationary_matches_max_error"] == 4.0  # COLMAP's default

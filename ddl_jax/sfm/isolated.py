@@ -60,3 +60,32 @@ def run_isolated(target: str, kwargs: dict | None = None) -> None:
       raise RuntimeError(f"{target}: {message}")
   finally:
     Path(err_path).unlink(missing_ok=True)
+
+
+def without_stationary(options: dict | None) -> dict:
+  """TwoViewGeometryOptions overrides that also drop the matches moving less than the RANSAC
+  error (COLMAP's `filter_stationary_matches`; COLMAP's default error 4 px if not given)."""
+  options = dict(options or {})
+  options.update(
+    filter_stationary_matches=True,
+    stationary_matches_max_error=float(options.get("ransac.max_error", 4.0)),
+  )
+  return options
+
+
+def verify_isolated(target: str, kwargs: dict, options: dict | None, reset) -> str | None:
+  """Run a COLMAP verification `target(**kwargs, options=options)` in a child; if COLMAP
+  crashes, call `reset()` (clear what it wrote) and run it once more with
+  `without_stationary(options)` (the solver's crashes come from matches that do not move).
+
+  Returns None, or the first crash's signal name when the second run was needed. Raises
+  `ChildCrash` when that crashed too.
+  """
+  try:
+    run_isolated(target, {**kwargs, "options": dict(options or {})})
+    return None
+  except ChildCrash as e:
+    first = e.signal_name
+  reset()
+  run_isolated(target, {**kwargs, "options": without_stationary(options)})
+  return first

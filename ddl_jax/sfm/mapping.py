@@ -41,7 +41,7 @@ from .common import (
 from .conf import MAPPERS
 from .database import check_database, database_summary, open_database
 from .dense import upstream_params
-from .isolated import ChildCrash, run_isolated
+from .isolated import ChildCrash, verify_isolated
 from .output import LOG_NAME, bar, colmap_output
 
 #: COLMAP's default pixel thresholds: option -> default, per options object
@@ -158,46 +158,43 @@ def verify_database(
   if is_done(marker, VERIFY_STAGE, params, overwrite):
     return marker
   log_file = log_file or db_path.parent / LOG_NAME
-  attempts = [options or {}]
-  if not (options or {}).get("filter_stationary_matches"):
-    # the retry after a crash in COLMAP drops the matches that do not move (the crash's trigger)
-    scale = float((options or {}).get("ransac.max_error", 4.0)) / 4.0
-    stationary = dict(filter_stationary_matches=True, stationary_matches_max_error=4.0 * scale)
-    attempts.append({**(options or {}), **stationary})
-  for tried, attempt in enumerate(attempts, 1):
+
+  def clear():
     db = open_database(db_path)
     try:
       db.clear_two_view_geometries()
     finally:
       db.close()
-    crashed = None
-    with colmap_output(log_file, verbose, "geometric verification") as term:
-      pbar = bar(progress, total=1, desc="geometric verification", file=term)
-      try:
-        run_isolated(
-          "ddl_jax.sfm.mapping:_verify_worker",
-          dict(db_path=str(db_path), seed=seed, num_threads=num_threads, options=attempt),
-        )
-      except ChildCrash as e:
-        crashed = e.signal_name
-      finally:
-        pbar.update(1)
-        pbar.close()
-    if crashed is None:
-      break
-    if tried == len(attempts):
-      raise SequenceError(
-        f"{db_path}: COLMAP's geometric verification crashed ({crashed}), also without the"
-        " stationary matches; the frames may barely move (take frames further apart)"
+
+  clear()
+  with colmap_output(log_file, verbose, "geometric verification") as term:
+    pbar = bar(progress, total=1, desc="geometric verification", file=term)
+    try:
+      crashed = verify_isolated(
+        "ddl_jax.sfm.mapping:_verify_worker",
+        dict(db_path=str(db_path), seed=seed, num_threads=num_threads),
+        options,
+        clear,
       )
+      pbar.update(1)
+    except ChildCrash as e:
+      crashed = e
+    finally:
+      pbar.close()
+  if isinstance(crashed, ChildCrash):
+    raise SequenceError(
+      f"{db_path}: COLMAP's geometric verification crashed ({crashed.signal_name}), also"
+      " without the stationary matches; the frames may barely move (take frames further apart)"
+    )
+  if crashed:
     logger.warning(
-      "%s: COLMAP's geometric verification crashed (%s); retrying without stationary matches",
+      "%s: COLMAP's geometric verification crashed (%s); verified without stationary matches",
       db_path,
       crashed,
     )
   summary = database_summary(db_path)
   stats = {k: summary[k] for k in ("verified_pairs", "inlier_matches", "matched_pairs")}
-  stats["stationary_filtered"] = tried > 1
+  stats["stationary_filtered"] = bool(crashed)
   marker.write_text(str(stats) + "\n")
   write_stamp(marker, VERIFY_STAGE, params, **stats)
   logger.info("verification: %s", stats)

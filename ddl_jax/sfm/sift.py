@@ -28,7 +28,9 @@ from .common import (
   write_stamp,
 )
 from .conf import ColmapSiftConf, MatchConf
+from .database import open_database
 from .dense import _open_partial, _write_pair, upstream_params
+from .isolated import ChildCrash, verify_isolated
 from .keypoints import DOG_PARAMS, cv_keypoints, opencv_sift, to_gray
 from .output import LOG_NAME, bar, colmap_output
 from .pairs import read_pairs
@@ -173,6 +175,37 @@ def _camera_reader_options(camera, mask_path: Path | None):
   return opts
 
 
+def _match_worker(
+  db_path: str, matcher: str, window: int, seed: int, num_threads: int, options: dict
+) -> None:
+  """COLMAP's SIFT matching and verification of db_path (`colmap_sift_database`'s child)."""
+  import pycolmap
+
+  from .mapping import two_view_options
+
+  pycolmap.set_random_seed(seed)
+  match = pycolmap.FeatureMatchingOptions()
+  match.num_threads = num_threads
+  match.use_gpu = False
+  tvg = two_view_options(seed, num_threads, options)
+  if matcher == "sequential":
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = window
+    pairing.quadratic_overlap = False
+    pairing.num_threads = num_threads
+    pycolmap.match_sequential(
+      db_path,
+      matching_options=match,
+      pairing_options=pairing,
+      verification_options=tvg,
+      device=pycolmap.Device.cpu,
+    )
+  else:
+    pycolmap.match_exhaustive(
+      db_path, matching_options=match, verification_options=tvg, device=pycolmap.Device.cpu
+    )
+
+
 def colmap_sift_database(
   seq_dir,
   db_path,
@@ -201,7 +234,7 @@ def colmap_sift_database(
   """
   import pycolmap
 
-  from .mapping import _set_fields, two_view_options
+  from .mapping import _set_fields
 
   conf = conf or ColmapSiftConf()
   matcher, preset, extraction = conf.matcher, conf.preset, conf.extraction
@@ -237,11 +270,16 @@ def colmap_sift_database(
     extract.sift.peak_threshold = DOG_PARAMS["contrast_threshold"]
     extract.sift.edge_threshold = DOG_PARAMS["edge_threshold"]
   _set_fields(extract, extraction, "FeatureExtractionOptions")
-  match = pycolmap.FeatureMatchingOptions()
-  match.num_threads = num_threads
-  match.use_gpu = False
-  tvg = two_view_options(seed, num_threads, verification)
   log_file = log_file or db_path.parent / LOG_NAME
+
+  def clear():
+    db = open_database(tmp)
+    try:
+      db.clear_two_view_geometries()
+      db.clear_matches()
+    finally:
+      db.close()
+
   with colmap_output(log_file, verbose, "COLMAP SIFT") as term:
     pbar = bar(progress, total=2, desc="COLMAP SIFT (extract, match+verify)", file=term)
     pycolmap.extract_features(
@@ -254,25 +292,25 @@ def colmap_sift_database(
       device=pycolmap.Device.cpu,
     )
     pbar.update(1)
-    if matcher == "sequential":
-      pairing = pycolmap.SequentialPairingOptions()
-      pairing.overlap = window
-      pairing.quadratic_overlap = False
-      pairing.num_threads = num_threads
-      pycolmap.match_sequential(
-        tmp,
-        matching_options=match,
-        pairing_options=pairing,
-        verification_options=tvg,
-        device=pycolmap.Device.cpu,
-      )
-    else:
-      pycolmap.match_exhaustive(
-        tmp, matching_options=match, verification_options=tvg, device=pycolmap.Device.cpu
-      )
-    pbar.update(1)
-    pbar.close()
+    job = dict(db_path=str(tmp), matcher=matcher, window=window, seed=seed, num_threads=num_threads)
+    try:
+      crashed = verify_isolated("ddl_jax.sfm.sift:_match_worker", job, verification, clear)
+      pbar.update(1)
+    except ChildCrash as e:
+      crashed = e
+    finally:
+      pbar.close()
+  if isinstance(crashed, ChildCrash):
+    tmp.unlink(missing_ok=True)
+    raise SequenceError(
+      f"{seq}: COLMAP's SIFT matching crashed ({crashed.signal_name}), also without the"
+      " stationary matches; the frames may barely move"
+    )
+  if crashed:
+    logger.warning(
+      "%s: COLMAP SIFT crashed (%s); verified without stationary matches", seq, crashed
+    )
   tmp.rename(db_path)
-  write_stamp(db_path, COLMAP_STAGE, params)
+  write_stamp(db_path, COLMAP_STAGE, params, stationary_filtered=bool(crashed))
   logger.info("COLMAP SIFT database %s", db_path)
   return db_path
