@@ -24,8 +24,10 @@ import numpy as np
 from ddl_jax import sequences
 from ddl_jax.errors import SequenceError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: frames scaled and centre-cropped to the size (1: stretched)
 STAMP = "frames.json"
+#: the most of the input's width or height `default_size` may crop off
+MAX_CROP = 0.15
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,10 +35,10 @@ class FrameConf:
   """What `extract_frames` takes from the input.
 
   every: keep every `every`-th frame. max_frames: at most that many frames (0: all).
-  size: `(H, W)` of the written frames, or None for the input's size rounded down to
-  `stride`. mask: "auto" (find a dark border around a field of view; none when there is
-  none), "none", or the path of a mask image (255 inside, 0 outside; resized like the
-  frames). stride: the written size is a multiple of it (the network's stride).
+  size: `(H, W)` of the written frames (scaled by one factor and centre-cropped to it,
+  `fit_frame`), or None for the input's size rounded down to `stride`. mask: "auto" (find a
+  dark border around a field of view; none when there is none), "none", or the path of a
+  mask image (255 inside, 0 outside; scaled and cropped like the frames). stride: the written size is a multiple of it (the network's stride).
   """
 
   every: int = 1
@@ -138,13 +140,45 @@ def frame_count(path, every: int = 1, max_frames: int = 0) -> int | None:
 
 
 def default_size(shape: tuple[int, int], stride: int, area: int | None = None) -> tuple[int, int]:
-  """The frames' `(H, W)`: the input's aspect ratio, at most `area` pixels, multiples of `stride`.
+  """The frames' `(H, W)`: multiples of `stride`, at most `area` pixels, close to the input's
+  aspect ratio (`fit_frame` crops the rest, so pixels stay square).
 
-  `area` None keeps the input's size (rounded down to the stride). Never enlarges.
+  Of the sizes within `area` whose crop keeps at least `1 - MAX_CROP` of the input's width or
+  height, the largest (ties: the least cropped); none such (an extreme aspect ratio): the
+  least cropped. `area` None: the input's size rounded down to `stride`. Never enlarges.
   """
   h, w = shape
-  s = 1.0 if area is None else min(1.0, float(np.sqrt(area / float(h * w))))
-  return (max(stride, int(h * s) // stride * stride), max(stride, int(w * s) // stride * stride))
+  if area is None:
+    return (max(stride, h // stride * stride), max(stride, w // stride * stride))
+  sizes = [
+    (hh, ww)
+    for hh in range(stride, max(stride, h // stride * stride) + 1, stride)
+    for ww in range(stride, max(stride, w // stride * stride) + 1, stride)
+    if hh * ww <= area
+  ] or [(stride, stride)]
+
+  def crop(size):
+    return 1.0 - min(size[1] / size[0] / (w / h), (w / h) / (size[1] / size[0]))
+
+  fitting = [s for s in sizes if crop(s) <= MAX_CROP]
+  if fitting:
+    return max(fitting, key=lambda s: (s[0] * s[1], -crop(s)))
+  return min(sizes, key=lambda s: (crop(s), -s[0] * s[1]))
+
+
+def fit_frame(img: np.ndarray, size: tuple[int, int], nearest: bool = False) -> np.ndarray:
+  """`img` `(h, w, ...)` scaled by one factor to cover `size` `(H, W)`, then centre-cropped to it
+  (the aspect ratio and square pixels kept; what does not fit is cut off equally each side)."""
+  h, w = img.shape[:2]
+  H, W = size
+  if (h, w) == (H, W):
+    return img
+  s = max(H / h, W / w)
+  hh, ww = max(H, int(round(h * s))), max(W, int(round(w * s)))
+  interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+  img = cv2.resize(img, (ww, hh), interpolation=interp)
+  y0, x0 = (hh - H) // 2, (ww - W) // 2
+  return img[y0 : y0 + H, x0 : x0 + W]
 
 
 def auto_mask(frames: list[np.ndarray], min_share: float = 0.2) -> np.ndarray | None:
@@ -177,7 +211,7 @@ def _read_mask(path: Path, size: tuple[int, int]) -> np.ndarray:
   m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
   if m is None:
     raise SequenceError(f"cannot read mask {path} (missing or corrupt image)")
-  m = cv2.resize(m, (size[1], size[0]), interpolation=cv2.INTER_NEAREST)
+  m = fit_frame(m, tuple(size), nearest=True)  # as the frames (a mask of their size or aspect)
   return np.where(m > 127, 255, 0).astype(np.uint8)
 
 
@@ -229,8 +263,7 @@ def extract_frames(input_path, out_dir, conf: FrameConf = FrameConf(), progress=
           f"{src}: frame {k} is {img.shape[1]}x{img.shape[0]}, the first frame "
           f"{first_shape[1]}x{first_shape[0]}; all frames must have one size"
         )
-      if img.shape[:2] != tuple(size):
-        img = cv2.resize(img, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+      img = fit_frame(img, tuple(size))
       cv2.imwrite(str(tmp / "images" / f"{k:08d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
       if len(kept) < 64 or k % max(1, k // 64) == 0:
         kept.append(img)

@@ -45,11 +45,12 @@ def test_video_frames_every_max_and_mask(synth_seq, tmp_path):
   assert names == ["00000000.png", "00000001.png", "00000002.png"]  # frames 0, 2, 4
   img = cv2.imread(str(out / "images" / names[1]))
   assert img.shape == (64, 96, 3)
-  # the written frame is the resized 3rd video frame (MJPG is lossy: compare loosely)
-  ref = cv2.resize(frames[2], (96, 64), interpolation=cv2.INTER_AREA)
+  # the written frame is the 3rd video frame (96x128) scaled by 0.75 to 72x96 and cut to its
+  # middle 64 rows (MJPG is lossy: compare loosely)
+  ref = cv2.resize(frames[2], (96, 72), interpolation=cv2.INTER_AREA)[4:68]
   assert np.mean(np.abs(cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(float) - ref)) < 6
   # auto mask: the synthetic endoscope's circular field of view, found from the dark border
-  truth = cv2.resize(cv2.imread(str(synth_seq / "mask.png"), 0), (96, 64)) > 127
+  truth = cv2.resize(cv2.imread(str(synth_seq / "mask.png"), 0), (96, 72))[4:68] > 127
   mask = cv2.imread(str(out / "mask.png"), 0) > 127
   iou = np.sum(mask & truth) / np.sum(mask | truth)
   assert iou > 0.9, iou
@@ -131,3 +132,43 @@ def test_errors_name_the_input(tmp_path):
     video.parse_size("128by160")
   assert not (tmp_path / "o").exists()  # nothing half-written
   assert not [p for p in tmp_path.iterdir() if p.name.startswith(".o.tmp")]
+
+
+@pytest.mark.parametrize(
+  "shape, want",
+  [
+    ((480, 640), (128, 160)),  # 4:3, cropped 6 % of the width (was stretched to 96x160)
+    ((1080, 1920), (96, 192)),  # 16:9, 11 % of the height cropped
+    ((128, 160), (128, 160)),  # the model's own size
+    ((256, 320), (128, 160)),
+    ((400, 600), (96, 160)),  # 3:2
+    ((100, 6000), (32, 640)),  # too wide for any size: the least cropped
+    ((100, 2000), (32, 640)),  # extreme, and exact
+  ],
+)
+def test_default_size_keeps_the_aspect_ratio_within_the_area(shape, want):
+  size = video.default_size(shape, 32, 128 * 160)
+  assert size == want
+  h, w = shape
+  assert size[0] * size[1] <= 128 * 160 and size[0] % 32 == 0 and size[1] % 32 == 0
+  if w / h < 20:  # else no size fits
+    assert abs(np.log(size[1] / size[0] / (w / h))) <= -np.log(1 - video.MAX_CROP)
+  assert video.default_size(shape, 32) == (h // 32 * 32, w // 32 * 32)
+
+
+def test_fit_frame_scales_by_one_factor_and_crops_the_middle():
+  ys, xs = np.mgrid[0:480, 0:640]
+  img = np.stack([xs % 256, ys % 256, (xs // 256) * 100], -1).astype(np.uint8)
+  img[200:280, 300:340] = 255  # a bright block around the centre
+  out = video.fit_frame(img, (128, 160))
+  assert out.shape == (128, 160, 3)
+  # scale 128 / 480: the block stays centred and square-pixelled (80x40 px -> about 21x11)
+  block = np.argwhere(np.all(out == 255, axis=-1))
+  (y0, x0), (y1, x1) = block.min(0), block.max(0)
+  assert abs((y0 + y1) / 2 - 63.5) <= 1 and abs((x0 + x1) / 2 - 79.5) <= 1
+  assert abs((y1 - y0 + 1) / (x1 - x0 + 1) - 2.0) < 0.25
+  m = np.zeros((480, 640), np.uint8)
+  m[:, 320:] = 255
+  fitted = video.fit_frame(m, (128, 160), nearest=True)
+  assert set(np.unique(fitted)) <= {0, 255} and np.all(fitted[:, 81:] == 255)
+  assert np.all(fitted[:, :79] == 0)
