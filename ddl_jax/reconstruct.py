@@ -205,8 +205,9 @@ def main(argv=None) -> int:
   p.add_argument(
     "--size",
     default=None,
-    help="HxW of the frames (default: the model's training resolution with the input's aspect "
-    "ratio, or the input size; multiples of the network stride)",
+    help="HxW of the frames, multiples of the network stride; frames are scaled and "
+    "centre-cropped to it (default: near the model's training area and the input's aspect "
+    "ratio, or the input size)",
   )
   p.add_argument("--mask", default="auto", help="auto (find a dark border), none, or a mask image")
   p.add_argument(
