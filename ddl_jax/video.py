@@ -1,4 +1,4 @@
-"""Frames from a video file or a folder of images, resized, with a field-of-view mask.
+"""Frames from a video file or a folder of images, scaled and cropped, with a field-of-view mask.
 
 `extract_frames(INPUT, OUT_DIR, FrameConf(...))` writes a sequence folder (docs/CONVENTIONS.md):
 `OUT_DIR/images/00000000.png ...` and, when there is one, `OUT_DIR/mask.png`. INPUT is anything
