@@ -1,4 +1,4 @@
-"""Targets for `ddl_jax.sfm.isolated` tests, imported by the child process (tests/ on PYTHONPATH)."""
+"""Targets for `ddl_jax.colmap_child` tests, imported by the child process (tests/ on PYTHONPATH)."""
 
 import json
 import os

@@ -15,7 +15,7 @@ import pycolmap
 import pytest
 from sfm_toy import numpy_dense_match, oracle_describe_fn, world_points, write_toy_sequence
 
-from ddl_jax import describers, sfm
+from ddl_jax import colmap_child, describers, sfm
 from ddl_jax.errors import ConfigError, SequenceError
 from ddl_jax.sequences import list_images, load_ground_truth, load_image, load_mask
 from ddl_jax.sfm import DatabaseConf, KeypointConf, MappingConf, MatchConf, PairConf, SfMConf
@@ -743,7 +743,7 @@ def test_pixel_thresholds_scale_colmaps_defaults():
     sfm.mapping.pixel_thresholds((128, 160), -1)
   # every override names a real option
   sfm.mapping.mapper_options(overrides=mapping)
-  sfm.mapping.two_view_options(overrides=ver)
+  colmap_child.two_view_options(overrides=ver)
 
 
 def test_bidirectional_pairs_merge_into_one_database_pair(toy_seq, tmp_path):

@@ -27,6 +27,7 @@ import json
 import math
 from pathlib import Path
 
+from ddl_jax.colmap_child import ChildCrash, set_fields, verify_isolated
 from ddl_jax.errors import SequenceError
 from ddl_jax.sequences import read_sparse_model
 
@@ -41,7 +42,6 @@ from .common import (
 from .conf import MAPPERS
 from .database import check_database, database_summary, open_database
 from .dense import upstream_params
-from .isolated import ChildCrash, verify_isolated
 from .output import LOG_NAME, bar, colmap_output
 
 #: COLMAP's default pixel thresholds: option -> default, per options object
@@ -66,19 +66,6 @@ REFERENCE_SIZE = 640
 
 VERIFY_STAGE = "verification"
 MAP_STAGE = "mapping"
-
-
-def _set_fields(obj, overrides: dict | None, what: str):
-  """Apply {'a': v, 'ransac.max_error': v} style overrides to a pycolmap options object."""
-  for key, value in (overrides or {}).items():
-    target = obj
-    parts = key.split(".")
-    for p in parts[:-1]:
-      target = getattr(target, p)
-    if not hasattr(target, parts[-1]):
-      raise ValueError(f"{what} has no option {key!r}")
-    setattr(target, parts[-1], value)
-  return obj
 
 
 def _check_mapper(mapper: str) -> None:
@@ -107,30 +94,6 @@ def pixel_thresholds(
   return tuple({k: v * scale for k, v in COLMAP_PIXEL_THRESHOLDS[g].items()} for g in groups)
 
 
-def two_view_options(seed: int = 0, num_threads: int = 2, overrides: dict | None = None):
-  """pycolmap.TwoViewGeometryOptions with a seeded RANSAC (+ dotted-name overrides)."""
-  import pycolmap
-
-  opts = pycolmap.TwoViewGeometryOptions()
-  opts.ransac.random_seed = seed
-  opts.ransac.num_threads = 1
-  return _set_fields(opts, overrides, "TwoViewGeometryOptions")
-
-
-def _verify_worker(db_path: str, seed: int, num_threads: int, options: dict) -> None:
-  """Geometric verification of db_path in place (`verify_database` runs it in a child)."""
-  import pycolmap
-
-  pycolmap.set_random_seed(seed)
-  vopts = pycolmap.GeometricVerifierOptions()
-  vopts.num_threads = num_threads
-  pycolmap.geometric_verification(
-    db_path,
-    verifier_options=vopts,
-    two_view_geometry_options=two_view_options(seed, num_threads, options),
-  )
-
-
 def verify_database(
   db_path,
   seed: int = 0,
@@ -146,7 +109,7 @@ def verify_database(
   Writes db_path.verified as the done-marker (with its stamp). Existing two-view
   geometries are cleared first. SequenceError naming the file if the database is corrupt.
   COLMAP's output goes to `log_file` (default: colmap.log next to the database) unless
-  `verbose`. COLMAP runs in a child process (`isolated`); if it crashes, verification is
+  `verbose`. COLMAP runs in a child process (`ddl_jax.colmap_child`); if it crashes, verification is
   retried without the stationary matches (TwoViewGeometryOptions.filter_stationary_matches,
   threshold: the RANSAC error), and a second crash is a SequenceError. The marker's stats
   say which ran (`stationary_filtered`).
@@ -171,7 +134,7 @@ def verify_database(
     pbar = bar(progress, total=1, desc="geometric verification", file=term)
     try:
       crashed = verify_isolated(
-        "ddl_jax.sfm.mapping:_verify_worker",
+        "ddl_jax.colmap_child:verify_worker",
         dict(db_path=str(db_path), seed=seed, num_threads=num_threads),
         options,
         clear,
@@ -222,7 +185,7 @@ def mapper_options(
     opts.ba_refine_extra_params = False
     opts.mapper.abs_pose_refine_focal_length = False
     opts.mapper.abs_pose_refine_extra_params = False
-  return _set_fields(opts, overrides, "IncrementalPipelineOptions")
+  return set_fields(opts, overrides, "IncrementalPipelineOptions")
 
 
 def global_mapper_options(
@@ -249,7 +212,7 @@ def global_mapper_options(
     m.bundle_adjustment.refine_focal_length = False
     m.bundle_adjustment.refine_principal_point = False
     m.bundle_adjustment.refine_extra_params = False
-  return _set_fields(opts, overrides, "GlobalPipelineOptions")
+  return set_fields(opts, overrides, "GlobalPipelineOptions")
 
 
 def largest_model(models: dict):

@@ -18,6 +18,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from ddl_jax.colmap_child import ChildCrash, set_fields, verify_isolated
 from ddl_jax.errors import SequenceError
 from ddl_jax.sequences import list_images, load_image
 
@@ -30,7 +31,6 @@ from .common import (
 from .conf import ColmapSiftConf, MatchConf
 from .database import open_database
 from .dense import _open_partial, _write_pair, upstream_params
-from .isolated import ChildCrash, verify_isolated
 from .keypoints import DOG_PARAMS, cv_keypoints, opencv_sift, to_gray
 from .output import LOG_NAME, bar, colmap_output
 from .pairs import read_pairs
@@ -175,37 +175,6 @@ def _camera_reader_options(camera, mask_path: Path | None):
   return opts
 
 
-def _match_worker(
-  db_path: str, matcher: str, window: int, seed: int, num_threads: int, options: dict
-) -> None:
-  """COLMAP's SIFT matching and verification of db_path (`colmap_sift_database`'s child)."""
-  import pycolmap
-
-  from .mapping import two_view_options
-
-  pycolmap.set_random_seed(seed)
-  match = pycolmap.FeatureMatchingOptions()
-  match.num_threads = num_threads
-  match.use_gpu = False
-  tvg = two_view_options(seed, num_threads, options)
-  if matcher == "sequential":
-    pairing = pycolmap.SequentialPairingOptions()
-    pairing.overlap = window
-    pairing.quadratic_overlap = False
-    pairing.num_threads = num_threads
-    pycolmap.match_sequential(
-      db_path,
-      matching_options=match,
-      pairing_options=pairing,
-      verification_options=tvg,
-      device=pycolmap.Device.cpu,
-    )
-  else:
-    pycolmap.match_exhaustive(
-      db_path, matching_options=match, verification_options=tvg, device=pycolmap.Device.cpu
-    )
-
-
 def colmap_sift_database(
   seq_dir,
   db_path,
@@ -233,8 +202,6 @@ def colmap_sift_database(
   `verbose`. Skips when done; returns db_path.
   """
   import pycolmap
-
-  from .mapping import _set_fields
 
   conf = conf or ColmapSiftConf()
   matcher, preset, extraction = conf.matcher, conf.preset, conf.extraction
@@ -269,7 +236,7 @@ def colmap_sift_database(
     extract.sift.octave_resolution = DOG_PARAMS["n_octave_layers"]
     extract.sift.peak_threshold = DOG_PARAMS["contrast_threshold"]
     extract.sift.edge_threshold = DOG_PARAMS["edge_threshold"]
-  _set_fields(extract, extraction, "FeatureExtractionOptions")
+  set_fields(extract, extraction, "FeatureExtractionOptions")
   log_file = log_file or db_path.parent / LOG_NAME
 
   def clear():
@@ -294,7 +261,7 @@ def colmap_sift_database(
     pbar.update(1)
     job = dict(db_path=str(tmp), matcher=matcher, window=window, seed=seed, num_threads=num_threads)
     try:
-      crashed = verify_isolated("ddl_jax.sfm.sift:_match_worker", job, verification, clear)
+      crashed = verify_isolated("ddl_jax.colmap_child:sift_match_worker", job, verification, clear)
       pbar.update(1)
     except ChildCrash as e:
       crashed = e

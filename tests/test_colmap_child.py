@@ -1,4 +1,4 @@
-"""COLMAP in a child process (`ddl_jax.sfm.isolated`): crashes become errors, results stay the same."""
+"""COLMAP in a child process (`ddl_jax.colmap_child`): crashes become errors, results stay the same."""
 
 import json
 import os
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from ddl_jax import sfm
+from ddl_jax.colmap_child import ChildCrash, run_isolated, verify_isolated, without_stationary
 from ddl_jax.sfm.common import default_camera, stamp_path
 from ddl_jax.sfm.database import _write_colmap_db, database_summary
-from ddl_jax.sfm.isolated import ChildCrash, run_isolated, verify_isolated, without_stationary
 
 DATA = Path(__file__).parent / "data"
 

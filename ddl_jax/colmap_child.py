@@ -4,7 +4,10 @@ Some of COLMAP's native solvers crash (segmentation fault) on degenerate input: 
 two-view geometry of frames that barely move (a static camera, frozen frames) can kill the
 process inside PoseLib's shared-focal relative-pose solver. `run_isolated` runs one
 function in a fresh Python process, which inherits the descriptors 1 and 2 (so
-`output.colmap_output` still sends its output to the log), and reports how it ended.
+`ddl_jax.sfm.output.colmap_output` still sends its output to the log), and reports how it
+ended. The workers the SfM stages run that way (`verify_worker`, `sift_match_worker`) and
+the option builders they share with the stages live here too, so a child imports only this
+module and pycolmap.
 """
 
 from __future__ import annotations
@@ -89,3 +92,69 @@ def verify_isolated(target: str, kwargs: dict, options: dict | None, reset) -> s
   reset()
   run_isolated(target, {**kwargs, "options": without_stationary(options)})
   return first
+
+
+def set_fields(obj, overrides: dict | None, what: str):
+  """Apply {'a': v, 'ransac.max_error': v} style overrides to a pycolmap options object."""
+  for key, value in (overrides or {}).items():
+    target = obj
+    parts = key.split(".")
+    for p in parts[:-1]:
+      target = getattr(target, p)
+    if not hasattr(target, parts[-1]):
+      raise ValueError(f"{what} has no option {key!r}")
+    setattr(target, parts[-1], value)
+  return obj
+
+
+def two_view_options(seed: int = 0, num_threads: int = 2, overrides: dict | None = None):
+  """pycolmap.TwoViewGeometryOptions with a seeded RANSAC (+ dotted-name overrides)."""
+  import pycolmap
+
+  opts = pycolmap.TwoViewGeometryOptions()
+  opts.ransac.random_seed = seed
+  opts.ransac.num_threads = 1
+  return set_fields(opts, overrides, "TwoViewGeometryOptions")
+
+
+def verify_worker(db_path: str, seed: int, num_threads: int, options: dict) -> None:
+  """Geometric verification of db_path in place (`ddl_jax.sfm.verify_database`'s child)."""
+  import pycolmap
+
+  pycolmap.set_random_seed(seed)
+  vopts = pycolmap.GeometricVerifierOptions()
+  vopts.num_threads = num_threads
+  pycolmap.geometric_verification(
+    db_path,
+    verifier_options=vopts,
+    two_view_geometry_options=two_view_options(seed, num_threads, options),
+  )
+
+
+def sift_match_worker(
+  db_path: str, matcher: str, window: int, seed: int, num_threads: int, options: dict
+) -> None:
+  """COLMAP's SIFT matching and verification of db_path (`colmap_sift_database`'s child)."""
+  import pycolmap
+
+  pycolmap.set_random_seed(seed)
+  match = pycolmap.FeatureMatchingOptions()
+  match.num_threads = num_threads
+  match.use_gpu = False
+  tvg = two_view_options(seed, num_threads, options)
+  if matcher == "sequential":
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = window
+    pairing.quadratic_overlap = False
+    pairing.num_threads = num_threads
+    pycolmap.match_sequential(
+      db_path,
+      matching_options=match,
+      pairing_options=pairing,
+      verification_options=tvg,
+      device=pycolmap.Device.cpu,
+    )
+  else:
+    pycolmap.match_exhaustive(
+      db_path, matching_options=match, verification_options=tvg, device=pycolmap.Device.cpu
+    )
