@@ -130,25 +130,24 @@ def verify_database(
       db.close()
 
   clear()
-  with colmap_output(log_file, verbose, "geometric verification") as term:
-    pbar = bar(progress, total=1, desc="geometric verification", file=term)
-    try:
-      crashed = verify_isolated(
-        "ddl_jax.colmap_child:verify_worker",
-        dict(db_path=str(db_path), seed=seed, num_threads=num_threads),
-        options,
-        clear,
-      )
-      pbar.update(1)
-    except ChildCrash as e:
-      crashed = e
-    finally:
-      pbar.close()
-  if isinstance(crashed, ChildCrash):
+  try:
+    with colmap_output(log_file, verbose, "geometric verification") as term:
+      pbar = bar(progress, total=1, desc="geometric verification", file=term)
+      try:
+        crashed = verify_isolated(
+          "ddl_jax.colmap_child:verify_worker",
+          dict(db_path=str(db_path), seed=seed, num_threads=num_threads),
+          options,
+          clear,
+        )
+        pbar.update(1)
+      finally:
+        pbar.close()
+  except ChildCrash as e:
     raise SequenceError(
-      f"{db_path}: COLMAP's geometric verification crashed ({crashed.signal_name}), also"
-      " without the stationary matches; the frames may barely move (take frames further apart)"
-    )
+      f"{db_path}: COLMAP's geometric verification crashed ({e.signal_name}), also without the"
+      " stationary matches; the frames may barely move (take frames further apart)"
+    ) from None
   if crashed:
     logger.warning(
       "%s: COLMAP's geometric verification crashed (%s); verified without stationary matches",

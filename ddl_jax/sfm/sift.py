@@ -247,32 +247,35 @@ def colmap_sift_database(
     finally:
       db.close()
 
-  with colmap_output(log_file, verbose, "COLMAP SIFT") as term:
-    pbar = bar(progress, total=2, desc="COLMAP SIFT (extract, match+verify)", file=term)
-    pycolmap.extract_features(
-      tmp,
-      seq / "images",
-      image_names=names,
-      camera_mode=pycolmap.CameraMode.SINGLE,
-      reader_options=_camera_reader_options(camera, seq / "mask.png"),
-      extraction_options=extract,
-      device=pycolmap.Device.cpu,
-    )
-    pbar.update(1)
-    job = dict(db_path=str(tmp), matcher=matcher, window=window, seed=seed, num_threads=num_threads)
-    try:
-      crashed = verify_isolated("ddl_jax.colmap_child:sift_match_worker", job, verification, clear)
-      pbar.update(1)
-    except ChildCrash as e:
-      crashed = e
-    finally:
-      pbar.close()
-  if isinstance(crashed, ChildCrash):
+  try:
+    with colmap_output(log_file, verbose, "COLMAP SIFT") as term:
+      pbar = bar(progress, total=2, desc="COLMAP SIFT (extract, match+verify)", file=term)
+      try:
+        pycolmap.extract_features(
+          tmp,
+          seq / "images",
+          image_names=names,
+          camera_mode=pycolmap.CameraMode.SINGLE,
+          reader_options=_camera_reader_options(camera, seq / "mask.png"),
+          extraction_options=extract,
+          device=pycolmap.Device.cpu,
+        )
+        pbar.update(1)
+        job = dict(
+          db_path=str(tmp), matcher=matcher, window=window, seed=seed, num_threads=num_threads
+        )
+        crashed = verify_isolated(
+          "ddl_jax.colmap_child:sift_match_worker", job, verification, clear
+        )
+        pbar.update(1)
+      finally:
+        pbar.close()
+  except ChildCrash as e:
     tmp.unlink(missing_ok=True)
     raise SequenceError(
-      f"{seq}: COLMAP's SIFT matching crashed ({crashed.signal_name}), also without the"
-      " stationary matches; the frames may barely move"
-    )
+      f"{seq}: COLMAP's SIFT matching crashed ({e.signal_name}), also without the stationary"
+      " matches; the frames may barely move"
+    ) from None
   if crashed:
     logger.warning(
       "%s: COLMAP SIFT crashed (%s); verified without stationary matches", seq, crashed
