@@ -7,10 +7,14 @@ with the same options, `matching.matcher` 'exhaustive' (`dense_match`) and 'fast
 matching stage, registered views, points, track length, mean rotation error (deg); per
 sequence: the share of stored matches that are identical (same source pixel, same target)
 between the two runs. Options: `--conf paper` (the paper's protocol: DoG keypoints, pairs
-up to 30 frames apart) or `video` (the demo's settings).
+up to 30 frames apart) or `video` (the demo's settings); `--falloff F` adds a third run, the
+fast matcher with `matching.window_falloff` F (each frame's pairs end where its matches fall
+below F of its nearest pair's), which matches fewer pairs.
 
   python benchmarks/sfm_fast.py --seeds 6000,6001,6002,6003 --frames 12 --size 128x160 \\
       --conf paper --out benchmarks/results/sfm_fast.json
+  python benchmarks/sfm_fast.py --seeds 6000 --frames 20 --size 256x320 --conf paper \
+      --falloff 0.6 --out benchmarks/results/sfm_fast_256.json
   python benchmarks/sfm_fast.py --quick --out /tmp/f.json      # smoke run, tiny network
 """
 
@@ -69,9 +73,12 @@ def main(argv=None):
   p.add_argument("--frames", type=int, default=12)
   p.add_argument("--size", default="128x160", help="HxW")
   p.add_argument("--conf", default="paper", choices=("paper", "video"))
+  p.add_argument("--falloff", type=float, default=0.0, help="also the fast matcher with it")
   p.add_argument("--quick", "--tiny", dest="quick", action="store_true", help="smoke run")
   p.add_argument("--out", default=None)
   a = p.parse_args(argv)
+  if not 0 <= a.falloff < 1:
+    p.error(f"--falloff: in [0, 1), got {a.falloff}")
   seeds = [int(s) for s in a.seeds.split(",") if s]
   bad = [s for s in seeds if s not in DEV_SEEDS]
   if bad:
@@ -95,24 +102,27 @@ def main(argv=None):
     for seed in seeds:
       seq = Path(tmp) / f"seq{seed}"
       generate_sequence(seq, seed=seed, frames=a.frames, height=h, width=w)
-      runs = {}
-      for matcher in MATCHERS:
-        conf = base.replace(matching=dict(matcher=matcher))
-        out = Path(tmp) / f"sfm{seed}_{matcher}"
-        row = dict(seed=seed, matcher=matcher, **_run(seq, out, conf, describe_fn))
-        runs[matcher] = _matches(out / "dense_matches.h5")
+      runs, first = {}, len(rows)
+      variants = [(m, None) for m in MATCHERS] + ([("fast", a.falloff)] if a.falloff else [])
+      for matcher, falloff in variants:  # falloff None: the conf's own
+        name = matcher if falloff is None else f"{matcher}, falloff {falloff:g}"
+        extra = {} if falloff is None else dict(window_falloff=falloff)
+        conf = base.replace(matching=dict(matcher=matcher, **extra))
+        out = Path(tmp) / f"sfm{seed}_{len(runs)}"
+        row = dict(seed=seed, matcher=name, **_run(seq, out, conf, describe_fn))
+        runs[name] = _matches(out / "dense_matches.h5")
         rows.append(row)
-        print(f"[sfm_fast] seed {seed} {matcher:10s} {row}", flush=True)
+        print(f"[sfm_fast] seed {seed} {name:10s} {row}", flush=True)
       same = _identical(runs["exhaustive"], runs["fast"])
-      for r in rows[-2:]:
-        r["identical_matches"] = same
+      for r in rows[first:]:
+        r["identical_matches"] = same if r["matcher"] in MATCHERS else None
   table = C.print_table(
     ["seed", "matcher", "registered", "points", "track length", "rot. err. (deg)", "SfM (s)",
      "matching (s)", "identical matches"],
     [
       [r["seed"], r["matcher"], f"{r['registered']}/{r['total']}", r["points"],
        r["track_length"], r["rotation_error_deg"], r["wall_s"], r["match_s"],
-       f"{r['identical_matches']:.5f}"]
+       "-" if r["identical_matches"] is None else f"{r['identical_matches']:.5f}"]
       for r in rows
     ],
   )  # fmt: skip

@@ -5,9 +5,11 @@ two-view geometry of frames that barely move (a static camera, frozen frames) ca
 process inside PoseLib's shared-focal relative-pose solver. `run_isolated` runs one
 function in a fresh Python process, which inherits the descriptors 1 and 2 (so
 `ddl_jax.sfm.output.colmap_output` still sends its output to the log), and reports how it
-ended. The workers the SfM stages run that way (`verify_worker`, `sift_match_worker`) and
-the option builders they share with the stages live here too, so a child imports only this
-module and pycolmap.
+ended. The workers the SfM stages run that way (`verify_worker`, `sift_match_worker`,
+`map_worker`) and the option builders they share with the stages live here too, so a child
+imports only this module and pycolmap. A worker can report progress to the parent as lines
+on a pipe (`run_isolated`'s `events`): the mapper's progress bar is drawn by the parent, on
+whatever stream the parent's bars use.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 _CHILD = """
 import importlib, json, sys
@@ -44,24 +47,50 @@ class ChildCrash(RuntimeError):
     super().__init__(f"{target} crashed ({self.signal_name})")
 
 
-def run_isolated(target: str, kwargs: dict | None = None) -> None:
+def run_isolated(
+  target: str, kwargs: dict | None = None, events: Callable[[str], None] | None = None
+) -> None:
   """Call `target` ('package.module:function') with `kwargs` (JSON values) in a child process.
 
-  Returns when it returned. Raises `ChildCrash` when a signal ended the child, and
-  RuntimeError with the child's exception ('TypeName: message') when it raised.
+  events: called in this process with each line the child writes to the descriptor it
+  gets as keyword `events_fd` (a pipe; e.g. progress). Returns when the child returned.
+  Raises `ChildCrash` when a signal ended the child, and RuntimeError with the child's
+  exception ('TypeName: message') when it raised.
   """
   fd, err_path = tempfile.mkstemp(prefix="ddl_child_", suffix=".txt")
   os.close(fd)
+  kwargs = dict(kwargs or {})
+  read_fd = write_fd = None
   try:
-    proc = subprocess.run(
-      [sys.executable, "-c", _CHILD, target, json.dumps(kwargs or {}), err_path], check=False
+    if events is not None:
+      read_fd, write_fd = os.pipe()
+      kwargs["events_fd"] = write_fd
+    proc = subprocess.Popen(
+      [sys.executable, "-c", _CHILD, target, json.dumps(kwargs), err_path],
+      pass_fds=() if write_fd is None else (write_fd,),
     )
-    if proc.returncode < 0:
-      raise ChildCrash(target, proc.returncode)
-    if proc.returncode != 0:
-      message = Path(err_path).read_text().strip() or f"exit status {proc.returncode}"
+    if write_fd is not None:
+      os.close(write_fd)  # the child holds the write end: end of file when it ends
+      write_fd = None
+      try:
+        with os.fdopen(read_fd, "r") as lines:
+          read_fd = None
+          for line in lines:
+            events(line.rstrip("\n"))
+      except BaseException:
+        proc.kill()
+        proc.wait()
+        raise
+    returncode = proc.wait()
+    if returncode < 0:
+      raise ChildCrash(target, returncode)
+    if returncode != 0:
+      message = Path(err_path).read_text().strip() or f"exit status {returncode}"
       raise RuntimeError(f"{target}: {message}")
   finally:
+    for f in (read_fd, write_fd):
+      if f is not None:
+        os.close(f)
     Path(err_path).unlink(missing_ok=True)
 
 
@@ -158,3 +187,93 @@ def sift_match_worker(
     pycolmap.match_exhaustive(
       db_path, matching_options=match, verification_options=tvg, device=pycolmap.Device.cpu
     )
+
+
+def mapper_options(
+  seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False, overrides: dict | None = None
+):
+  """pycolmap.IncrementalPipelineOptions: seeded, threads, optional constant intrinsics.
+
+  overrides: dotted names, e.g. {'mapper.init_min_tri_angle': 8.0, 'min_model_size': 3}.
+  """
+  import pycolmap
+
+  opts = pycolmap.IncrementalPipelineOptions()
+  opts.random_seed = seed
+  opts.num_threads = num_threads
+  opts.mapper.random_seed = seed
+  opts.mapper.num_threads = num_threads
+  opts.triangulation.random_seed = seed
+  if fix_intrinsics:
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    opts.mapper.abs_pose_refine_focal_length = False
+    opts.mapper.abs_pose_refine_extra_params = False
+  return set_fields(opts, overrides, "IncrementalPipelineOptions")
+
+
+def global_mapper_options(
+  seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False, overrides: dict | None = None
+):
+  """pycolmap.GlobalPipelineOptions: seeded, threads, CPU solvers, optional constant intrinsics.
+
+  overrides: dotted names, e.g. {'mapper.ba_num_iterations': 5}.
+  """
+  import pycolmap
+
+  opts = pycolmap.GlobalPipelineOptions()
+  opts.random_seed = seed
+  opts.num_threads = num_threads
+  m = opts.mapper
+  m.random_seed = seed
+  m.num_threads = num_threads
+  m.rotation_averaging.random_seed = seed
+  m.global_positioning.random_seed = seed
+  m.retriangulation.random_seed = seed
+  m.global_positioning.use_gpu = False  # CPU solvers: no CUDA needed, as for the incremental mapper
+  m.bundle_adjustment.ceres.use_gpu = False
+  if fix_intrinsics:
+    m.bundle_adjustment.refine_focal_length = False
+    m.bundle_adjustment.refine_principal_point = False
+    m.bundle_adjustment.refine_extra_params = False
+  return set_fields(opts, overrides, "GlobalPipelineOptions")
+
+
+def map_worker(
+  mapper: str,
+  db_path: str,
+  image_dir: str,
+  models_dir: str,
+  seed: int,
+  num_threads: int,
+  fix_intrinsics: bool,
+  options: dict,
+  events_fd: int | None = None,
+) -> None:
+  """One run of COLMAP's mapper ('incremental' or 'global') into models_dir/<k>
+  (`ddl_jax.sfm.run_mapping`'s child). With `events_fd`, the incremental mapper's callbacks
+  write 'initial' (an initial pair) and 'next' (one more image) lines to it."""
+  import pycolmap
+
+  events = None if events_fd is None else os.fdopen(events_fd, "w", buffering=1)
+  pycolmap.set_random_seed(seed)
+  if mapper == "global":
+    opts = global_mapper_options(seed, num_threads, fix_intrinsics, options)
+    models = pycolmap.global_mapping(db_path, image_dir, models_dir, opts)
+  else:
+    opts = mapper_options(seed, num_threads, fix_intrinsics, options)
+    hooks = {}
+    if events is not None:
+      hooks = dict(
+        initial_image_pair_callback=lambda: events.write("initial\n"),
+        next_image_callback=lambda: events.write("next\n"),
+      )
+    models = pycolmap.incremental_mapping(db_path, image_dir, models_dir, opts, **hooks)
+  for k, rec in models.items():  # the models on disk are the result (global: not yet written)
+    path = Path(models_dir) / str(k)
+    if not (path / "points3D.bin").exists():
+      path.mkdir(parents=True, exist_ok=True)
+      rec.write(path)
+  if events is not None:
+    events.close()

@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 import pycolmap
 import pytest
+from crash_helpers import script_mapper
 from sfm_toy import numpy_dense_match, oracle_describe_fn, write_toy_sequence
 
 from ddl_jax import reconstruct, sfm
@@ -236,15 +237,9 @@ def test_refined_keypoints_that_map_too_few_frames_fall_back_to_the_unrefined(
     mapping=dict(retries=0),
   )
   kw = dict(method="dense", conf=conf, match_fn=numpy_dense_match, descriptor_tag="oracle")
-  real, dbs = pycolmap.incremental_mapping, []
-
-  def refined_fails(db, images, out, opts, **k):
-    dbs.append(Path(db).name)
-    return {} if Path(db).name == "database_refined.db" else real(db, images, out, opts, **k)
-
-  monkeypatch.setattr(pycolmap, "incremental_mapping", refined_fails)
+  calls = script_mapper(monkeypatch, tmp_path / "script", fail_db=["database_refined.db"])
   st = sfm.run_sfm(seq, tmp_path, describe_fn=oracle_describe_fn(seq), export=False, **kw)
-  assert dbs == ["database_refined.db", "database.db"]
+  assert [c[2] for c in calls()] == ["database_refined.db", "database.db"]
   unrefined = sfm.mapping.mapping_info(tmp_path / "unrefined")["registered"]
   assert st["refine_fallback"] is True and st["registered"] == unrefined >= 2
   assert (tmp_path / "unrefined" / "sparse").is_dir() and (tmp_path / "sparse").is_dir()

@@ -13,6 +13,7 @@ import h5py
 import numpy as np
 import pycolmap
 import pytest
+from crash_helpers import script_mapper
 from sfm_toy import numpy_dense_match, oracle_describe_fn, world_points, write_toy_sequence
 
 from ddl_jax import colmap_child, describers, sfm
@@ -134,7 +135,7 @@ def test_rerun_skips_finished_stages(oracle_run, toy_seq, monkeypatch):
   def boom(*a, **k):
     raise AssertionError("stage was re-run")
 
-  monkeypatch.setattr(pycolmap, "incremental_mapping", boom)
+  monkeypatch.setattr(sfm.mapping, "MAP_TARGET", "crash_helpers:stage_was_rerun")
   monkeypatch.setattr(pycolmap, "geometric_verification", boom)
   monkeypatch.setattr(kp_mod, "detect_dog", boom)
   st2 = sfm.run_sfm(
@@ -814,8 +815,7 @@ def test_global_mapper_reuses_matches_and_recovers_poses(
   def boom(*a, **k):
     raise AssertionError("stage was re-run")
 
-  for name in ("incremental_mapping", "geometric_verification"):
-    monkeypatch.setattr(pycolmap, name, boom)
+  monkeypatch.setattr(pycolmap, "geometric_verification", boom)
   monkeypatch.setattr(kp_mod, "detect_dog", boom)
   kw = dict(method="dense", descriptor_tag="oracle", describe_fn=boom, match_fn=boom)
   glob = ORACLE_CONF.replace(mapping=dict(mapper="global"))
@@ -849,15 +849,7 @@ def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(
   assert (
     st["mapping_attempts"] == 1 and st["mapping_seed"] == 0
   )  # a model at the first seed: no retry
-  real, seeds = pycolmap.incremental_mapping, []
-
-  def fails_first(n):
-    def mapping(db, images, out, opts, **kw):
-      seeds.append((opts.random_seed, opts.mapper.random_seed))
-      return {} if len(seeds) <= n else real(db, images, out, opts, **kw)
-
-    return mapping
-
+  calls = script_mapper(monkeypatch, tmp_path, fail_first=1)
   kw = dict(
     method="dense",
     describe_fn=oracle_describe_fn(toy_seq),
@@ -870,27 +862,45 @@ def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(
 
   out = tmp_path / "out"
   shutil.copytree(src, out)
-  monkeypatch.setattr(pycolmap, "incremental_mapping", fails_first(1))
   r = sfm.run_sfm(toy_seq, out, conf=conf(3, 2), **kw)
-  assert seeds == [(3, 3), (4, 4)]
+  assert [c[:2] for c in calls(clear=True, fail_first=99)] == [[3, 3], [4, 4]]
   assert r["registered"] == 8 and r["mapping_seed"] == 4 and r["mapping_attempts"] == 2
   info = sfm.mapping.mapping_info(out)
   assert info["seed_used"] == 4 and info["attempts"] == 2 and info["registered"] == 8
+  assert "crashes" not in info
   assert json.loads((out / "stats.json").read_text())["params"]["mapping_retries"] == 2
 
-  seeds.clear()  # never a model: seeds 3, 4, 5, then no model (and no stale sparse/ left behind)
-  monkeypatch.setattr(pycolmap, "incremental_mapping", fails_first(99))
+  # never a model: seeds 3, 4, 5, then no model (and no stale sparse/ left behind)
   r = sfm.run_sfm(
     toy_seq, out, conf=conf(3, 2, mapper_options={"min_model_size": 3}), overwrite=False, **kw
   )
-  assert [s for s, _ in seeds] == [3, 4, 5]
+  assert [c[0] for c in calls(clear=True)] == [3, 4, 5]
   assert r["registered"] == 0 and r["mapping_attempts"] == 3 and not (out / "sparse").exists()
 
-  seeds.clear()  # retries=0: one run, as COLMAP alone
-  sfm.run_sfm(toy_seq, out, conf=conf(3, 0), **kw)
-  assert [s for s, _ in seeds] == [3]
+  sfm.run_sfm(toy_seq, out, conf=conf(3, 0), **kw)  # retries=0: one run, as COLMAP alone
+  assert [c[0] for c in calls()] == [3]
   with pytest.raises(ValueError, match="retries"):
     sfm.run_mapping(out / "database.db", toy_seq / "images", out, retries=-1)
+
+
+def test_a_mapper_crash_is_an_attempt_without_a_model(oracle_run, toy_seq, tmp_path, monkeypatch):
+  """The mapper runs in a child process: a crash (here SIGABRT, as a failed COLMAP check) is
+  retried with the next seed like an attempt without a model and recorded in the stamp; a
+  crash in every attempt is a SequenceError naming the database, with no model left."""
+  src, _ = oracle_run
+  out = tmp_path / "out"
+  shutil.copytree(src, out)
+  db, images = out / "database.db", toy_seq / "images"
+  calls = script_mapper(monkeypatch, tmp_path, crash_first=1)
+  sfm.run_mapping(db, images, out, seed=3, retries=1, overwrite=True, progress=False)
+  info = sfm.mapping.mapping_info(out)
+  assert [c[0] for c in calls(clear=True, crash_first=99)] == [3, 4]
+  assert info["crashes"] == ["SIGABRT"] and info["seed_used"] == 4 and info["registered"] == 8
+  assert (out / "sparse").is_dir()
+  with pytest.raises(SequenceError, match=r"mapper crashed \(SIGABRT\) on .*database.db"):
+    sfm.run_mapping(db, images, out, seed=3, retries=1, overwrite=True, progress=False)
+  assert len(calls()) == 2
+  assert not any((out / d).exists() for d in ("sparse", "models", "models.attempt", "mapping.done"))
 
 
 def test_mapper_is_retried_when_its_model_registers_too_few_images(
@@ -899,15 +909,8 @@ def test_mapper_is_retried_when_its_model_registers_too_few_images(
   """A model of fewer than `retry_below` of the images counts as a failed attempt: the mapper
   runs again (next seed, relaxed initial pair), and the best attempt is kept."""
   src, _ = oracle_run
-  real, seeds, limits = pycolmap.incremental_mapping, [], []
   names = sorted(p.name for p in (toy_seq / "images").iterdir())
-
-  def restricted(db, images, out, opts, **kw):  # attempt k maps only the first limits[k] images
-    seeds.append(opts.random_seed)
-    if len(seeds) <= len(limits):
-      opts.image_names = names[: limits[len(seeds) - 1]]
-    return real(db, images, out, opts, **kw)
-
+  calls = script_mapper(monkeypatch, tmp_path, names=names)
   kw = dict(
     method="dense",
     describe_fn=oracle_describe_fn(toy_seq),
@@ -916,26 +919,27 @@ def test_mapper_is_retried_when_its_model_registers_too_few_images(
   )
   out = tmp_path / "out"
   shutil.copytree(src, out)
-  monkeypatch.setattr(pycolmap, "incremental_mapping", restricted)
 
-  def run(limit_list, **mapping):
-    seeds.clear()
-    limits[:] = limit_list
+  def run(limit_list, **mapping):  # attempt k maps only the first limits[k] images
+    calls(clear=True, limits=limit_list)
     (out / "mapping.done").unlink(missing_ok=True)  # map again, whatever the stamp
     conf = ORACLE_CONF.replace(seed=3, mapping=dict(retries=2, **mapping))
     return sfm.run_sfm(toy_seq, out, conf=conf, **kw)
 
+  def seeds():
+    return [c[0] for c in calls()]
+
   r = run([3])  # 3 of 8 < half: retried, and the second attempt maps them all
-  assert seeds == [3, 4] and r["registered"] == 8
+  assert seeds() == [3, 4] and r["registered"] == 8
   assert r["mapping_seed"] == 4 and r["mapping_attempts"] == 2
   assert r["mapping_init"]["mapper.init_min_tri_angle"] == 8.0
   r = run([2, 3, 2])  # never enough: every attempt runs, the best (the one with 3) is kept
-  assert seeds == [3, 4, 5] and r["registered"] == 3
+  assert seeds() == [3, 4, 5] and r["registered"] == 3
   assert r["mapping_seed"] == 4 and r["mapping_attempts"] == 3
   assert not (out / "models.attempt").exists()
   assert sum(1 for _ in (out / "models").iterdir()) == 1  # the kept attempt's models only
   r = run([3], retry_below=0.0)  # any model will do: COLMAP's first answer
-  assert seeds == [3] and r["registered"] == 3 and r["mapping_attempts"] == 1
+  assert seeds() == [3] and r["registered"] == 3 and r["mapping_attempts"] == 1
   with pytest.raises(ConfigError, match="retry_below"):
     MappingConf(retry_below=1.5)
 

@@ -13,6 +13,9 @@
   `retry_below` of the images, it runs again with seed+1, ..., seed+N and a relaxed initial
   pair; the first attempt that registers enough is kept, else the best one (most registered
   images, then points); `mapping_info(OUT)` reads the seed used and the number of attempts.
+  The mapper runs in a child process (`ddl_jax.colmap_child.map_worker`; COLMAP's checks
+  abort the process on some degenerate input): a crash counts as an attempt without a
+  model, and a crash in every attempt is a `SequenceError`.
 * Pixel thresholds: COLMAP's defaults (RANSAC 4 px, absolute pose 12 px, reprojection
   filters 4 px) are meant for photographs of a thousand pixels and more. `pixel_thresholds`
   scales them with the image size: by max(H, W) / 640 below 640 px (so 1 px RANSAC and
@@ -27,7 +30,13 @@ import json
 import math
 from pathlib import Path
 
-from ddl_jax.colmap_child import ChildCrash, set_fields, verify_isolated
+from ddl_jax.colmap_child import (
+  ChildCrash,
+  global_mapper_options,
+  mapper_options,
+  run_isolated,
+  verify_isolated,
+)
 from ddl_jax.errors import SequenceError
 from ddl_jax.sequences import read_sparse_model
 
@@ -66,6 +75,8 @@ REFERENCE_SIZE = 640
 
 VERIFY_STAGE = "verification"
 MAP_STAGE = "mapping"
+#: the mapper's child process (`_map_once`)
+MAP_TARGET = "ddl_jax.colmap_child:map_worker"
 
 
 def _check_mapper(mapper: str) -> None:
@@ -163,57 +174,6 @@ def verify_database(
   return marker
 
 
-def mapper_options(
-  seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False, overrides: dict | None = None
-):
-  """pycolmap.IncrementalPipelineOptions: seeded, threads, optional constant intrinsics.
-
-  overrides: dotted names, e.g. {'mapper.init_min_tri_angle': 8.0, 'min_model_size': 3}.
-  """
-  import pycolmap
-
-  opts = pycolmap.IncrementalPipelineOptions()
-  opts.random_seed = seed
-  opts.num_threads = num_threads
-  opts.mapper.random_seed = seed
-  opts.mapper.num_threads = num_threads
-  opts.triangulation.random_seed = seed
-  if fix_intrinsics:
-    opts.ba_refine_focal_length = False
-    opts.ba_refine_principal_point = False
-    opts.ba_refine_extra_params = False
-    opts.mapper.abs_pose_refine_focal_length = False
-    opts.mapper.abs_pose_refine_extra_params = False
-  return set_fields(opts, overrides, "IncrementalPipelineOptions")
-
-
-def global_mapper_options(
-  seed: int = 0, num_threads: int = 2, fix_intrinsics: bool = False, overrides: dict | None = None
-):
-  """pycolmap.GlobalPipelineOptions: seeded, threads, CPU solvers, optional constant intrinsics.
-
-  overrides: dotted names, e.g. {'mapper.ba_num_iterations': 5}.
-  """
-  import pycolmap
-
-  opts = pycolmap.GlobalPipelineOptions()
-  opts.random_seed = seed
-  opts.num_threads = num_threads
-  m = opts.mapper
-  m.random_seed = seed
-  m.num_threads = num_threads
-  m.rotation_averaging.random_seed = seed
-  m.global_positioning.random_seed = seed
-  m.retriangulation.random_seed = seed
-  m.global_positioning.use_gpu = False  # CPU solvers: no CUDA needed, as for the incremental mapper
-  m.bundle_adjustment.ceres.use_gpu = False
-  if fix_intrinsics:
-    m.bundle_adjustment.refine_focal_length = False
-    m.bundle_adjustment.refine_principal_point = False
-    m.bundle_adjustment.refine_extra_params = False
-  return set_fields(opts, overrides, "GlobalPipelineOptions")
-
-
 def largest_model(models: dict):
   """(index, Reconstruction) with most registered images, then most points; (None, None) if empty."""
   if not models:
@@ -257,31 +217,40 @@ def _map_once(
   progress,
   log_file,
 ):
-  """One run of COLMAP's mapper with `seed` into models_dir: {index: Reconstruction}."""
+  """One run of COLMAP's mapper with `seed` into models_dir, in a child process
+  (`ddl_jax.colmap_child.map_worker`): {index: Reconstruction}. Raises `ChildCrash` when
+  COLMAP crashed."""
   import pycolmap
 
-  pycolmap.set_random_seed(seed)
+  build = global_mapper_options if mapper == "global" else mapper_options
+  build(seed, num_threads, fix_intrinsics, options)  # bad options: an error here, not in the child
+  job = dict(
+    mapper=mapper,
+    db_path=str(db_path),
+    image_dir=str(image_dir),
+    models_dir=str(models_dir),
+    seed=seed,
+    num_threads=num_threads,
+    fix_intrinsics=fix_intrinsics,
+    options=dict(options or {}),
+  )
   with colmap_output(log_file, verbose, f"{mapper} mapping, seed {seed}") as term:
     if mapper == "global":
-      opts = global_mapper_options(seed, num_threads, fix_intrinsics, options)
       pbar = bar(progress, total=1, desc=f"global mapping (seed {seed})", file=term)
-      models = pycolmap.global_mapping(db_path, Path(image_dir), models_dir, opts)
+      run_isolated(MAP_TARGET, job)
       pbar.update(1)
     else:
-      opts = mapper_options(seed, num_threads, fix_intrinsics, options)
       desc = f"incremental mapping (seed {seed}): images in model"
       pbar = bar(progress, total=num_images, desc=desc, unit="img", file=term)
       shown = _ModelProgress(pbar)
-      models = pycolmap.incremental_mapping(
-        db_path,
-        Path(image_dir),
-        models_dir,
-        opts,
-        initial_image_pair_callback=shown.initial_pair,
-        next_image_callback=shown.next_image,
-      )
+      events = {"initial": shown.initial_pair, "next": shown.next_image}
+      run_isolated(MAP_TARGET, job, events=lambda e: events[e]())
     pbar.close()
-  return models
+  return {
+    int(d.name): pycolmap.Reconstruction(str(d))
+    for d in sorted(Path(models_dir).iterdir())
+    if d.is_dir() and d.name.isdigit()
+  }
 
 
 #: COLMAP's initial-pair thresholds, relaxed on each retry after a run that made no model:
@@ -337,7 +306,8 @@ def run_mapping(
   a relaxed initial pair (`relaxed_init`); the first attempt that registers enough is kept,
   else the attempt with the most registered images (then points), whose models are in
   OUT/models. The stamp's `init_options` are the kept attempt's.
-  OUT/mapping.done's stamp records `seed_used` and `attempts` (`mapping_info`). The progress
+  OUT/mapping.done's stamp records `seed_used`, `attempts` and, if any, `crashes` (the
+  signal of each crashed attempt) (`mapping_info`). The progress
   bar counts the images registered in the model being built (incremental) or the one global
   run. COLMAP's output goes to `log_file` (default OUT/colmap.log) unless `verbose`. Skips when OUT/sparse's stamp
   matches.
@@ -377,24 +347,34 @@ def run_mapping(
   remove_output(models_dir)  # no stale models of an earlier run
   best = None  # (registered, points, attempt, init, models) of the best attempt so far
   enough = min_registered(retry_below, num_images)
+  crashes = []  # signal names of the attempts COLMAP crashed in
   for attempt in range(retries + 1):
     remove_output(trial_dir)
     trial_dir.mkdir(parents=True, exist_ok=True)
     init = relaxed_init(attempt, options) if mapper == "incremental" else {}
-    models = _map_once(
-      mapper,
-      db_path,
-      image_dir,
-      trial_dir,
-      seed + attempt,
-      num_threads,
-      fix_intrinsics,
-      {**(options or {}), **init} or None,
-      num_images,
-      verbose,
-      progress,
-      log_file or out_dir / LOG_NAME,
-    )
+    try:
+      models = _map_once(
+        mapper,
+        db_path,
+        image_dir,
+        trial_dir,
+        seed + attempt,
+        num_threads,
+        fix_intrinsics,
+        {**(options or {}), **init} or None,
+        num_images,
+        verbose,
+        progress,
+        log_file or out_dir / LOG_NAME,
+      )
+    except ChildCrash as e:  # an attempt without a model; what it left is not kept
+      logger.warning(
+        "COLMAP's mapper crashed (%s) on %s with seed %d", e.signal_name, db_path, seed + attempt
+      )
+      crashes.append(e.signal_name)
+      remove_output(trial_dir)
+      trial_dir.mkdir(parents=True)
+      models = {}
     _, rec = largest_model(models)
     score = (0, 0) if rec is None else (rec.num_reg_images(), rec.num_points3D())
     if best is None or score > best[:2] or score == best[:2] == (0, 0):  # (none: the last)
@@ -415,6 +395,12 @@ def run_mapping(
       )
   remove_output(trial_dir)
   tried = attempt + 1
+  if len(crashes) == tried:
+    remove_output(models_dir)
+    raise SequenceError(
+      f"COLMAP's mapper crashed ({crashes[-1]}) on {db_path} in each of {tried} attempt(s): "
+      "its matches are degenerate for it; try other frames or a longer pair window"
+    )
   _, _, attempt, init, models = best
   k, rec = largest_model(models)
   info = dict(
@@ -426,6 +412,8 @@ def run_mapping(
     attempts=tried,
     init_options=init,
   )
+  if crashes:  # only then, so the stamps of runs without a crash stay as they were
+    info["crashes"] = crashes
   if rec is not None:
     best_dir.mkdir(parents=True, exist_ok=True)
     rec.write(best_dir)
