@@ -7,13 +7,13 @@ with the same options, `matching.matcher` 'exhaustive' (`dense_match`) and 'fast
 matching stage, registered views, points, track length, mean rotation error (deg); per
 sequence: the share of stored matches that are identical (same source pixel, same target)
 between the two runs. Options: `--conf paper` (the paper's protocol: DoG keypoints, pairs
-up to 30 frames apart) or `video` (the demo's settings); `--falloff F` adds a third run, the
-fast matcher with `matching.window_falloff` F (each frame's pairs end where its matches fall
-below F of its nearest pair's), which matches fewer pairs.
+up to 30 frames apart) or `video` (the demo's settings); `--matchers` (default both);
+`--falloff F` adds a run of the fast matcher with `matching.window_falloff` F (each frame's
+pairs end where its matches fall below F of its nearest pair's), which matches fewer pairs.
 
   python benchmarks/sfm_fast.py --seeds 6000,6001,6002,6003 --frames 12 --size 128x160 \\
       --conf paper --out benchmarks/results/sfm_fast.json
-  python benchmarks/sfm_fast.py --seeds 6000 --frames 20 --size 256x320 --conf paper \
+  python benchmarks/sfm_fast.py --seeds 6000 --frames 20 --size 256x320 --conf paper \\
       --falloff 0.6 --out benchmarks/results/sfm_fast_256.json
   python benchmarks/sfm_fast.py --quick --out /tmp/f.json      # smoke run, tiny network
 """
@@ -73,12 +73,16 @@ def main(argv=None):
   p.add_argument("--frames", type=int, default=12)
   p.add_argument("--size", default="128x160", help="HxW")
   p.add_argument("--conf", default="paper", choices=("paper", "video"))
+  p.add_argument("--matchers", default=",".join(MATCHERS), help="runs without a falloff")
   p.add_argument("--falloff", type=float, default=0.0, help="also the fast matcher with it")
   p.add_argument("--quick", "--tiny", dest="quick", action="store_true", help="smoke run")
   p.add_argument("--out", default=None)
   a = p.parse_args(argv)
   if not 0 <= a.falloff < 1:
     p.error(f"--falloff: in [0, 1), got {a.falloff}")
+  matchers = [m for m in a.matchers.split(",") if m]
+  if not set(matchers) <= set(MATCHERS):
+    p.error(f"--matchers: a subset of {','.join(MATCHERS)}, got {a.matchers!r}")
   seeds = [int(s) for s in a.seeds.split(",") if s]
   bad = [s for s in seeds if s not in DEV_SEEDS]
   if bad:
@@ -103,7 +107,7 @@ def main(argv=None):
       seq = Path(tmp) / f"seq{seed}"
       generate_sequence(seq, seed=seed, frames=a.frames, height=h, width=w)
       runs, first = {}, len(rows)
-      variants = [(m, None) for m in MATCHERS] + ([("fast", a.falloff)] if a.falloff else [])
+      variants = [(m, None) for m in matchers] + ([("fast", a.falloff)] if a.falloff else [])
       for matcher, falloff in variants:  # falloff None: the conf's own
         name = matcher if falloff is None else f"{matcher}, falloff {falloff:g}"
         extra = {} if falloff is None else dict(window_falloff=falloff)
@@ -113,7 +117,7 @@ def main(argv=None):
         runs[name] = _matches(out / "dense_matches.h5")
         rows.append(row)
         print(f"[sfm_fast] seed {seed} {name:10s} {row}", flush=True)
-      same = _identical(runs["exhaustive"], runs["fast"])
+      same = _identical(runs["exhaustive"], runs["fast"]) if len(matchers) == 2 else None
       for r in rows[first:]:
         r["identical_matches"] = same if r["matcher"] in MATCHERS else None
   table = C.print_table(
