@@ -144,6 +144,7 @@ def reconstruct(
     "track_length": stats.get("track_length"),
     "mean_reprojection_error": stats.get("mean_reprojection_error"),
     "stationary_filtered": bool(stats.get("stationary_filtered", False)),
+    "mapping_crashes": list(stats.get("mapping_crashes", [])),
     "seconds": timings,
     "total_seconds": round(time.perf_counter() - t0, 1),
     "paths": {"frames": str(frames_dir), **paths, "colmap_log": str(out / "colmap.log")},

@@ -44,7 +44,7 @@ def test_video_to_model_and_resume(synth_video, tmp_path, capfd):
   assert summary["registered"] >= summary["frames"] - 1, summary
   assert summary["points"] > 100 and summary["track_length"] > 2
   assert len(summary["model_digest"]) == 16
-  assert summary["stationary_filtered"] is False
+  assert summary["stationary_filtered"] is False and summary["mapping_crashes"] == []
   for name in ("cameras.bin", "images.bin", "points3D.bin"):
     assert (out / "sparse" / "0" / name).is_file()
   assert (out / "points.ply").read_bytes().startswith(b"ply")

@@ -892,10 +892,17 @@ def test_a_mapper_crash_is_an_attempt_without_a_model(oracle_run, toy_seq, tmp_p
   shutil.copytree(src, out)
   db, images = out / "database.db", toy_seq / "images"
   calls = script_mapper(monkeypatch, tmp_path, crash_first=1)
-  sfm.run_mapping(db, images, out, seed=3, retries=1, overwrite=True, progress=False)
+  kw = dict(
+    method="dense",
+    describe_fn=oracle_describe_fn(toy_seq),
+    match_fn=numpy_dense_match,
+    descriptor_tag="oracle",
+  )
+  st = sfm.run_sfm(toy_seq, out, conf=ORACLE_CONF.replace(seed=3, mapping=dict(retries=1)), **kw)
   info = sfm.mapping.mapping_info(out)
   assert [c[0] for c in calls(clear=True, crash_first=99)] == [3, 4]
   assert info["crashes"] == ["SIGABRT"] and info["seed_used"] == 4 and info["registered"] == 8
+  assert st["mapping_crashes"] == ["SIGABRT"] and st["registered"] == 8
   assert (out / "sparse").is_dir()
   with pytest.raises(SequenceError, match=r"mapper crashed \(SIGABRT\) on .*database.db"):
     sfm.run_mapping(db, images, out, seed=3, retries=1, overwrite=True, progress=False)

@@ -106,7 +106,7 @@ def run_sfm(
   Stats keys: registered, total, points, track_length, distinct_images_per_track,
   mean_reprojection_error, observations, (with ground_truth.npz) rotation_error_deg,
   translation_error (+ medians, relative), plus method, database counts, timings (s),
-  mapping_seed, mapping_attempts, output paths, `refine` (with `conf.refine.enabled`: the
+  mapping_seed, mapping_attempts, mapping_crashes (if any), output paths, `refine` (with `conf.refine.enabled`: the
   refinement's nodes, tracks, costs, shifts in px, seconds; its time is `timings['refine']`), `params` (the resolved options: pixel
   thresholds, camera) and `conf` (`conf.to_dict()`).
   """
@@ -277,6 +277,8 @@ def run_sfm(
     mapping_attempts=info.get("attempts", 1),
     mapping_init=info.get("init_options", {}),
   )
+  if info.get("crashes"):  # attempts COLMAP's mapper crashed in (their signals)
+    stats["mapping_crashes"] = info["crashes"]
   verified = stamp_path(db.with_name(db.name + ".verified"))
   if verified.is_file():  # verification retried without stationary matches after a crash
     stats["stationary_filtered"] = json.loads(verified.read_text()).get(
