@@ -237,15 +237,19 @@ def _map_once(
   with colmap_output(log_file, verbose, f"{mapper} mapping, seed {seed}") as term:
     if mapper == "global":
       pbar = bar(progress, total=1, desc=f"global mapping (seed {seed})", file=term)
-      run_isolated(MAP_TARGET, job)
-      pbar.update(1)
     else:
       desc = f"incremental mapping (seed {seed}): images in model"
       pbar = bar(progress, total=num_images, desc=desc, unit="img", file=term)
-      shown = _ModelProgress(pbar)
-      events = {"initial": shown.initial_pair, "next": shown.next_image}
-      run_isolated(MAP_TARGET, job, events=lambda e: events[e]())
-    pbar.close()
+    try:
+      if mapper == "global":
+        run_isolated(MAP_TARGET, job)
+        pbar.update(1)
+      else:
+        shown = _ModelProgress(pbar)
+        events = {"initial": shown.initial_pair, "next": shown.next_image}
+        run_isolated(MAP_TARGET, job, events=lambda e: events[e]())
+    finally:
+      pbar.close()
   return {
     int(d.name): pycolmap.Reconstruction(str(d))
     for d in sorted(Path(models_dir).iterdir())
