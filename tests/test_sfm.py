@@ -28,6 +28,16 @@ THREADS = 2
 ORACLE_CONF = SfMConf(keypoints=KeypointConf(method="dog", max_keypoints=800), num_threads=THREADS)
 
 
+def _oracle_kw(seq) -> dict:
+  """run_sfm's dense arguments with the oracle descriptors and the numpy matcher."""
+  return dict(
+    method="dense",
+    describe_fn=oracle_describe_fn(seq),
+    match_fn=numpy_dense_match,
+    descriptor_tag="oracle",
+  )
+
+
 @pytest.fixture(scope="module")
 def toy_seq(tmp_path_factory):
   """8 frames, 96x128, textured box interior with known poses/depth/K."""
@@ -850,12 +860,7 @@ def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(
     st["mapping_attempts"] == 1 and st["mapping_seed"] == 0
   )  # a model at the first seed: no retry
   calls = script_mapper(monkeypatch, tmp_path, fail_first=1)
-  kw = dict(
-    method="dense",
-    describe_fn=oracle_describe_fn(toy_seq),
-    match_fn=numpy_dense_match,
-    descriptor_tag="oracle",
-  )
+  kw = _oracle_kw(toy_seq)
 
   def conf(seed, retries, **mapping):
     return ORACLE_CONF.replace(seed=seed, mapping=dict(retries=retries, **mapping))
@@ -892,12 +897,7 @@ def test_a_mapper_crash_is_an_attempt_without_a_model(oracle_run, toy_seq, tmp_p
   shutil.copytree(src, out)
   db, images = out / "database.db", toy_seq / "images"
   calls = script_mapper(monkeypatch, tmp_path, crash_first=1)
-  kw = dict(
-    method="dense",
-    describe_fn=oracle_describe_fn(toy_seq),
-    match_fn=numpy_dense_match,
-    descriptor_tag="oracle",
-  )
+  kw = _oracle_kw(toy_seq)
   st = sfm.run_sfm(toy_seq, out, conf=ORACLE_CONF.replace(seed=3, mapping=dict(retries=1)), **kw)
   info = sfm.mapping.mapping_info(out)
   assert [c[0] for c in calls(clear=True, crash_first=99)] == [3, 4]
@@ -918,12 +918,7 @@ def test_mapper_is_retried_when_its_model_registers_too_few_images(
   src, _ = oracle_run
   names = sorted(p.name for p in (toy_seq / "images").iterdir())
   calls = script_mapper(monkeypatch, tmp_path, names=names)
-  kw = dict(
-    method="dense",
-    describe_fn=oracle_describe_fn(toy_seq),
-    match_fn=numpy_dense_match,
-    descriptor_tag="oracle",
-  )
+  kw = _oracle_kw(toy_seq)
   out = tmp_path / "out"
   shutil.copytree(src, out)
 
