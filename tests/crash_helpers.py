@@ -73,3 +73,12 @@ def script_mapper(monkeypatch, tmp_path, **script):
     return out
 
   return calls
+
+
+def report(events_fd: int, lines: list, crash: bool = False) -> None:
+  """Write `lines` to the events pipe, then return or abort."""
+  with os.fdopen(events_fd, "w", buffering=1) as f:
+    for line in lines:
+      f.write(line + "\n")
+  if crash:
+    os.abort()

@@ -27,6 +27,25 @@ def test_run_isolated_returns_raises_and_reports_a_crash(tmp_path):
   assert crash.value.returncode < 0 and crash.value.signal_name == "SIGABRT"
 
 
+def test_run_isolated_passes_the_child_s_events_to_the_parent(monkeypatch):
+  """A child's lines on its events pipe reach `events` in order, also when it then crashes;
+  an exception in `events` ends the child and reaches the caller."""
+  monkeypatch.setenv("PYTHONPATH", str(Path(__file__).parent), prepend=os.pathsep)
+  seen = []
+  run_isolated("crash_helpers:report", dict(lines=["initial", "next", "next"]), seen.append)
+  assert seen == ["initial", "next", "next"]
+  seen.clear()
+  with pytest.raises(ChildCrash, match="SIGABRT"):
+    run_isolated("crash_helpers:report", dict(lines=["a", "b"], crash=True), seen.append)
+  assert seen == ["a", "b"]
+
+  def refuse(line):
+    raise KeyError(line)
+
+  with pytest.raises(KeyError, match="a"):
+    run_isolated("crash_helpers:report", dict(lines=["a"] * 100), refuse)
+
+
 def _static_pair_database(path):
   """Two frames of a static camera: 3628 dense matches, 74 % of them exactly stationary."""
   d = np.load(DATA / "static_pair.npz")
