@@ -270,7 +270,7 @@ def map_worker(
         next_image_callback=lambda: events.write("next\n"),
       )
     models = pycolmap.incremental_mapping(db_path, image_dir, models_dir, opts, **hooks)
-  for k, rec in models.items():  # the models on disk are the result (global: not yet written)
+  for k, rec in models.items():  # the models on disk are the result: write any COLMAP did not
     path = Path(models_dir) / str(k)
     if not (path / "points3D.bin").exists():
       path.mkdir(parents=True, exist_ok=True)
