@@ -10,7 +10,9 @@ INPUT: a video file OpenCV reads (mp4, avi, mov, ...) or a folder of frames. OUT
   points.ply       its 3D points, coloured
   reprojection.png one frame with the model's points reprojected into it
   summary.json     frames, registered, points, track length, reprojection error, seconds
-                   per stage, the model's weights digest, stationary_filtered (COLMAP's
+                   per stage, the model's weights digest, motion (the most moving frame
+                   pair's median match displacement over the image diagonal; a camera
+                   that does not move stops the run before mapping), stationary_filtered (COLMAP's
                    verification crashed on matches that do not move, e.g. a static camera,
                    and ran again without them)
   colmap.log       COLMAP's own messages (shown in the terminal with -v)
@@ -105,6 +107,7 @@ def reconstruct(
   """
   from ddl_jax import checkpoints, describers, video
   from ddl_jax.sfm import SfMConf, run_sfm
+  from ddl_jax.sfm.common import remove_output
 
   out = Path(out_dir).absolute()
   loaded = checkpoints.load(model)  # a bad model spec fails before any work
@@ -116,8 +119,10 @@ def reconstruct(
   frames_dir = out / "frames"
   before = (frames_dir / video.STAMP).read_text() if (frames_dir / video.STAMP).is_file() else None
   video.extract_frames(input_path, frames_dir, frames, progress=progress)
-  if (frames_dir / video.STAMP).read_text() != before and (out / "sfm").exists():
-    shutil.rmtree(out / "sfm")  # other frames: the stage files no longer apply
+  if (frames_dir / video.STAMP).read_text() != before:  # other frames: the stage files are stale
+    remove_output(out / "sfm")
+  for name in ("summary.json", "sparse", "points.ply", "reprojection.png"):  # this run's, or none
+    remove_output(out / name)
   timings["frames"] = round(time.perf_counter() - t0, 3)
   describe_fn = describers.model_describe_fn(*loaded, name=model)
   stats = run_sfm(
@@ -144,6 +149,7 @@ def reconstruct(
     "track_length": stats.get("track_length"),
     "mean_reprojection_error": stats.get("mean_reprojection_error"),
     "stationary_filtered": bool(stats.get("stationary_filtered", False)),
+    "motion": stats.get("motion"),
     "mapping_crashes": list(stats.get("mapping_crashes", [])),
     "seconds": timings,
     "total_seconds": round(time.perf_counter() - t0, 1),
@@ -191,6 +197,8 @@ def _sfm_conf(args):
     conf = conf.replace(pairs=dict(window=args.window))
   if args.refine is not None:
     conf = conf.replace(refine=dict(enabled=args.refine))
+  if args.min_motion is not None:
+    conf = conf.replace(mapping=dict(min_motion=args.min_motion))
   return conf
 
 
@@ -226,6 +234,14 @@ def main(argv=None) -> int:
     default=None,
     help="featuremetric keypoint adjustment of the dense matches before mapping "
     "(default: the video conf's)",
+  )
+  p.add_argument(
+    "--min-motion",
+    type=float,
+    default=None,
+    help="share of the image diagonal the matched points must move in some frame pair, else "
+    "the run stops with an error before mapping: the camera does not move (default 0.007; 0: "
+    "map anyway)",
   )
   p.add_argument("-v", "--verbose", action="store_true", help="show COLMAP's messages")
   args = p.parse_args(argv)

@@ -82,3 +82,33 @@ def test_errors_are_one_line_naming_the_input(synth_video, tmp_path, capfd):
     err = capfd.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and re.search(pattern, err[0]), err
   assert not any((tmp_path / f"o{k}").exists() for k in range(1, 5))  # nothing written
+
+
+def test_a_static_camera_is_an_error_before_mapping(synth_video, tmp_path, capfd):
+  """Every frame the same view, with sensor noise: exit 2 with one line, no model, and none of
+  an earlier run's outputs left to be mistaken for this one's."""
+  import numpy as np
+
+  cap = cv2.VideoCapture(str(synth_video))
+  ok, first = cap.read()
+  cap.release()
+  assert ok
+  rng = np.random.default_rng(0)
+  video = tmp_path / "static.avi"
+  vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 96))
+  for _ in range(8):
+    vw.write(
+      np.clip(first.astype(np.int16) + rng.integers(-2, 3, first.shape), 0, 255).astype("u1")
+    )
+  vw.release()
+  out = tmp_path / "out"
+  (out / "sparse" / "0").mkdir(parents=True)
+  for stale in ("summary.json", "points.ply", "reprojection.png", "sparse/0/points3D.bin"):
+    (out / stale).write_text("from an earlier run")
+  capfd.readouterr()
+  assert reconstruct.main([str(video), str(out), "--grid-step", "4"]) == 2
+  err = _lines(capfd.readouterr().err)
+  assert re.match(r"error: .*database\.db: the camera does not move", err[-1]), err
+  for stale in ("summary.json", "points.ply", "reprojection.png", "sparse"):
+    assert not (out / stale).exists(), stale
+  assert (out / "sfm" / "database.db.verified").is_file()  # finished stages stay: reruns resume

@@ -203,8 +203,10 @@ class MappingConf:
   scaled to the image size ("auto"), by a number, or unchanged ("colmap"; see
   `mapping.pixel_thresholds`); retries: when the mapper makes no model, or its largest
   registers fewer than `retry_below` of the images, run it again with seed+1, ... and a
-  relaxed initial pair (at most that many times; the best attempt is kept);
-  refine_intrinsics: refine known intrinsics too; mapper_options / verification_options:
+  relaxed initial pair (at most that many times; the best attempt is kept); min_motion:
+  share of the image diagonal the matched points must move (median over a pair's inlier
+  matches) in at least one verified pair, else the run stops before mapping with an error
+  saying the camera does not move (`ddl_jax.sfm.motion`; 0: no check); refine_intrinsics: refine known intrinsics too; mapper_options / verification_options:
   dotted-name overrides of pycolmap's IncrementalPipelineOptions (GlobalPipelineOptions) /
   TwoViewGeometryOptions, which win over the scaled thresholds (e.g.
   {'mapper.init_min_tri_angle': 8.0}).
@@ -214,6 +216,7 @@ class MappingConf:
   threshold_scale: str | float | None = "auto"
   retries: int = 2
   retry_below: float = 0.5
+  min_motion: float = 0.007
   refine_intrinsics: bool = False
   mapper_options: Mapping[str, Any] | None = None
   verification_options: Mapping[str, Any] | None = None
@@ -226,6 +229,13 @@ class MappingConf:
       "mapping.retry_below",
       self.retry_below,
       "in [0, 1]",
+    )
+    m = self.min_motion
+    _check(
+      isinstance(m, (int, float)) and not isinstance(m, bool) and 0 <= m < 1,
+      "mapping.min_motion",
+      m,
+      "a number in [0, 1)",
     )
     s = self.threshold_scale
     _check(

@@ -53,6 +53,7 @@ from .mapping import (
   run_mapping,
   verify_database,
 )
+from .motion import check_motion
 from .pairs import make_pairs, pairs_info
 from .refine_stage import refine_matches, refined_database
 from .sift import colmap_sift_database, match_sift
@@ -236,6 +237,7 @@ def run_sfm(
     if refined is not None and conf.refine.verify == "merged":
       mapping_db = out / "database_refined.db"
       timed("refined database", refined_database, db, refined, mapping_db, overwrite=overwrite)
+  motion = check_motion(db, mapc.min_motion)  # a static camera: an error here, not a bad model
   mapping_kw = dict(
     seed=conf.seed,
     num_threads=conf.num_threads,
@@ -276,6 +278,7 @@ def run_sfm(
     mapping_seed=info.get("seed_used", conf.seed),
     mapping_attempts=info.get("attempts", 1),
     mapping_init=info.get("init_options", {}),
+    **motion,
   )
   if info.get("crashes"):  # attempts COLMAP's mapper crashed in (their signals)
     stats["mapping_crashes"] = info["crashes"]
