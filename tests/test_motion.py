@@ -95,3 +95,14 @@ def test_min_motion_is_checked():
   for bad in (-0.1, 1.0, True, "0.01"):
     with pytest.raises(ConfigError, match="min_motion"):
       MappingConf(min_motion=bad)
+
+
+def test_the_reconstruct_flag_sets_the_floor():
+  import argparse
+
+  from ddl_jax import reconstruct
+
+  args = argparse.Namespace(grid_step=None, window=None, refine=None, min_motion=0.0)
+  assert reconstruct._sfm_conf(args).mapping.min_motion == 0.0
+  args.min_motion = None
+  assert reconstruct._sfm_conf(args).mapping.min_motion == MappingConf().min_motion == 0.007
