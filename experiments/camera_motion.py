@@ -4,9 +4,11 @@ Per database: the largest median displacement of a verified pair's inlier matche
 of the image diagonal (`ddl_jax.sfm.motion`), and whether `MappingConf.min_motion`'s default
 floor stops the run there. Prints a table and writes JSON. The databases of
 benchmarks/results/camera_motion.json (a static camera, opencv-doc's tree.avi, mapped anyway;
-the geometry test bed and endoscopy with the video conf):
+a film clip of people before still cameras; the geometry test bed and endoscopy with the video conf):
 
   python -m ddl_jax.reconstruct /usr/share/doc/opencv-doc/examples/data/tree.avi T --min-motion 0
+  python -m ddl_jax.reconstruct /usr/share/doc/opencv-doc/examples/data/Megamind.avi M --every 2 \
+    --max-frames 60     # (its database is complete once the mapping starts)
   python benchmarks/sfm_geometry.py --data D --slow 0,1 --planar 0 --pause 0 --endoscopy 6000 \
     --candidates w10g2f6bi
   python experiments/camera_motion.py tree=T/sfm/database.db \
