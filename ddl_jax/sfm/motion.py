@@ -1,9 +1,10 @@
 """Camera motion of a verified database: do the matched points move at all?
 
 COLMAP's mapper needs parallax. A video from a camera that does not move (a tripod, an
-endoscope held still, a static shot with only people moving) still gives thousands of verified
-matches per pair, but they stay where they are: the mapper then either finds no initial pair
-or, worse, builds a model from the few points that do move, slowly and wrongly.
+endoscope held still) still gives thousands of verified matches per pair, but they stay where
+they are: the mapper then either finds no initial pair or, worse, builds a model from the few
+points that do move, slowly and wrongly. (Large moving objects before a still camera, such as
+people filling a film shot, move the matches too; this check does not catch them.)
 `pair_motion` measures, per verified pair, the median displacement of its inlier matches
 (px); `check_motion` stops a run whose pairs all stay below a share of the image diagonal,
 with one line that says so, before any mapping.
