@@ -206,7 +206,8 @@ class MappingConf:
   relaxed initial pair (at most that many times; the best attempt is kept); min_motion:
   share of the image diagonal the matched points must move (median over a pair's inlier
   matches) in at least one verified pair, else the run stops before mapping with an error
-  saying the camera does not move (`ddl_jax.sfm.motion`; 0: no check); refine_intrinsics: refine known intrinsics too; mapper_options / verification_options:
+  saying the camera does not move (`ddl_jax.sfm.motion`; 0: no check); refine_intrinsics:
+  refine known intrinsics too; mapper_options / verification_options:
   dotted-name overrides of pycolmap's IncrementalPipelineOptions (GlobalPipelineOptions) /
   TwoViewGeometryOptions, which win over the scaled thresholds (e.g.
   {'mapper.init_min_tri_angle': 8.0}).

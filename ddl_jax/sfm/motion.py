@@ -22,9 +22,7 @@ import numpy as np
 
 from ddl_jax.errors import SequenceError
 
-from .database import check_database
-
-_PAIR_ID_FACTOR = 2147483647  # COLMAP: pair_id = factor * min(image ids) + max(image ids)
+from .database import _query_ro, check_database
 
 
 def pair_motion(db_path) -> tuple[np.ndarray, float]:
@@ -36,33 +34,37 @@ def pair_motion(db_path) -> tuple[np.ndarray, float]:
   """
   import sqlite3
 
+  import pycolmap
+
   db_path = check_database(db_path)
-  con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
   try:
-    sizes = con.execute("SELECT width, height FROM cameras").fetchall()
-    diagonal = max((float(np.hypot(w, h)) for w, h in sizes), default=0.0)
-    points = {}
-    for image_id, rows, cols, data in con.execute(
-      "SELECT image_id, rows, cols, data FROM keypoints"
-    ):
-      if rows and data is not None:
-        points[image_id] = np.frombuffer(data, np.float32).reshape(rows, cols)[:, :2]
-    motion = []
-    query = "SELECT pair_id, rows, cols, data FROM two_view_geometries WHERE rows > 0"
-    for pair_id, rows, cols, data in con.execute(query):
-      id1, id0 = pair_id % _PAIR_ID_FACTOR, pair_id // _PAIR_ID_FACTOR
-      if id0 not in points or id1 not in points or data is None:
-        continue
-      idx = np.frombuffer(data, np.uint32).reshape(rows, cols).astype(np.int64)
-      n0, n1 = len(points[id0]), len(points[id1])
-      idx = idx[(idx[:, 0] < n0) & (idx[:, 1] < n1)]
-      if len(idx):
-        d = points[id0][idx[:, 0]] - points[id1][idx[:, 1]]
-        motion.append(float(np.median(np.hypot(d[:, 0], d[:, 1]))))
+    sizes, keypoints, geometries = _query_ro(
+      db_path,
+      [
+        "SELECT width, height FROM cameras",
+        "SELECT image_id, rows, cols, data FROM keypoints WHERE rows > 0",
+        "SELECT pair_id, rows, cols, data FROM two_view_geometries WHERE rows > 0",
+      ],
+      all_rows=True,
+    )
   except sqlite3.Error as exc:
     raise SequenceError(f"COLMAP database {db_path} is corrupt or unreadable: {exc}") from exc
-  finally:
-    con.close()
+  diagonal = max((float(np.hypot(w, h)) for w, h in sizes), default=0.0)
+  points = {
+    i: np.frombuffer(data, np.float32).reshape(rows, cols)[:, :2]
+    for i, rows, cols, data in keypoints
+    if data is not None
+  }
+  motion = []
+  for pair_id, rows, cols, data in geometries:
+    id0, id1 = pycolmap.pair_id_to_image_pair(pair_id)
+    if id0 not in points or id1 not in points or data is None:
+      continue
+    idx = np.frombuffer(data, np.uint32).reshape(rows, cols).astype(np.int64)
+    idx = idx[(idx[:, 0] < len(points[id0])) & (idx[:, 1] < len(points[id1]))]
+    if len(idx):
+      d = points[id0][idx[:, 0]] - points[id1][idx[:, 1]]
+      motion.append(float(np.median(np.hypot(d[:, 0], d[:, 1]))))
   return np.asarray(motion, np.float64), diagonal
 
 

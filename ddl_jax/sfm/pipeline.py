@@ -108,7 +108,8 @@ def run_sfm(
   mean_reprojection_error, observations, (with ground_truth.npz) rotation_error_deg,
   translation_error (+ medians, relative), plus method, database counts, timings (s),
   mapping_seed, mapping_attempts, mapping_crashes (if any), motion and motion_pairs (the camera
-  motion check before mapping, `ddl_jax.sfm.motion`), output paths, `refine` (with `conf.refine.enabled`: the
+  motion check before mapping, `ddl_jax.sfm.motion`), output paths,
+  `refine` (with `conf.refine.enabled`: the
   refinement's nodes, tracks, costs, shifts in px, seconds; its time is `timings['refine']`), `params` (the resolved options: pixel
   thresholds, camera) and `conf` (`conf.to_dict()`).
   """
