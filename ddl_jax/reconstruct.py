@@ -150,6 +150,7 @@ def reconstruct(
     "mean_reprojection_error": stats.get("mean_reprojection_error"),
     "stationary_filtered": bool(stats.get("stationary_filtered", False)),
     "motion": stats.get("motion"),
+    "motion_probe": stats.get("motion_probe"),
     "mapping_crashes": list(stats.get("mapping_crashes", [])),
     "seconds": timings,
     "total_seconds": round(time.perf_counter() - t0, 1),

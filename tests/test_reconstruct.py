@@ -84,7 +84,7 @@ def test_errors_are_one_line_naming_the_input(synth_video, tmp_path, capfd):
   assert not any((tmp_path / f"o{k}").exists() for k in range(1, 5))  # nothing written
 
 
-def test_a_static_camera_is_an_error_before_mapping(synth_video, tmp_path, capfd):
+def test_a_static_camera_is_an_error_before_matching(synth_video, tmp_path, capfd):
   """Every frame the same view, with sensor noise: exit 2 with one line, no model, and none of
   an earlier run's outputs left to be mistaken for this one's."""
   import numpy as np
@@ -108,7 +108,8 @@ def test_a_static_camera_is_an_error_before_mapping(synth_video, tmp_path, capfd
   capfd.readouterr()
   assert reconstruct.main([str(video), str(out), "--grid-step", "4"]) == 2
   err = _lines(capfd.readouterr().err)
-  assert re.match(r"error: .*database\.db: the camera does not move", err[-1]), err
+  assert re.match(r"error: .*out/frames: the camera does not move: .* probed", err[-1]), err
   for stale in ("summary.json", "points.ply", "reprojection.png", "sparse"):
     assert not (out / stale).exists(), stale
-  assert (out / "sfm" / "database.db.verified").is_file()  # finished stages stay: reruns resume
+  assert not (out / "sfm" / "dense_matches.h5").exists()  # stopped before matching
+  assert (out / "sfm" / "motion_probe.json").is_file()  # finished stages stay: reruns resume

@@ -206,7 +206,9 @@ class MappingConf:
   relaxed initial pair (at most that many times; the best attempt is kept); min_motion:
   share of the image diagonal the matched points must move (median over a pair's inlier
   matches) in at least one verified pair, else the run stops before mapping with an error
-  saying the camera does not move (`ddl_jax.sfm.motion`; 0: no check); refine_intrinsics:
+  saying the camera does not move (`ddl_jax.sfm.motion`; 0: no check); motion_probe: the dense
+  methods also measure it on a few frame pairs before matching and stop there (the same
+  floor; `motion.probe_motion`); refine_intrinsics:
   refine known intrinsics too; mapper_options / verification_options:
   dotted-name overrides of pycolmap's IncrementalPipelineOptions (GlobalPipelineOptions) /
   TwoViewGeometryOptions, which win over the scaled thresholds (e.g.
@@ -218,6 +220,7 @@ class MappingConf:
   retries: int = 2
   retry_below: float = 0.5
   min_motion: float = 0.007
+  motion_probe: bool = True
   refine_intrinsics: bool = False
   mapper_options: Mapping[str, Any] | None = None
   verification_options: Mapping[str, Any] | None = None
@@ -238,6 +241,7 @@ class MappingConf:
       m,
       "a number in [0, 1)",
     )
+    _check(isinstance(self.motion_probe, bool), "mapping.motion_probe", self.motion_probe, "a bool")
     s = self.threshold_scale
     _check(
       s in (None, "auto", "colmap") or (not isinstance(s, (str, bool)) and s > 0),

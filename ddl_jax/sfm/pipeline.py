@@ -53,7 +53,7 @@ from .mapping import (
   run_mapping,
   verify_database,
 )
-from .motion import check_motion
+from .motion import check_motion, check_motion_early
 from .pairs import make_pairs, pairs_info
 from .refine_stage import refine_matches, refined_database
 from .sift import colmap_sift_database, match_sift
@@ -108,7 +108,8 @@ def run_sfm(
   mean_reprojection_error, observations, (with ground_truth.npz) rotation_error_deg,
   translation_error (+ medians, relative), plus method, database counts, timings (s),
   mapping_seed, mapping_attempts, mapping_crashes (if any), motion and motion_pairs (the camera
-  motion check before mapping, `ddl_jax.sfm.motion`), output paths,
+  motion check before mapping, `ddl_jax.sfm.motion`), motion_probe (its probe before matching,
+  dense methods), output paths,
   `refine` (with `conf.refine.enabled`: the
   refinement's nodes, tracks, costs, shifts in px, seconds; its time is `timings['refine']`), `params` (the resolved options: pixel
   thresholds, camera) and `conf` (`conf.to_dict()`).
@@ -152,6 +153,7 @@ def run_sfm(
     return r
 
   db = out / "database.db"
+  probe = {}
   mapping_db = db  # the refined copy when the verification saw the unrefined keypoints
   if method == "colmap_sift":
     timed(
@@ -172,6 +174,21 @@ def run_sfm(
     kp = timed("keypoints", extract_keypoints, seq, out / "keypoints.h5", kc, **common)
     if method == "dense_sift" and describe_fn is None:
       describe_fn = dense_sift_describe_fn()
+    if method != "sift" and mapc.min_motion and mapc.motion_probe:  # a static video stops here
+      probe = timed(
+        "motion probe",
+        check_motion_early,
+        seq,
+        out / "motion_probe.json",
+        describe_fn,
+        pc.window,
+        (verification_options or {}).get("ransac.max_error", 4.0),
+        mapc.min_motion,
+        descriptor_tag=descriptor_tag,
+        match_fn=match_fn,
+        overwrite=overwrite,
+        progress=progress,
+      )
     pairs = timed(
       "pairs",
       make_pairs,
@@ -281,6 +298,7 @@ def run_sfm(
     mapping_attempts=info.get("attempts", 1),
     mapping_init=info.get("init_options", {}),
     **motion,
+    **probe,
   )
   if info.get("crashes"):  # attempts COLMAP's mapper crashed in (their signals)
     stats["mapping_crashes"] = info["crashes"]
