@@ -9,7 +9,7 @@
    each SfM run's colmap.log (`--verbose`: on the terminal).
 3. Prints the tables and writes `OUT/summary.md`, `OUT/{pck,flow,sfm}/results.{json,md}`
    and the figures (`pck/heatmaps.png`, `pck/matches.png`, `flow/flow.png`,
-   `sfm/sfm/<seq>/<method>/points.ply`, `.../reprojection.png`).
+   `sfm/sfm/<seq>/<method>/points.ply`, `.../reprojection.png`, `.../trajectory.png`).
 
     python -m ddl_jax.demo --out demo_out
 """
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
   total = time.perf_counter() - t0
   parts.append(
     f"\nTotal time: {total:.0f} s. Figures: pck/heatmaps.png, pck/matches.png, "
-    "flow/flow.png, sfm/sfm/*/*/reprojection.png, sfm/sfm/*/*/points.ply\n"
+    "flow/flow.png, sfm/sfm/*/*/{reprojection,trajectory}.png, sfm/sfm/*/*/points.ply\n"
   )
   summary = "".join(parts)
   (out / "summary.md").write_text(summary)

@@ -9,10 +9,13 @@ INPUT: a video file OpenCV reads (mp4, avi, mov, ...) or a folder of frames. OUT
   sparse/0/        the COLMAP model (cameras, images, points3D .bin)
   points.ply       its 3D points, coloured
   reprojection.png one frame with the model's points reprojected into it
+  trajectory.png   a top view of the model: the camera path and the points
   summary.json     frames, registered, points, track length, reprojection error, seconds
                    per stage, the model's weights digest, motion (the most moving frame
                    pair's median match displacement over the image diagonal; a camera
-                   that does not move stops the run before mapping), stationary_filtered (COLMAP's
+                   that does not move stops the run before mapping), motion_probe (the same
+                   measured on a few frame pairs before matching; it stops a static camera
+                   sooner), stationary_filtered (COLMAP's
                    verification crashed on matches that do not move, e.g. a static camera,
                    and ran again without them)
   colmap.log       COLMAP's own messages (shown in the terminal with -v)
@@ -71,7 +74,7 @@ def _frame_conf(args, stride: int):
 
 
 def _copy_outputs(stats: dict, sfm_dir: Path, out: Path) -> dict:
-  """OUT/sparse/0, OUT/points.ply and OUT/reprojection.png from the pipeline's folder."""
+  """OUT/sparse/0, points.ply, reprojection.png and trajectory.png from the pipeline's folder."""
   paths = {}
   src_model = sfm_dir / "sparse"
   if src_model.is_dir() and any(src_model.iterdir()):
@@ -82,7 +85,11 @@ def _copy_outputs(stats: dict, sfm_dir: Path, out: Path) -> dict:
     shutil.rmtree(dst, ignore_errors=True)
     tmp.rename(dst)
     paths["sparse"] = str(dst)
-  for key, name in (("ply", "points.ply"), ("overlay", "reprojection.png")):
+  for key, name in (
+    ("ply", "points.ply"),
+    ("overlay", "reprojection.png"),
+    ("trajectory", "trajectory.png"),
+  ):
     if stats.get(key) and Path(stats[key]).is_file():
       shutil.copyfile(stats[key], out / name)
       paths[key] = str(out / name)
@@ -121,7 +128,7 @@ def reconstruct(
   video.extract_frames(input_path, frames_dir, frames, progress=progress)
   if (frames_dir / video.STAMP).read_text() != before:  # other frames: the stage files are stale
     remove_output(out / "sfm")
-  for name in ("summary.json", "sparse", "points.ply", "reprojection.png"):  # this run's, or none
+  for name in ("summary.json", "sparse", "points.ply", "reprojection.png", "trajectory.png"):
     remove_output(out / name)
   timings["frames"] = round(time.perf_counter() - t0, 3)
   describe_fn = describers.model_describe_fn(*loaded, name=model)

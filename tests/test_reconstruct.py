@@ -49,6 +49,7 @@ def test_video_to_model_and_resume(synth_video, tmp_path, capfd):
     assert (out / "sparse" / "0" / name).is_file()
   assert (out / "points.ply").read_bytes().startswith(b"ply")
   assert cv2.imread(str(out / "reprojection.png")) is not None
+  assert cv2.imread(str(out / "trajectory.png")).shape == (600, 800, 3)
   assert (out / "frames" / "mask.png").is_file()  # the synthetic endoscope's field of view
   assert (out / "colmap.log").is_file()
   # quiet: COLMAP's solver messages are in the log, not on the terminal; the paths come last
@@ -103,13 +104,13 @@ def test_a_static_camera_is_an_error_before_matching(synth_video, tmp_path, capf
   vw.release()
   out = tmp_path / "out"
   (out / "sparse" / "0").mkdir(parents=True)
-  for stale in ("summary.json", "points.ply", "reprojection.png", "sparse/0/points3D.bin"):
+  for stale in ("summary.json", "points.ply", "trajectory.png", "sparse/0/points3D.bin"):
     (out / stale).write_text("from an earlier run")
   capfd.readouterr()
   assert reconstruct.main([str(video), str(out), "--grid-step", "4"]) == 2
   err = _lines(capfd.readouterr().err)
   assert re.match(r"error: .*out/frames: the camera does not move: .* probed", err[-1]), err
-  for stale in ("summary.json", "points.ply", "reprojection.png", "sparse"):
+  for stale in ("summary.json", "points.ply", "trajectory.png", "sparse"):
     assert not (out / stale).exists(), stale
   assert not (out / "sfm" / "dense_matches.h5").exists()  # stopped before matching
   assert (out / "sfm" / "motion_probe.json").is_file()  # finished stages stay: reruns resume

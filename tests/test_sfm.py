@@ -125,6 +125,16 @@ def test_oracle_dense_sfm_registers_all_frames(oracle_run):
   )
   overlay = cv2.imread(str(out / "reprojection.png"))
   assert overlay is not None and overlay.shape[0] >= 96
+  top = cv2.imread(st["trajectory"])  # the camera path drawn in red through every centre
+  rec = pycolmap.Reconstruction(out / "sparse")
+  images = sorted((rec.image(i) for i in rec.reg_image_ids()), key=lambda im: im.name)
+  centres = np.array([im.cam_from_world().inverse().translation for im in images])
+  xyz = np.array([p.xyz for p in rec.points3D.values()])
+  to_px, _ = sfm.evaluate._view_transform(xyz, centres, (800, 600))
+  assert top.shape == (600, 800, 3)
+  for x, y in np.rint(to_px(centres)).astype(int):
+    b, g, r = top[y, x]
+    assert r > 200 and g < 80 and b < 80, (x, y, top[y, x])
   print(f"oracle dense run: {st['_wall']:.1f}s, timings {st['timings']}")
 
 

@@ -248,3 +248,75 @@ def save_reprojection_overlay(
   out_png.parent.mkdir(parents=True, exist_ok=True)
   cv2.imwrite(str(out_png), canvas)
   return out_png
+
+
+def top_view_axes(points: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """Origin (3,) and axes (2, 3) of a reconstruction's top view.
+
+  points (N, 3), centres (K, 3) camera centres in frame order. The axes are the two main
+  directions of the points (with the cameras) about their median, the spread of a few far
+  outliers left out; the first one points along the camera's way (first to last centre).
+  """
+  xyz = np.concatenate([np.asarray(points, np.float64).reshape(-1, 3), centres], 0)
+  origin = np.median(xyz, axis=0)
+  d = np.linalg.norm(xyz - origin, axis=1)
+  core = xyz[d <= np.percentile(d, 98)] - origin
+  axes = np.linalg.svd(core, full_matrices=False)[2][:2]
+  if len(centres) > 1 and axes[0] @ (centres[-1] - centres[0]) < 0:
+    axes = -axes  # a rotation by 180 degrees about the view direction: still a top view
+  return origin, axes
+
+
+def _view_transform(points, centres, size: tuple[int, int], margin: int = 24):
+  """(to_pixels: 3D (M, 3) -> pixels (M, 2) of the top view fitted into size (W, H), axes)."""
+  origin, axes = top_view_axes(points, centres)
+  xy = np.concatenate([np.asarray(points, np.float64).reshape(-1, 3), centres], 0)
+  uv = (xy - origin) @ axes.T
+  lo = np.minimum(np.percentile(uv, 1, axis=0), uv[len(uv) - len(centres) :].min(0))
+  hi = np.maximum(np.percentile(uv, 99, axis=0), uv[len(uv) - len(centres) :].max(0))
+  w, h = size
+  scale = min(
+    (w - 2 * margin) / max(hi[0] - lo[0], 1e-9), (h - 2 * margin) / max(hi[1] - lo[1], 1e-9)
+  )
+  mid = (lo + hi) / 2
+
+  def to_pixels(p):
+    q = (np.asarray(p, np.float64).reshape(-1, 3) - origin) @ axes.T
+    return np.stack([w / 2 + (q[:, 0] - mid[0]) * scale, h / 2 - (q[:, 1] - mid[1]) * scale], 1)
+
+  return to_pixels, axes
+
+
+def save_trajectory_view(rec, out_png, size: tuple[int, int] = (800, 600)) -> Path:
+  """Top view of a reconstruction: its points in their colours, the registered cameras'
+  centres joined in frame (name) order (red, the first one circled) with their viewing
+  directions (blue). size: (W, H) px. Returns out_png."""
+  if rec is None or not rec.num_reg_images():
+    raise SequenceError("no reconstruction to draw")
+  images = sorted((rec.image(i) for i in rec.reg_image_ids()), key=lambda im: im.name)
+  poses = [im.cam_from_world() for im in images]
+  centres = np.array([np.asarray(p.inverse().translation, np.float64) for p in poses])
+  axes_z = np.array([np.asarray(p.rotation.matrix(), np.float64)[2] for p in poses])
+  pts = list(rec.points3D.values())
+  xyz = np.array([p.xyz for p in pts], np.float64).reshape(-1, 3)
+  rgb = np.array([p.color for p in pts], np.uint8).reshape(-1, 3)
+  to_px, axes = _view_transform(xyz, centres, size)
+  w, h = size
+  canvas = np.full((h, w, 3), 255, np.uint8)
+  uv = np.rint(to_px(xyz)).astype(np.int64)
+  inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+  canvas[uv[inside, 1], uv[inside, 0]] = rgb[inside, ::-1]  # BGR
+  c = to_px(centres)
+  view = (axes_z @ axes.T) * [12.0, -12.0]  # 12 px for a view direction in the drawing plane
+  for k in range(len(c)):
+    a, b = (tuple(int(v) for v in np.rint(x)) for x in (c[k], c[k] + view[k]))
+    cv2.line(canvas, a, b, (255, 0, 0), 1, cv2.LINE_AA)
+  cv2.polylines(canvas, [np.rint(c).astype(np.int32).reshape(-1, 1, 2)], False, (0, 0, 255), 2)
+  for k, p in enumerate(np.rint(c).astype(np.int64)):
+    cv2.circle(canvas, (int(p[0]), int(p[1])), 6 if k == 0 else 2, (0, 0, 255), -1 if k else 2)
+  text = f"top view: {len(c)} cameras (red, frame order; blue: view direction), {len(xyz)} points"
+  cv2.putText(canvas, text, (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+  out_png = Path(out_png)
+  out_png.parent.mkdir(parents=True, exist_ok=True)
+  cv2.imwrite(str(out_png), canvas)
+  return out_png

@@ -13,7 +13,8 @@ Files in OUT (each with a .meta.json stamp; re-runs skip finished stages):
   keypoints.h5, pairs.txt, dense_matches.h5 | sift_matches.h5, refined_keypoints.h5 (dense
   methods with `conf.refine.enabled`: featuremetric keypoint adjustment), database.db (+ .verified),
   features.h5 + matches.h5 (hloc layout), models/<k>/, sparse/ (largest model),
-  points.ply, reprojection.png, stats.json, colmap.log (COLMAP's output, unless verbose).
+  points.ply, reprojection.png, trajectory.png, stats.json, colmap.log (COLMAP's output,
+  unless verbose).
   With refinement, when the refined keypoints register fewer than `mapping.retry_below` of
   the frames, the unrefined database is mapped too (unrefined/); sparse/ is then the better
   model, and stats.json's `refine_fallback` says whether it is the unrefined one.
@@ -43,7 +44,12 @@ from .common import (
 from .conf import METHODS, KeypointConf, PairConf, SfMConf
 from .database import build_database, database_summary
 from .dense import match_dense
-from .evaluate import export_ply, reconstruction_stats, save_reprojection_overlay
+from .evaluate import (
+  export_ply,
+  reconstruction_stats,
+  save_reprojection_overlay,
+  save_trajectory_view,
+)
 from .keypoints import extract_keypoints
 from .mapping import (
   load_model,
@@ -100,8 +106,8 @@ def run_sfm(
   model with the same tag would reuse old matches). match_fn / match_batched_fn: the
   matcher (`ddl_jax.dense_match(_batched)` API; default ddl_jax's). camera: a
   pycolmap.Camera of known intrinsics, in place of `conf.database.intrinsics`. export:
-  write points.ply and reprojection.png (of `overlay_image`, default the middle registered
-  frame). verbose: COLMAP's output on the terminal instead of in `log_file` (default
+  write points.ply, reprojection.png (of `overlay_image`, default the middle registered
+  frame) and trajectory.png (a top view of the cameras and points). verbose: COLMAP's output on the terminal instead of in `log_file` (default
   OUT/colmap.log). progress: the stages' progress bars. overwrite: recompute every stage.
 
   Stats keys: registered, total, points, track_length, distinct_images_per_track,
@@ -322,6 +328,7 @@ def run_sfm(
     stats["overlay"] = str(
       save_reprojection_overlay(rec, seq, overlay_image, out / "reprojection.png")
     )
+    stats["trajectory"] = str(save_trajectory_view(rec, out / "trajectory.png"))
   stats[FORMAT_KEY] = FORMAT_VERSION
   stats["params"] = dict(
     keypoints=kc.method,
