@@ -187,6 +187,7 @@ def format_summary(s: dict) -> str:
     ("sparse", "COLMAP model"),
     ("ply", "point cloud"),
     ("overlay", "reprojection"),
+    ("trajectory", "top view"),
     ("colmap_log", "COLMAP log"),
   ):
     if key in p:

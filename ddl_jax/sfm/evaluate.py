@@ -302,7 +302,7 @@ def save_trajectory_view(rec, out_png, size: tuple[int, int] = (800, 600)) -> Pa
   rgb = np.array([p.color for p in pts], np.uint8).reshape(-1, 3)
   to_px, axes = _view_transform(xyz, centres, size)
   w, h = size
-  canvas = np.full((h, w, 3), 255, np.uint8)
+  canvas = np.full((h, w, 3), 40, np.uint8)  # dark grey: bright and dark points both show
   uv = np.rint(to_px(xyz)).astype(np.int64)
   inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
   canvas[uv[inside, 1], uv[inside, 0]] = rgb[inside, ::-1]  # BGR
@@ -310,12 +310,14 @@ def save_trajectory_view(rec, out_png, size: tuple[int, int] = (800, 600)) -> Pa
   view = (axes_z @ axes.T) * [12.0, -12.0]  # 12 px for a view direction in the drawing plane
   for k in range(len(c)):
     a, b = (tuple(int(v) for v in np.rint(x)) for x in (c[k], c[k] + view[k]))
-    cv2.line(canvas, a, b, (255, 0, 0), 1, cv2.LINE_AA)
-  cv2.polylines(canvas, [np.rint(c).astype(np.int32).reshape(-1, 1, 2)], False, (0, 0, 255), 2)
+    cv2.line(canvas, a, b, (255, 200, 0), 1, cv2.LINE_AA)
+  cv2.polylines(canvas, [np.rint(c).astype(np.int32).reshape(-1, 1, 2)], False, (60, 60, 255), 2)
   for k, p in enumerate(np.rint(c).astype(np.int64)):
-    cv2.circle(canvas, (int(p[0]), int(p[1])), 6 if k == 0 else 2, (0, 0, 255), -1 if k else 2)
+    cv2.circle(canvas, (int(p[0]), int(p[1])), 6 if k == 0 else 2, (60, 60, 255), -1 if k else 2)
   text = f"top view: {len(c)} cameras (red, frame order; blue: view direction), {len(xyz)} points"
-  cv2.putText(canvas, text, (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+  cv2.putText(
+    canvas, text, (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
+  )
   out_png = Path(out_png)
   out_png.parent.mkdir(parents=True, exist_ok=True)
   cv2.imwrite(str(out_png), canvas)
