@@ -6,7 +6,9 @@ r"""Reconstruct a video (or a folder of frames) in one command: dense matches ->
 INPUT: a video file OpenCV reads (mp4, avi, mov, ...) or a folder of frames. OUT gets:
 
   frames/          the frames taken (images/, mask.png when there is a field of view)
-  sparse/0/        the COLMAP model (cameras, images, points3D .bin)
+  sparse/0/        the COLMAP model (cameras, images, points3D .bin): the largest, when
+                   the frames fall apart into several (summary.json's models; the others
+                   are in sfm/models/)
   points.ply       its 3D points, coloured
   reprojection.png one frame with the model's points reprojected into it
   trajectory.png   a top view of the model: the camera path and the points
@@ -159,6 +161,7 @@ def reconstruct(
     "motion": stats.get("motion"),
     "motion_probe": stats.get("motion_probe"),
     "mapping_crashes": list(stats.get("mapping_crashes", [])),
+    "models": list(stats.get("models", [])),
     "seconds": timings,
     "total_seconds": round(time.perf_counter() - t0, 1),
     "paths": {"frames": str(frames_dir), **paths, "colmap_log": str(out / "colmap.log")},
@@ -192,6 +195,13 @@ def format_summary(s: dict) -> str:
   ):
     if key in p:
       lines.append(f"  {label + ':':<14} {p[key]}")
+  others = s.get("models", [])[1:]
+  if others:  # frames that did not connect to the kept model: reconstructed apart, not lost
+    sizes = ", ".join(str(n) for n in others)
+    lines.append(
+      f"  {len(others)} more model(s) of {sizes} frames, not joined to this one: "
+      f"{Path(p['frames']).parent / 'sfm' / 'models'}"
+    )
   lines.append(f"  {'summary:':<14} {Path(p['frames']).parent / 'summary.json'}")
   return "\n".join(lines)
 

@@ -45,6 +45,7 @@ def test_video_to_model_and_resume(synth_video, tmp_path, capfd):
   assert summary["points"] > 100 and summary["track_length"] > 2
   assert len(summary["model_digest"]) == 16
   assert summary["stationary_filtered"] is False and summary["mapping_crashes"] == []
+  assert summary["models"][0] == summary["registered"]  # the largest model is the one kept
   for name in ("cameras.bin", "images.bin", "points3D.bin"):
     assert (out / "sparse" / "0" / name).is_file()
   assert (out / "points.ply").read_bytes().startswith(b"ply")
@@ -114,3 +115,15 @@ def test_a_static_camera_is_an_error_before_matching(synth_video, tmp_path, capf
     assert not (out / stale).exists(), stale
   assert not (out / "sfm" / "dense_matches.h5").exists()  # stopped before matching
   assert (out / "sfm" / "motion_probe.json").is_file()  # finished stages stay: reruns resume
+
+
+def test_the_summary_names_the_models_not_kept(tmp_path):
+  s = dict(registered=12, frames=20, size=[128, 160], points=900, track_length=4.0)
+  s.update(mean_reprojection_error=0.5, total_seconds=10.0, paths=dict(frames=str(tmp_path / "f")))
+  lines = reconstruct.format_summary({**s, "models": [12, 5, 3]}).splitlines()
+  extra = [ln for ln in lines if "more model" in ln]
+  assert len(extra) == 1 and "2 more model(s) of 5, 3 frames" in extra[0]
+  assert extra[0].endswith(str(tmp_path / "sfm" / "models"))
+  assert not any(
+    "more model" in ln for ln in reconstruct.format_summary({**s, "models": [12]}).splitlines()
+  )

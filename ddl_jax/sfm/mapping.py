@@ -409,6 +409,7 @@ def run_mapping(
   k, rec = largest_model(models)
   info = dict(
     num_models=len(models),
+    model_sizes=sorted((m.num_reg_images() for m in models.values()), reverse=True),
     best_model=k,
     registered=0 if rec is None else rec.num_reg_images(),
     points=0 if rec is None else rec.num_points3D(),
@@ -435,8 +436,9 @@ def run_mapping(
 
 
 def mapping_info(out_dir) -> dict:
-  """What `run_mapping` recorded in OUT/mapping.done's stamp: num_models, registered,
-  points, seed_used and attempts (the last two absent in stamps of earlier versions)."""
+  """What `run_mapping` recorded in OUT/mapping.done's stamp: num_models, model_sizes
+  (registered images per model, largest first), registered, points, seed_used and attempts
+  (model_sizes, seed_used and attempts absent in stamps of earlier versions)."""
   sp = stamp_path(Path(out_dir) / "mapping.done")
   try:
     meta = json.loads(sp.read_text())

@@ -113,7 +113,8 @@ def run_sfm(
   Stats keys: registered, total, points, track_length, distinct_images_per_track,
   mean_reprojection_error, observations, (with ground_truth.npz) rotation_error_deg,
   translation_error (+ medians, relative), plus method, database counts, timings (s),
-  mapping_seed, mapping_attempts, mapping_crashes (if any), motion and motion_pairs (the camera
+  mapping_seed, mapping_attempts, mapping_crashes (if any), models (registered images of each
+  model COLMAP made, largest first: the largest is the one kept, the others are in models/), motion and motion_pairs (the camera
   motion check before mapping, `ddl_jax.sfm.motion`), motion_probe (its probe before matching,
   dense methods), output paths,
   `refine` (with `conf.refine.enabled`: the
@@ -303,6 +304,7 @@ def run_sfm(
     mapping_seed=info.get("seed_used", conf.seed),
     mapping_attempts=info.get("attempts", 1),
     mapping_init=info.get("init_options", {}),
+    models=info.get("model_sizes", []),
     **motion,
     **probe,
   )
