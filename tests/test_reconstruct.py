@@ -127,3 +127,27 @@ def test_the_summary_names_the_models_not_kept(tmp_path):
   assert not any(
     "more model" in ln for ln in reconstruct.format_summary({**s, "models": [12]}).splitlines()
   )
+
+
+def test_a_video_with_a_cut_gives_two_models_and_says_so(tmp_path, capfd):
+  """Two development sequences one after the other (a cut): each part its own model; the
+  smaller is reported, not dropped."""
+  from ddl_jax.data import synthetic
+
+  vw = cv2.VideoWriter(str(tmp_path / "cut.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 96))
+  for seed in (6004, 6005):
+    seq = synthetic.generate_sequence(
+      tmp_path / f"seq{seed}", seed=seed, frames=8, height=96, width=128, num_points=200
+    )
+    for f in sorted((seq / "images").iterdir()):
+      vw.write(cv2.imread(str(f)))
+  vw.release()
+  out = tmp_path / "out"
+  capfd.readouterr()
+  assert reconstruct.main([str(tmp_path / "cut.avi"), str(out), "--grid-step", "4"]) == 0
+  summary = json.loads((out / "summary.json").read_text())
+  models = summary["models"]
+  assert len(models) >= 2 and models[0] == summary["registered"] and models[1] >= 6, models
+  line = [ln for ln in _lines(capfd.readouterr().out) if "more model" in ln]
+  assert len(line) == 1 and line[0].endswith(str(out / "sfm" / "models")), line
+  assert len([d for d in (out / "sfm" / "models").iterdir() if d.is_dir()]) == len(models)
