@@ -270,8 +270,8 @@ def top_view_axes(points: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, 
 def _view_transform(points, centres, size: tuple[int, int], margin: int = 24):
   """(to_pixels: 3D (M, 3) -> pixels (M, 2) of the top view fitted into size (W, H), axes)."""
   origin, axes = top_view_axes(points, centres)
-  xy = np.concatenate([np.asarray(points, np.float64).reshape(-1, 3), centres], 0)
-  uv = (xy - origin) @ axes.T
+  xyz = np.concatenate([np.asarray(points, np.float64).reshape(-1, 3), centres], 0)
+  uv = (xyz - origin) @ axes.T
   lo = np.minimum(np.percentile(uv, 1, axis=0), uv[len(uv) - len(centres) :].min(0))
   hi = np.maximum(np.percentile(uv, 99, axis=0), uv[len(uv) - len(centres) :].max(0))
   w, h = size

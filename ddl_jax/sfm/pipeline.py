@@ -10,8 +10,9 @@ All go through the same COLMAP mapper and statistics. The options are one `SfMCo
 (`ddl_jax.sfm.conf`: per-stage confs and the named confs "paper" and "video").
 
 Files in OUT (each with a .meta.json stamp; re-runs skip finished stages):
-  keypoints.h5, pairs.txt, dense_matches.h5 | sift_matches.h5, refined_keypoints.h5 (dense
-  methods with `conf.refine.enabled`: featuremetric keypoint adjustment), database.db (+ .verified),
+  keypoints.h5, motion_probe.json (dense methods), pairs.txt, dense_matches.h5 |
+  sift_matches.h5, refined_keypoints.h5 (dense methods with `conf.refine.enabled`:
+  featuremetric keypoint adjustment), database.db (+ .verified),
   features.h5 + matches.h5 (hloc layout), models/<k>/, sparse/ (largest model),
   points.ply, reprojection.png, trajectory.png, stats.json, colmap.log (COLMAP's output,
   unless verbose).
@@ -107,16 +108,16 @@ def run_sfm(
   matcher (`ddl_jax.dense_match(_batched)` API; default ddl_jax's). camera: a
   pycolmap.Camera of known intrinsics, in place of `conf.database.intrinsics`. export:
   write points.ply, reprojection.png (of `overlay_image`, default the middle registered
-  frame) and trajectory.png (a top view of the cameras and points). verbose: COLMAP's output on the terminal instead of in `log_file` (default
-  OUT/colmap.log). progress: the stages' progress bars. overwrite: recompute every stage.
+  frame) and trajectory.png (a top view of the cameras and points). verbose: COLMAP's
+  output on the terminal instead of in `log_file` (default OUT/colmap.log). progress: the stages' progress bars. overwrite: recompute every stage.
 
   Stats keys: registered, total, points, track_length, distinct_images_per_track,
   mean_reprojection_error, observations, (with ground_truth.npz) rotation_error_deg,
   translation_error (+ medians, relative), plus method, database counts, timings (s),
   mapping_seed, mapping_attempts, mapping_crashes (if any), models (registered images of each
-  model COLMAP made, largest first: the largest is the one kept, the others are in models/), motion and motion_pairs (the camera
-  motion check before mapping, `ddl_jax.sfm.motion`), motion_probe (its probe before matching,
-  dense methods), output paths,
+  model COLMAP made, largest first: the largest is the one kept, the others are in models/),
+  motion and motion_pairs (the camera motion check before mapping, `ddl_jax.sfm.motion`),
+  motion_probe (its probe before matching, dense methods), output paths,
   `refine` (with `conf.refine.enabled`: the
   refinement's nodes, tracks, costs, shifts in px, seconds; its time is `timings['refine']`), `params` (the resolved options: pixel
   thresholds, camera) and `conf` (`conf.to_dict()`).
