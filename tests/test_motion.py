@@ -203,3 +203,18 @@ def test_the_reconstruct_flag_sets_the_floor():
   assert reconstruct._sfm_conf(args).mapping.min_motion == 0.0
   args.min_motion = None
   assert reconstruct._sfm_conf(args).mapping.min_motion == MappingConf().min_motion == 0.007
+
+
+@pytest.mark.parametrize(
+  "extra, span",
+  [({}, 2), (dict(matching=dict(adaptive=True, adaptive_max_extra=7)), 9), (dict(kf=1), 4)],
+)
+def test_the_probe_spans_the_farthest_pairs_the_run_may_match(moving_run, tmp_path, extra, span):
+  """Window 2; adaptive search: 7 more; keyframes: any two of the 5 frames."""
+  conf = CONF.replace(mapping=dict(min_motion=0.99), pairs=dict(window=2, keyframes="kf" in extra))
+  if "matching" in extra:
+    conf = conf.replace(matching=extra["matching"])
+  with pytest.raises(SequenceError, match="probed"):  # the floor stops it at the probe
+    _run(moving_run[0], tmp_path / "out", conf)
+  stamp = json.loads((tmp_path / "out" / "motion_probe.json.meta.json").read_text())
+  assert stamp["params"]["window"] == span

@@ -183,13 +183,14 @@ def run_sfm(
     if method == "dense_sift" and describe_fn is None:
       describe_fn = dense_sift_describe_fn()
     if method != "sift" and mapc.min_motion and mapc.motion_probe:  # a static video stops here
+      span = pc.window + (mc.adaptive_max_extra if mc.adaptive else 0)  # the farthest pair
       probe = timed(
         "motion probe",
         check_motion_early,
         seq,
         out / "motion_probe.json",
         describe_fn,
-        pc.window,
+        max(span, len(names) - 1) if pc.keyframes else span,
         (verification_options or {}).get("ransac.max_error", 4.0),
         mapc.min_motion,
         descriptor_tag=descriptor_tag,
