@@ -148,7 +148,8 @@ def probe_motion(
 
   medians = []
   quiet = {} if progress else {"disable": True}
-  for i, j in progress_bar(pairs if len(points) >= 8 else [], desc="motion probe", **quiet):
+  todo = pairs if len(points) >= 8 else []
+  for i, j in progress_bar(todo, desc="motion probe", unit="pair", **quiet):
     res = match_fn(describe(i), describe(j), points)
     keep = np.asarray(res["valid"], bool)
     a = points[keep].astype(np.float64)
