@@ -169,7 +169,7 @@ def test_a_rerun_reads_the_probe_and_decides_again(moving_run):
     check_motion_early(seq, out / "motion_probe.json", boom, window + 1, max_error, 0.0, **kw)
 
 
-def test_a_probe_without_evidence_does_not_stop(tmp_path):
+def test_a_probe_without_evidence_does_not_stop(tmp_path, caplog):
   """Descriptors that match nothing consistently: no pair measured, the run goes on."""
   seq = _static_sequence(tmp_path / "seq")
   rng = np.random.default_rng(0)
@@ -186,6 +186,8 @@ def test_a_probe_without_evidence_does_not_stop(tmp_path):
     "pairs": 0,
     "probed": len(probe_pairs(5, 4)),
   }
+  n = len(probe_pairs(5, 4))
+  assert any(f"none of {n} probed frame pairs" in r.getMessage() for r in caplog.records)
 
 
 def test_min_motion_is_checked():

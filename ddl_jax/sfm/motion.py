@@ -28,6 +28,7 @@ import numpy as np
 
 from ddl_jax.errors import SequenceError
 
+from .common import logger
 from .common import progress as progress_bar
 from .database import _query_ro, check_database
 
@@ -206,4 +207,12 @@ def check_motion_early(
     write_stamp(out_path, PROBE_STAGE, params)
   if probe["pairs"] and probe["motion"] < min_motion:
     raise _static_error(seq_dir, probe["motion"], probe["pairs"], min_motion, "probed frame pairs")
+  if probe["probed"] and not probe["pairs"]:
+    logger.warning(
+      "%s: none of %d probed frame pairs has %d consistent matches: the frames may barely"
+      " overlap (a fast camera: take every frame) or show too little texture",
+      seq_dir,
+      probe["probed"],
+      PROBE_MIN_INLIERS,
+    )
   return {"motion_probe": None if probe["motion"] is None else round(probe["motion"], 5)}
