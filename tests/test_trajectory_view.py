@@ -42,3 +42,13 @@ def test_the_view_fits_the_points_and_cameras_into_the_picture():
   dx = to_px(np.array([[1.0, 0, 0]])) - p0
   dy = to_px(np.array([[0, 1.0, 0]])) - p0
   assert np.linalg.norm(dx) == pytest.approx(np.linalg.norm(dy), rel=1e-2)
+
+
+def test_a_model_of_two_cameras_and_no_points_still_has_a_view():
+  centres = np.array([[0.0, 0, 0], [1.0, 0.5, 0]])
+  origin, axes = top_view_axes(np.zeros((0, 3)), centres)
+  assert axes.shape == (2, 3) and np.allclose(axes @ axes.T, np.eye(2))
+  c = _view_transform(np.zeros((0, 3)), centres, (800, 600))[0](centres)
+  assert np.all(np.isfinite(c)) and np.all((c >= 0) & (c <= [800, 600]))
+  origin, axes = top_view_axes(np.zeros((0, 3)), centres[:1])  # one camera
+  assert axes.shape == (2, 3)

@@ -261,7 +261,10 @@ def top_view_axes(points: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, 
   origin = np.median(xyz, axis=0)
   d = np.linalg.norm(xyz - origin, axis=1)
   core = xyz[d <= np.percentile(d, 98)] - origin
-  axes = np.linalg.svd(core, full_matrices=False)[2][:2]
+  if len(core) >= 2:  # (N, 3) with N >= 2: at least 2 right singular vectors
+    axes = np.linalg.svd(core, full_matrices=False)[2][:2]
+  else:
+    axes = np.eye(3)[:2]
   if len(centres) > 1 and axes[0] @ (centres[-1] - centres[0]) < 0:
     axes = -axes  # a rotation by 180 degrees about the view direction: still a top view
   return origin, axes

@@ -162,7 +162,7 @@ def probe_motion(
     if inliers.sum() >= PROBE_MIN_INLIERS:
       medians.append(float(np.median(np.hypot(*(a[inliers] - b[inliers]).T))))
   largest = max(medians) / diagonal if medians else None
-  return {"motion": largest, "pairs": len(medians), "probed": len(pairs)}
+  return {"motion": largest, "pairs": len(medians), "probed": len(todo)}
 
 
 def check_motion_early(
