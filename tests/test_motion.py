@@ -169,6 +169,29 @@ def test_a_rerun_reads_the_probe_and_decides_again(moving_run):
     check_motion_early(seq, out / "motion_probe.json", boom, window + 1, max_error, 0.0, **kw)
 
 
+def test_the_probe_holds_few_descriptor_maps(tmp_path):
+  """A long video's probe keeps the maps of the frames still to pair, not of every frame."""
+  import weakref
+
+  seq = _static_sequence(tmp_path / "seq")
+  for k in range(5, 40):  # 40 frames: the toy's five, repeated
+    shutil.copyfile(seq / "images" / f"{k % 5:08d}.png", seq / "images" / f"{k:08d}.png")
+  maps, alive = [], []
+
+  def describe(images):
+    d = np.full(np.asarray(images).shape[:3] + (4,), 0.5, np.float32)  # owns its data
+    maps.append(weakref.ref(d))
+    return d
+
+  def match(a, b, points):
+    alive.append(sum(r() is not None for r in maps))
+    return numpy_dense_match(a, b, points)
+
+  res = probe_motion(seq, describe, 10, 4.0, match, False)
+  assert res["probed"] == len(probe_pairs(40, 10)) and len(maps) > 12
+  assert max(alive) <= 6, (max(alive), len(maps))
+
+
 def test_a_probe_without_evidence_does_not_stop(tmp_path, caplog):
   """Descriptors that match nothing consistently: no pair measured, the run goes on."""
   seq = _static_sequence(tmp_path / "seq")

@@ -151,6 +151,8 @@ def probe_motion(
   quiet = {} if progress else {"disable": True}
   todo = pairs if len(points) >= 8 else []
   for i, j in progress_bar(todo, desc="motion probe", unit="pair", **quiet):
+    for k in [k for k in cache if k < i]:  # pairs come in source order: earlier frames are done
+      del cache[k]
     res = match_fn(describe(i), describe(j), points)
     keep = np.asarray(res["valid"], bool)
     a = points[keep].astype(np.float64)
