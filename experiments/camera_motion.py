@@ -12,8 +12,7 @@ a film clip of people before still cameras; the geometry test bed and endoscopy 
   python benchmarks/sfm_geometry.py --data D --slow 0,1 --planar 0 --pause 0 --endoscopy 6000 \
     --candidates w10g2f6bi
   python experiments/camera_motion.py tree=T/sfm/database.db \
-    slow1=D/slow1_20_120x160/runs/w10g2f6bi/database.db ... --probe tree=T/frames \
-    slow1=D/slow1_20_120x160 ... --out benchmarks/results/camera_motion.json
+    slow1=D/slow1_20_120x160/runs/w10g2f6bi/database.db ... --out benchmarks/results/camera_motion.json
 
 `--probe NAME=SEQ ...` also measures sequence folders with the probe before matching
 (`ddl_jax.sfm.motion.probe_motion`: the shipped model, the video conf's window and scaled
@@ -53,12 +52,10 @@ def measure(db_path) -> dict:
   )
 
 
-def probe(seq) -> dict:
+def probe(seq, describe_fn) -> dict:
   """{'pairs' (measured), 'probed', 'motion' (share of the diagonal), 'stops', 'seconds'}."""
   import time
 
-  import ddl_jax
-  from ddl_jax.describers import model_describe_fn
   from ddl_jax.sequences import image_size, list_images
   from ddl_jax.sfm import SfMConf
   from ddl_jax.sfm.mapping import pixel_thresholds
@@ -67,7 +64,6 @@ def probe(seq) -> dict:
   conf = SfMConf.named("video")
   shape = image_size(seq, list_images(seq, allow_gaps=True))
   max_error = pixel_thresholds(shape, conf.mapping.threshold_scale)[0]["ransac.max_error"]
-  describe_fn = model_describe_fn(*ddl_jax.load_pretrained(), name="pretrained")
   t0 = time.perf_counter()
   res = probe_motion(seq, describe_fn, conf.pairs.window, max_error, progress=False)
   share = res["motion"]
@@ -97,7 +93,13 @@ def main(argv=None) -> int:
   ap.add_argument("--out", default=None, help="JSON output")
   a = ap.parse_args(argv)
   rows = {n: dict(database=p, **measure(p)) for n, p in _named(ap, a.databases).items()}
-  probes = {n: dict(sequence=p, **probe(p)) for n, p in _named(ap, a.probe).items()}
+  probes = {}
+  if a.probe:  # the shipped model, loaded once
+    import ddl_jax
+    from ddl_jax.describers import model_describe_fn
+
+    fn = model_describe_fn(*ddl_jax.load_pretrained(), name="pretrained")
+    probes = {n: dict(sequence=p, **probe(p, fn)) for n, p in _named(ap, a.probe).items()}
   C.print_table(
     ["sequence", "pairs", "largest median (px)", "share of diagonal", "stopped"],
     [[n, r["pairs"], r["largest_median_px"], r["motion"], r["stops"]] for n, r in rows.items()],

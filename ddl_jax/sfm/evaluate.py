@@ -241,9 +241,12 @@ def save_reprojection_overlay(
     f" (green observed, red reprojected)"
   )
   cv2.rectangle(canvas, (0, 0), (min(canvas.shape[1], 8 * len(text)), 22), (0, 0, 0), -1)
-  cv2.putText(
-    canvas, text, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
-  )
+  return _write_captioned(canvas, text, (5, 15), out_png)
+
+
+def _write_captioned(canvas: np.ndarray, text: str, origin, out_png) -> Path:
+  """Write `text` in white at `origin` (x, y) on the BGR `canvas`, save it as out_png."""
+  cv2.putText(canvas, text, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
   out_png = Path(out_png)
   out_png.parent.mkdir(parents=True, exist_ok=True)
   cv2.imwrite(str(out_png), canvas)
@@ -318,10 +321,4 @@ def save_trajectory_view(rec, out_png, size: tuple[int, int] = (800, 600)) -> Pa
   for k, p in enumerate(np.rint(c).astype(np.int64)):
     cv2.circle(canvas, (int(p[0]), int(p[1])), 6 if k == 0 else 2, (60, 60, 255), -1 if k else 2)
   text = f"top view: {len(c)} cameras (red, frame order; blue: view direction), {len(xyz)} points"
-  cv2.putText(
-    canvas, text, (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
-  )
-  out_png = Path(out_png)
-  out_png.parent.mkdir(parents=True, exist_ok=True)
-  cv2.imwrite(str(out_png), canvas)
-  return out_png
+  return _write_captioned(canvas, text, (8, 16), out_png)

@@ -109,7 +109,8 @@ def run_sfm(
   pycolmap.Camera of known intrinsics, in place of `conf.database.intrinsics`. export:
   write points.ply, reprojection.png (of `overlay_image`, default the middle registered
   frame) and trajectory.png (a top view of the cameras and points). verbose: COLMAP's
-  output on the terminal instead of in `log_file` (default OUT/colmap.log). progress: the stages' progress bars. overwrite: recompute every stage.
+  output on the terminal instead of in `log_file` (default OUT/colmap.log). progress: the
+  stages' progress bars. overwrite: recompute every stage.
 
   Stats keys: registered, total, points, track_length, distinct_images_per_track,
   mean_reprojection_error, observations, (with ground_truth.npz) rotation_error_deg,
