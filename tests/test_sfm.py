@@ -859,7 +859,9 @@ def test_global_mapper_reuses_matches_and_recovers_poses(
   monkeypatch.undo()
   inc = sfm.run_sfm(toy_seq, out, conf=ORACLE_CONF, **kw)  # back to incremental: remaps
   assert (out / "mapping.done").stat().st_mtime_ns != done
-  assert inc["points"] == st["points"] and inc["registered"] == 8
+  # COLMAP's mapper runs on THREADS threads, so the point count may differ by a few tracks
+  assert inc["registered"] == 8 and inc["points"] == pytest.approx(st["points"], rel=0.05)
+  assert inc["rotation_error_deg_rotation_aligned"] < 0.5
 
 
 def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(
