@@ -4,6 +4,7 @@ import json
 import re
 
 import cv2
+import pycolmap
 import pytest
 
 from ddl_jax import reconstruct
@@ -150,4 +151,9 @@ def test_a_video_with_a_cut_gives_two_models_and_says_so(tmp_path, capfd):
   assert len(models) >= 2 and models[0] == summary["registered"] and models[1] >= 6, models
   line = [ln for ln in _lines(capfd.readouterr().out) if "more model" in ln]
   assert len(line) == 1 and line[0].endswith(str(out / "sfm" / "models")), line
-  assert len([d for d in (out / "sfm" / "models").iterdir() if d.is_dir()]) == len(models)
+  dirs = [d for d in (out / "sfm" / "models").iterdir() if d.is_dir()]
+  assert len(dirs) == len(models)
+  shots = [
+    {int(im.name[:8]) < 8 for im in pycolmap.Reconstruction(str(d)).images.values()} for d in dirs
+  ]
+  assert all(len(s) == 1 for s in shots), shots  # no model holds frames of both shots

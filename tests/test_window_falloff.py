@@ -33,7 +33,7 @@ def stages(tmp_path):
     cv2.imwrite(str(seq / "images" / f"{i:08d}.png"), image)
   names = list_images(seq)
   frame_of = {load_image(seq, n).tobytes(): i for i, n in enumerate(names)}
-  calls = []
+  calls, cut = [], {}  # cut: {"at": first frame after the cut, "share": of the pairs across it}
 
   def describe(images):
     out = np.zeros(images.shape[:3] + (2,), np.float32)
@@ -42,12 +42,15 @@ def stages(tmp_path):
     return out
 
   def match(desc_a, desc_b, points_a, cycle_threshold=3.0):
-    gap = abs(int(round(float(desc_b[0, 0, 0]) - float(desc_a[0, 0, 0]))))
-    calls.append(gap)
+    fa, fb = (int(round(float(d[0, 0, 0]))) for d in (desc_a, desc_b))
+    calls.append(abs(fb - fa))
+    share = SHARE.get(abs(fb - fa), 0.0)
+    if cut and (fa < cut["at"]) != (fb < cut["at"]):
+      share = cut["share"]
     n = len(points_a)
     return dict(
       points_b=np.asarray(points_a, np.int32),
-      valid=np.arange(n) < int(round(SHARE.get(gap, 0.0) * n)),
+      valid=np.arange(n) < int(round(share * n)),
       cycle_error=np.zeros(n, np.float32),
       score=np.ones(n, np.float32),
     )
@@ -66,7 +69,7 @@ def stages(tmp_path):
     stored = {(int(r["name0"][:8]), int(r["name1"][:8])) for r in sfm.dense.read_raw_matches(raw)}
     return stored, json.loads(sfm.common.stamp_path(raw).read_text())
 
-  return names, run, calls
+  return names, run, calls, cut
 
 
 def _expected(n: int, max_gap: int, bidirectional: bool) -> set:
@@ -75,7 +78,7 @@ def _expected(n: int, max_gap: int, bidirectional: bool) -> set:
 
 
 def test_each_frames_pairs_end_where_the_matches_fall_off(stages, tmp_path):
-  names, run, calls = stages
+  names, run, calls, _ = stages
   stored, stamp = run(tmp_path / "off.h5", 0.0)
   assert stored == _expected(8, 4, False)  # off: the whole window
   stored, stamp = run(tmp_path / "f6.h5", 0.6)
@@ -91,7 +94,7 @@ def test_each_frames_pairs_end_where_the_matches_fall_off(stages, tmp_path):
 
 
 def test_a_resumed_schedule_stores_the_same_pairs(stages, tmp_path, monkeypatch):
-  names, run, calls = stages
+  names, run, calls, _ = stages
   want, _ = run(tmp_path / "whole.h5", 0.6)
   real_write = sfm.dense._write_pair
   written = []
@@ -109,6 +112,22 @@ def test_a_resumed_schedule_stores_the_same_pairs(stages, tmp_path, monkeypatch)
     assert 0 < sum(1 for k in f) < len(want)
   monkeypatch.undo()
   assert run(tmp_path / "resumed.h5", 0.6)[0] == want
+
+
+def test_no_frame_is_matched_across_a_cut(stages, tmp_path):
+  """Frames 0-3 and 4-7 are two shots: the pairs across the cut keep 0.3 of the queries, so the
+  nearest targets of frames 3 and 4 are 0.3 on one side and 0.9 on the other; that side goes.
+  (Frame 5's pairs end at frame 3, across the cut, before frame 7: one schedule per frame.)"""
+  names, run, calls, cut = stages
+  cut.update(at=4, share=0.3)
+  stored, _ = run(tmp_path / "cut.h5", 0.6, bidirectional=True)
+  shot = {(i, j) for i, j in _expected(4, 2, True)}
+  assert stored == (shot | {(i + 4, j + 4) for i, j in shot}) - {(5, 7)}
+  for batch in (1, 3):
+    assert run(tmp_path / f"cut{batch}.h5", 0.6, bidirectional=True, batch=batch)[0] == stored
+  cut.update(share=0.6)  # not below 0.6 of the other side's nearest: the frames overlap
+  across = run(tmp_path / "overlap.h5", 0.6, bidirectional=True)[0]
+  assert {(3, 4), (4, 3)} <= across and across - stored
 
 
 def test_window_falloff_option_and_errors():

@@ -134,6 +134,21 @@ def _write_pair(f: h5py.File, name0: str, name1: str, data: dict, attrs: dict) -
     g.attrs[k] = v
 
 
+def _without_cut_side(i: int, targets: list[int], falloff: float, ratios_of) -> list[int]:
+  """Frame i's `targets` (nearest first) less the side of i whose nearest target's share is
+  below `falloff` times the other side's nearest (a cut, or frames it no longer overlaps):
+  `ratios_of([j0, j1])` gives the two shares. All of them when one side has no target."""
+  before, after = [j for j in targets if j < i], [j for j in targets if j > i]
+  if not before or not after:
+    return targets
+  r_before, r_after = ratios_of([before[0], after[0]])
+  if r_before < falloff * r_after:
+    return after
+  if r_after < falloff * r_before:
+    return before
+  return targets
+
+
 def _open_partial(partial: Path, params: dict) -> h5py.File:
   """Resume a half-written output with the same params, else start a new one."""
   text = params_digest(params)
@@ -185,7 +200,9 @@ def match_dense(
   `window_falloff` > 0 is the opposite schedule: each source frame's targets are matched
   nearest first, and the first one whose cycle-consistent share falls below `window_falloff`
   times that of the nearest target ends the frame's pairs (it and the farther ones are not
-  stored; the stamp's `num_pairs` counts the stored ones).
+  stored; the stamp's `num_pairs` counts the stored ones). A side (earlier or later frames)
+  whose nearest target already falls below `window_falloff` times the other side's nearest
+  is left out (a cut: the frame is matched only into its own shot).
   Descriptors are passed to the matcher in `storage_dtype` unless `match_dtype` is given
   (ddl_jax.dense_match casts to its compute dtype inside the jitted program).
   subpixel=True refines each kept target to sub-pixel precision (a parabola through the
@@ -323,6 +340,20 @@ def match_dense(
       dict(n_query=len(pts), n_valid=int(valid.sum()), inlier_ratio=ratio),
     )
 
+  def ratios(i: int, js: list[int], computed: dict) -> list[float]:
+    """Cycle-consistent shares of the pairs (i, j), j in js: stored ones read, the others
+    matched (their results added to `computed`)."""
+    missing = [j for j in js if j not in computed and pair_key(names[i], names[j]) not in f]
+    for s in range(0, len(missing), pair_batch_size):
+      batch = missing[s : s + pair_batch_size]
+      computed.update((j, keep(i, r)) for j, r in zip(batch, run_batch(i, batch)))
+    return [
+      computed[j][1]["inlier_ratio"]
+      if j in computed
+      else float(f[pair_key(names[i], names[j])].attrs["inlier_ratio"])
+      for j in js
+    ]
+
   partial = out_path.with_name(out_path.name + ".partial")
   f = _open_partial(partial, params)
   f.attrs["kind"] = "dense"
@@ -332,9 +363,11 @@ def match_dense(
   try:
     pbar = bar(progress, total=len(pairs), desc="dense matching", unit="pair")
     for i in sorted(by_source):
-      targets = by_source[i]
+      targets = all_targets = by_source[i]
+      computed = {}  # j -> (datasets, attrs) of pairs (i, j) matched and not yet written
       if falloff:  # nearest first: the schedule stops at the first pair whose matches fell off
         targets = sorted(targets, key=lambda j, i=i: (abs(j - i), j))
+        targets = _without_cut_side(i, targets, falloff, lambda js, i=i: ratios(i, js, computed))
       search = AdaptiveSearch(adaptive_max_extra)
       first, kept, ended = None, 0, False
       step = pair_batch_size if falloff else len(targets)  # falloff: decide after each batch
@@ -342,29 +375,19 @@ def match_dense(
         if ended:  # the matches fell off: frame i's farther targets are left out
           break
         chunk = targets[start : start + step]
-        missing = [j for j in chunk if pair_key(names[i], names[j]) not in f]
-        computed = {}
-        for s in range(0, len(missing), pair_batch_size):
-          batch = missing[s : s + pair_batch_size]
-          computed.update(zip(batch, run_batch(i, batch)))
-        for j in chunk:
-          if j in computed:
-            data, attrs = keep(i, computed[j])
-            ratio = attrs["inlier_ratio"]
-          else:
-            ratio = float(f[pair_key(names[i], names[j])].attrs["inlier_ratio"])
+        for j, ratio in zip(chunk, ratios(i, chunk, computed)):
           if falloff and first is not None and ratio < falloff * first:
             ended = True
             break
           first = ratio if first is None else first
           if j in computed:
-            _write_pair(f, names[i], names[j], data, attrs)
+            _write_pair(f, names[i], names[j], *computed.pop(j))
           search.add(ratio)
           kept += 1
           pbar.update(1)
-      pbar.update(len(targets) - kept)
+      pbar.update(len(all_targets) - kept)
       n_pairs += kept
-      if adaptive and targets and kept == len(targets):
+      if adaptive and targets and kept == len(all_targets):
         j = max(targets) + 1
         stop = False
         while not stop and j < len(names):
