@@ -33,7 +33,9 @@ def stages(tmp_path):
     cv2.imwrite(str(seq / "images" / f"{i:08d}.png"), image)
   names = list_images(seq)
   frame_of = {load_image(seq, n).tobytes(): i for i, n in enumerate(names)}
-  calls, cut = [], {}  # cut: {"at": first frame after the cut, "share": of the pairs across it}
+  # cut: {"at": first frame after a cut, "share": of the pairs across it} or {"bad": a frame
+  # that matches nothing}
+  calls, cut = [], {}
 
   def describe(images):
     out = np.zeros(images.shape[:3] + (2,), np.float32)
@@ -45,8 +47,10 @@ def stages(tmp_path):
     fa, fb = (int(round(float(d[0, 0, 0]))) for d in (desc_a, desc_b))
     calls.append(abs(fb - fa))
     share = SHARE.get(abs(fb - fa), 0.0)
-    if cut and (fa < cut["at"]) != (fb < cut["at"]):
+    if "at" in cut and (fa < cut["at"]) != (fb < cut["at"]):
       share = cut["share"]
+    if cut.get("bad") in (fa, fb):
+      share = 0.05
     n = len(points_a)
     return dict(
       points_b=np.asarray(points_a, np.int32),
@@ -128,6 +132,16 @@ def test_no_frame_is_matched_across_a_cut(stages, tmp_path):
   cut.update(share=0.6)  # not below 0.6 of the other side's nearest: the frames overlap
   across = run(tmp_path / "overlap.h5", 0.6, bidirectional=True)[0]
   assert {(3, 4), (4, 3)} <= across and across - stored
+
+
+def test_one_bad_frame_is_no_cut(stages, tmp_path):
+  """Frame 3 matches nothing (blur, a dark frame): frame 4's nearest earlier target is weak but
+  frame 2 is not, so frame 4 keeps its earlier side and the pairs bridge frame 3."""
+  names, run, calls, cut = stages
+  cut.update(bad=3)
+  stored, _ = run(tmp_path / "bad.h5", 0.6, bidirectional=True)
+  assert {(4, 2), (4, 1), (4, 0)} <= stored  # the nearest is weak: no pair ends the schedule
+  assert not {(2, 4), (1, 4)} & stored  # their pairs end at frame 3 (nearest first)
 
 
 def test_window_falloff_option_and_errors():

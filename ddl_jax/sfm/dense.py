@@ -134,18 +134,26 @@ def _write_pair(f: h5py.File, name0: str, name1: str, data: dict, attrs: dict) -
     g.attrs[k] = v
 
 
-def _without_cut_side(i: int, targets: list[int], falloff: float, ratios_of) -> list[int]:
-  """Frame i's `targets` (nearest first) less the side of i whose nearest target's share is
-  below `falloff` times the other side's nearest (a cut, or frames it no longer overlaps):
-  `ratios_of([j0, j1])` gives the two shares. All of them when one side has no target."""
-  before, after = [j for j in targets if j < i], [j for j in targets if j > i]
-  if not before or not after:
+def _without_cut_side(
+  i: int, targets: list[int], falloff: float, ratios_of, batch: int
+) -> list[int]:
+  """Frame i's `targets` (nearest first) less a side of i (earlier or later frames) that it
+  does not overlap: the side's nearest target has a share below `falloff` times the other
+  side's nearest, and so has each of its farther targets (a cut; one blurred or dark frame
+  in between is no cut). `ratios_of(js)` gives the shares, asked for `batch` at a time past
+  the two nearest. All of the targets when one side has none."""
+  sides = [j for j in targets if j < i], [j for j in targets if j > i]
+  if not all(sides):
     return targets
-  r_before, r_after = ratios_of([before[0], after[0]])
-  if r_before < falloff * r_after:
-    return after
-  if r_after < falloff * r_before:
-    return before
+  near = ratios_of([sides[0][0], sides[1][0]])
+  for weak in (0, 1):
+    ref = falloff * near[1 - weak]
+    if near[weak] < ref:  # then the other side is the better one
+      rest = sides[weak][1:]
+      for s in range(0, len(rest), batch):
+        if any(r >= ref for r in ratios_of(rest[s : s + batch])):
+          return targets
+      return sides[1 - weak]
   return targets
 
 
@@ -201,8 +209,8 @@ def match_dense(
   nearest first, and the first one whose cycle-consistent share falls below `window_falloff`
   times that of the nearest target ends the frame's pairs (it and the farther ones are not
   stored; the stamp's `num_pairs` counts the stored ones). A side (earlier or later frames)
-  whose nearest target already falls below `window_falloff` times the other side's nearest
-  is left out (a cut: the frame is matched only into its own shot).
+  none of whose targets reaches `window_falloff` times the other side's nearest is left out
+  (a cut: the frame is matched only into its own shot).
   Descriptors are passed to the matcher in `storage_dtype` unless `match_dtype` is given
   (ddl_jax.dense_match casts to its compute dtype inside the jitted program).
   subpixel=True refines each kept target to sub-pixel precision (a parabola through the
@@ -367,7 +375,9 @@ def match_dense(
       computed = {}  # j -> (datasets, attrs) of pairs (i, j) matched and not yet written
       if falloff:  # nearest first: the schedule stops at the first pair whose matches fell off
         targets = sorted(targets, key=lambda j, i=i: (abs(j - i), j))
-        targets = _without_cut_side(i, targets, falloff, lambda js, i=i: ratios(i, js, computed))
+        targets = _without_cut_side(
+          i, targets, falloff, lambda js, i=i: ratios(i, js, computed), pair_batch_size
+        )
       search = AdaptiveSearch(adaptive_max_extra)
       first, kept, ended = None, 0, False
       step = pair_batch_size if falloff else len(targets)  # falloff: decide after each batch
