@@ -97,6 +97,7 @@ def test_oracle_dense_sfm_registers_all_frames(oracle_run):
   out, st = oracle_run
   assert st["registered"] == st["total"] == 8
   assert st["models"] == [8]  # one model holds every frame
+  assert not list(out.glob("*.db-*"))  # no -wal/-shm files left beside the databases
   assert st["points"] > 500
   assert st["rotation_error_deg"] < 2.0
   assert st["rotation_error_deg_rotation_aligned"] < 0.5

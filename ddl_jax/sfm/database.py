@@ -368,10 +368,15 @@ _REQUIRED_TABLES = ("cameras", "images", "keypoints", "matches", "two_view_geome
 
 
 def _query_ro(db_path: Path, sql_list: list[str], all_rows: bool = False) -> list:
-  """Run read-only queries (the file is not modified: COLMAP's open would touch it)."""
+  """Run read-only queries (the file is not modified: COLMAP's open would touch it).
+
+  A writable file is opened read-write all the same (only read): closing the last
+  connection to a WAL database then removes its -wal and -shm files, which a read-only
+  connection leaves beside it."""
   import sqlite3
 
-  con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+  writable = os.access(db_path, os.W_OK) and os.access(Path(db_path).parent, os.W_OK)
+  con = sqlite3.connect(f"file:{db_path}?mode={'rw' if writable else 'ro'}", uri=True)
   try:
     if all_rows:
       return [con.execute(q).fetchall() for q in sql_list]
