@@ -248,3 +248,28 @@ def test_ship_model_exports_the_chosen_checkpoint_as_a_loadable_model(tmp_path):
   assert meta["training_config"]["num_steps"] == 4 and meta["note"] == "n"
   assert [m["step"] for m in meta["validation"]] == [4] and "val/pck@5" in meta["validation"][0]
   assert meta["machine"]
+
+
+def test_video_defects_change_only_their_frames(tmp_path):
+  import cv2
+  import video_defects as vd
+
+  def seq(name, value):
+    s = tmp_path / name
+    (s / "images").mkdir(parents=True)
+    rng = np.random.default_rng(value)
+    for k in range(6):
+      cv2.imwrite(str(s / "images" / f"{k:08d}.png"), rng.integers(0, 255, (16, 16, 3), np.uint8))
+    np.savez(s / "ground_truth.npz", poses=np.zeros(3))
+    return s
+
+  a, b = seq("a", 0), seq("b", 1)
+  frames = lambda s: [cv2.imread(str(p)) for p in sorted((s / "images").iterdir())]  # noqa: E731
+  base = frames(a)
+  for defect, changed in (("clean", []), ("dark", [3]), ("blur", [2, 3, 4]), ("cut", [3, 4, 5])):
+    out = vd.with_defect(a, b, defect, tmp_path / defect)
+    got = frames(out)
+    assert [k for k in range(6) if not np.array_equal(got[k], base[k])] == changed, defect
+    assert (out / "ground_truth.npz").exists() == (defect != "cut")
+  assert np.array_equal(frames(tmp_path / "cut")[3], frames(b)[0])
+  assert not frames(tmp_path / "dark")[3].any()
