@@ -7,7 +7,10 @@ sfm_geometry.py` does) the sequence is copied with one defect:
 - `dark`: the middle frame black (a dropped frame, the light off for a moment);
 - `blur`: the three middle frames blurred (Gaussian, sigma 6 px: the scope moved fast);
 - `cut`: the second half replaced by the first half of seed S + 1 (another place; no ground
-  truth).
+  truth);
+- `flicker`: every frame's brightness scaled by a random gain in [0.6, 1.4] (automatic gain
+  and exposure);
+- `glare`: the middle frame's brightness tripled (saturated; light reflected into the lens).
 
 and reconstructed with `run_sfm` (the video conf, the shipped model, the true intrinsics held
 fixed). Per run: the registered images of each model COLMAP made (largest first), points,
@@ -33,7 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import _common as C  # noqa: E402
 
-DEFECTS = ("clean", "dark", "blur", "cut")
+DEFECTS = ("clean", "dark", "blur", "cut", "flicker", "glare")
 FRAMES, HEIGHT, WIDTH = 20, 128, 160
 
 
@@ -63,6 +66,12 @@ def with_defect(seq: Path, other: Path, defect: str, out: Path) -> Path:
   elif defect == "blur":
     for p in names[mid - 1 : mid + 2]:
       cv2.imwrite(str(p), cv2.GaussianBlur(cv2.imread(str(p)), (0, 0), 6))
+  elif defect in ("flicker", "glare"):
+    gains = np.random.default_rng(0).uniform(0.6, 1.4, len(names))
+    for k, p in enumerate(names):
+      if defect == "flicker" or k == mid:
+        gain = gains[k] if defect == "flicker" else 3.0
+        cv2.imwrite(str(p), cv2.convertScaleAbs(cv2.imread(str(p)), alpha=gain))
   elif defect == "cut":
     for p, q in zip(names[mid:], sorted((other / "images").iterdir())):
       shutil.copyfile(q, p)

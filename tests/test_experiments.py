@@ -266,10 +266,14 @@ def test_video_defects_change_only_their_frames(tmp_path):
   a, b = seq("a", 0), seq("b", 1)
   frames = lambda s: [cv2.imread(str(p)) for p in sorted((s / "images").iterdir())]  # noqa: E731
   base = frames(a)
-  for defect, changed in (("clean", []), ("dark", [3]), ("blur", [2, 3, 4]), ("cut", [3, 4, 5])):
+  cases = [("clean", []), ("dark", [3]), ("blur", [2, 3, 4]), ("cut", [3, 4, 5])]
+  cases += [("flicker", list(range(6))), ("glare", [3])]
+  for defect, changed in cases:
     out = vd.with_defect(a, b, defect, tmp_path / defect)
     got = frames(out)
     assert [k for k in range(6) if not np.array_equal(got[k], base[k])] == changed, defect
     assert (out / "ground_truth.npz").exists() == (defect != "cut")
   assert np.array_equal(frames(tmp_path / "cut")[3], frames(b)[0])
   assert not frames(tmp_path / "dark")[3].any()
+  glare = frames(tmp_path / "glare")[3].astype(int)
+  assert np.array_equal(glare, np.minimum(255, 3 * base[3].astype(int)))
