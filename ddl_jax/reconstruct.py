@@ -12,7 +12,8 @@ INPUT: a video file OpenCV reads (mp4, avi, mov, ...) or a folder of frames. OUT
   points.ply       its 3D points, coloured
   reprojection.png one frame with the model's points reprojected into it
   trajectory.png   a top view of the model: the camera path and the points
-  summary.json     frames, registered, points, track length, reprojection error, seconds
+  summary.json     frames, registered, unregistered (the frames the model does not hold),
+                   points, track length, reprojection error, seconds
                    per stage, the model's weights digest, motion (the most moving frame
                    pair's median match displacement over the image diagonal; a camera
                    that does not move stops the run before mapping), motion_probe (the same
@@ -98,6 +99,32 @@ def _copy_outputs(stats: dict, sfm_dir: Path, out: Path) -> dict:
   return paths
 
 
+def _unregistered(frames_dir: Path, sparse: str | None) -> list[str]:
+  """The frames (names in frames_dir/images) the kept model did not register."""
+  import pycolmap
+
+  from ddl_jax.sequences import list_images
+
+  names = list_images(frames_dir)
+  if sparse is None:
+    return names
+  rec = pycolmap.Reconstruction(sparse)
+  registered = {rec.images[i].name for i in rec.reg_image_ids()}
+  return [n for n in names if n not in registered]
+
+
+def _ranges(names: list[str]) -> str:
+  """'3, 7-9' from frame names '00000003.png', ... (their numbers, in order)."""
+  nums = sorted(int(Path(n).stem) for n in names)
+  parts, start = [], None
+  for k, v in enumerate(nums):
+    start = v if start is None else start
+    if k + 1 == len(nums) or nums[k + 1] != v + 1:
+      parts.append(str(v) if v == start else f"{start}-{v}")
+      start = None
+  return ", ".join(parts)
+
+
 def reconstruct(
   input_path,
   out_dir,
@@ -162,6 +189,7 @@ def reconstruct(
     "motion_probe": stats.get("motion_probe"),
     "mapping_crashes": list(stats.get("mapping_crashes", [])),
     "models": list(stats.get("models", [])),
+    "unregistered": _unregistered(frames_dir, paths.get("sparse")),
     "seconds": timings,
     "total_seconds": round(time.perf_counter() - t0, 1),
     "paths": {"frames": str(frames_dir), **paths, "colmap_log": str(out / "colmap.log")},
@@ -195,6 +223,9 @@ def format_summary(s: dict) -> str:
   ):
     if key in p:
       lines.append(f"  {label + ':':<14} {p[key]}")
+  missing = s.get("unregistered", [])
+  if missing:  # by number, as in frames/images
+    lines.append(f"  {'unregistered:':<14} frame(s) {_ranges(missing)} of {p['frames']}")
   others = s.get("models", [])[1:]
   if others:  # frames that did not connect to the kept model: reconstructed apart, not lost
     sizes = ", ".join(str(n) for n in others)

@@ -33,6 +33,11 @@ def _lines(text):
   return [ln.split("\r")[-1] for ln in text.split("\n") if ln.split("\r")[-1].strip()]
 
 
+def _registered_names(sparse):
+  rec = pycolmap.Reconstruction(str(sparse))
+  return [rec.images[i].name for i in rec.reg_image_ids()]
+
+
 def test_video_to_model_and_resume(synth_video, tmp_path, capfd):
   out = tmp_path / "out"
   argv = [str(synth_video), str(out), "--grid-step", "4"]
@@ -47,6 +52,7 @@ def test_video_to_model_and_resume(synth_video, tmp_path, capfd):
   assert len(summary["model_digest"]) == 16
   assert summary["stationary_filtered"] is False and summary["mapping_crashes"] == []
   assert summary["models"][0] == summary["registered"]  # the largest model is the one kept
+  assert len(summary["unregistered"]) == 8 - summary["registered"]
   for name in ("cameras.bin", "images.bin", "points3D.bin"):
     assert (out / "sparse" / "0" / name).is_file()
   assert (out / "points.ply").read_bytes().startswith(b"ply")
@@ -128,6 +134,13 @@ def test_the_summary_names_the_models_not_kept(tmp_path):
   assert not any(
     "more model" in ln for ln in reconstruct.format_summary({**s, "models": [12]}).splitlines()
   )
+  names = [f"{k:08d}.png" for k in (0, 3, 4, 5, 9, 11, 12)]
+  assert reconstruct._ranges(names) == "0, 3-5, 9, 11-12" and reconstruct._ranges([]) == ""
+  lines = reconstruct.format_summary({**s, "models": [12], "unregistered": names}).splitlines()
+  assert [ln for ln in lines if "unregistered" in ln] == [
+    f"  unregistered:  frame(s) 0, 3-5, 9, 11-12 of {tmp_path / 'f'}"
+  ]
+  assert not any("unregistered" in ln for ln in reconstruct.format_summary(s).splitlines())
 
 
 def test_a_video_with_a_cut_gives_two_models_and_says_so(tmp_path, capfd):
@@ -157,3 +170,6 @@ def test_a_video_with_a_cut_gives_two_models_and_says_so(tmp_path, capfd):
     {int(im.name[:8]) < 8 for im in pycolmap.Reconstruction(str(d)).images.values()} for d in dirs
   ]
   assert all(len(s) == 1 for s in shots), shots  # no model holds frames of both shots
+  kept = {int(n[:8]) < 8 for n in _registered_names(out / "sparse" / "0")}
+  assert len(summary["unregistered"]) == 16 - summary["registered"]
+  assert {int(n[:8]) < 8 for n in summary["unregistered"]} >= {not kept.pop()}  # the other shot
