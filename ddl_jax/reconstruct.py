@@ -225,7 +225,9 @@ def format_summary(s: dict) -> str:
       lines.append(f"  {label + ':':<14} {p[key]}")
   missing = s.get("unregistered", [])
   if missing:  # by number, as in frames/images
-    lines.append(f"  {'unregistered:':<14} frame(s) {_ranges(missing)} of {p['frames']}")
+    lines.append(
+      f"  {'unregistered:':<14} frame(s) {_ranges(missing)} of {Path(p['frames']) / 'images'}"
+    )
   others = s.get("models", [])[1:]
   if others:  # frames that did not connect to the kept model: reconstructed apart, not lost
     sizes = ", ".join(str(n) for n in others)

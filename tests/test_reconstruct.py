@@ -138,7 +138,7 @@ def test_the_summary_names_the_models_not_kept(tmp_path):
   assert reconstruct._ranges(names) == "0, 3-5, 9, 11-12" and reconstruct._ranges([]) == ""
   lines = reconstruct.format_summary({**s, "models": [12], "unregistered": names}).splitlines()
   assert [ln for ln in lines if "unregistered" in ln] == [
-    f"  unregistered:  frame(s) 0, 3-5, 9, 11-12 of {tmp_path / 'f'}"
+    f"  unregistered:  frame(s) 0, 3-5, 9, 11-12 of {tmp_path / 'f' / 'images'}"
   ]
   assert not any("unregistered" in ln for ln in reconstruct.format_summary(s).splitlines())
 
