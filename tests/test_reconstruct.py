@@ -170,6 +170,6 @@ def test_a_video_with_a_cut_gives_two_models_and_says_so(tmp_path, capfd):
     {int(im.name[:8]) < 8 for im in pycolmap.Reconstruction(str(d)).images.values()} for d in dirs
   ]
   assert all(len(s) == 1 for s in shots), shots  # no model holds frames of both shots
-  kept = {int(n[:8]) < 8 for n in _registered_names(out / "sparse" / "0")}
+  first_shot = int(_registered_names(out / "sparse" / "0")[0][:8]) < 8  # the kept model's shot
   assert len(summary["unregistered"]) == 16 - summary["registered"]
-  assert {int(n[:8]) < 8 for n in summary["unregistered"]} >= {not kept.pop()}  # the other shot
+  assert any((int(n[:8]) < 8) != first_shot for n in summary["unregistered"])  # the other shot

@@ -125,7 +125,7 @@ def test_no_frame_is_matched_across_a_cut(stages, tmp_path):
   names, run, calls, cut = stages
   cut.update(at=4, share=0.3)
   stored, _ = run(tmp_path / "cut.h5", 0.6, bidirectional=True)
-  shot = {(i, j) for i, j in _expected(4, 2, True)}
+  shot = _expected(4, 2, True)
   assert stored == (shot | {(i + 4, j + 4) for i, j in shot}) - {(5, 7)}
   for batch in (1, 3):
     assert run(tmp_path / f"cut{batch}.h5", 0.6, bidirectional=True, batch=batch)[0] == stored
