@@ -1,7 +1,8 @@
 """The video conf on footage with the defects of real video: dark and blurred frames, a cut.
 
-Per development seed S (endoscopy, 20 frames at 128x160, rendered as `benchmarks/
-sfm_geometry.py` does) the sequence is copied with one defect:
+Per development seed S (`--geometry endoscopy`: 20 frames at 128x160; `slow` or `planar`: the
+planes test bed, 20 frames at 120x160, seeds 0-5; rendered as `benchmarks/sfm_geometry.py`
+does) the sequence is copied with one defect:
 
 - `clean`: none;
 - `dark`: the middle frame black (a dropped frame, the light off for a moment);
@@ -20,6 +21,8 @@ JSON:
 
   python experiments/video_defects.py --data D --seeds 6006,6008 \
     --out benchmarks/results/video_defects.json
+  python experiments/video_defects.py --data D --geometry slow --seeds 0 \
+    --out benchmarks/results/video_defects_slow.json
 """
 
 from __future__ import annotations
@@ -37,19 +40,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import _common as C  # noqa: E402
 
 DEFECTS = ("clean", "dark", "blur", "cut", "flicker", "glare")
-FRAMES, HEIGHT, WIDTH = 20, 128, 160
+GEOMETRIES = ("endoscopy", "slow", "planar")
 
 
-def render(data: Path, seed: int) -> Path:
-  """The development sequence of `seed` (rendered unless it exists)."""
-  from ddl_jax.data import synthetic
+def render(data: Path, geometry: str, seed: int) -> Path:
+  """The sequence of (`geometry`, `seed`), rendered unless it exists (`sfm_geometry.render`)."""
+  import sfm_geometry
 
-  seq = data / f"endoscopy{seed}_{FRAMES}_{HEIGHT}x{WIDTH}"
-  if not (seq / "ground_truth.npz").exists():
-    synthetic.generate_sequence(
-      seq, seed=seed, frames=FRAMES, height=HEIGHT, width=WIDTH, num_points=200, overwrite=True
-    )
-  return seq
+  sizes = dict(frames=20, height=120, width=160, endo_frames=20, endo_height=128, endo_width=160)
+  textures = None if geometry == "endoscopy" else C.planes_textures()
+  return sfm_geometry.render(data, geometry, seed, argparse.Namespace(textures=textures, **sizes))
 
 
 def with_defect(seq: Path, other: Path, defect: str, out: Path) -> Path:
@@ -127,7 +127,8 @@ def run_one(seq: Path, clean: Path, describe_fn) -> dict:
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   ap.add_argument("--data", required=True, help="sequences and runs (reused)")
-  ap.add_argument("--seeds", default="6006", help="development seeds (6000-6022)")
+  ap.add_argument("--geometry", default="endoscopy", choices=GEOMETRIES)
+  ap.add_argument("--seeds", default="6006", help="development seeds (6000-6022; planes: 0-4)")
   ap.add_argument("--defects", default=",".join(DEFECTS))
   ap.add_argument("--model", default="pretrained")
   ap.add_argument("--out")
@@ -141,13 +142,15 @@ def main(argv=None):
   ddl = describe_fns(["ddl"], a.model)["ddl"]
   data = Path(a.data)
   results = []
-  for seed in C.parse_seeds(a.seeds, True):
-    seq = render(data, seed)
+  for seed in C.parse_seeds(a.seeds, a.geometry == "endoscopy"):
+    seq = render(data, a.geometry, seed)
     for defect in defects:
-      other = render(data, seed + 1) if defect == "cut" else None
-      st = run_one(with_defect(seq, other, defect, data / f"{defect}{seed}"), seq, ddl)
+      other = render(data, a.geometry, seed + 1) if defect == "cut" else None
+      name = f"{defect}{seed}" if a.geometry == "endoscopy" else f"{a.geometry}_{defect}{seed}"
+      st = run_one(with_defect(seq, other, defect, data / name), seq, ddl)
       rot = st.get("rotation_error_deg_rotation_aligned")
       r = dict(
+        geometry=a.geometry,
         seed=seed,
         defect=defect,
         models=st.get("models", []),
@@ -158,9 +161,7 @@ def main(argv=None):
         pairs=st.get("pairs"),
       )
       if defect == "cut":
-        r["model_with_both_halves"] = both_halves(
-          data / f"{defect}{seed}" / "runs" / "video", FRAMES
-        )
+        r["model_with_both_halves"] = both_halves(data / name / "runs" / "video", 20)
       results.append(r)
       print(json.dumps(r), flush=True)
   rows = [

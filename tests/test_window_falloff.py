@@ -135,13 +135,19 @@ def test_no_frame_is_matched_across_a_cut(stages, tmp_path):
 
 
 def test_one_bad_frame_is_no_cut(stages, tmp_path):
-  """Frame 3 matches nothing (blur, a dark frame): frame 4's nearest earlier target is weak but
-  frame 2 is not, so frame 4 keeps its earlier side and the pairs bridge frame 3."""
+  """Frame 3 matches nothing (a dark frame, a glitch): the frames before it skip it (a sudden
+  drop with good frames beyond) and the pairs bridge it from both sides; frame 4's nearest
+  earlier target is weak, but frame 2 is not, so frame 4 keeps that side."""
   names, run, calls, cut = stages
+  want = {(i, j) for i, j in _expected(8, 2, True) if 3 not in (i, j)}
+  clean, _ = run(tmp_path / "clean.h5", 0.6, bidirectional=True)
   cut.update(bad=3)
   stored, _ = run(tmp_path / "bad.h5", 0.6, bidirectional=True)
-  assert {(4, 2), (4, 1), (4, 0)} <= stored  # the nearest is weak: no pair ends the schedule
-  assert not {(2, 4), (1, 4)} & stored  # their pairs end at frame 3 (nearest first)
+  assert want <= stored and want <= clean
+  assert {(2, 4), (4, 2), (1, 5), (4, 1), (4, 0)} <= stored  # across frame 3, both ways
+  assert not {(0, 3), (1, 3), (2, 3)} & stored  # the bad frame left out of the earlier pairs
+  for batch in (1, 3):
+    assert run(tmp_path / f"bad{batch}.h5", 0.6, bidirectional=True, batch=batch)[0] == stored
 
 
 def test_window_falloff_option_and_errors():

@@ -130,7 +130,8 @@ class MatchConf:
   end at the first target, nearest first, whose cycle-consistent share is below that fraction
   of the nearest target's (`match_dense`), so a window is as long as the frames still
   overlap (the full window on slow or planar footage), and not across a cut (a side none of
-  whose targets reaches that fraction of the other side's nearest is left out). Speed and
+  whose targets reaches that fraction of the other side's nearest is left out), nor at a
+  single bad frame (a sudden drop with good frames beyond it is skipped). Speed and
   memory only (the matches do not depend on them): pair_batch_size, describe_batch_size,
   storage_dtype, match_dtype, point_bucket, cache_size; match_kwargs go to the matcher (e.g.
   {'compute_dtype': 'bfloat16'}). SIFT: sift_ratio (Lowe's ratio test on top of the mutual

@@ -20,6 +20,7 @@ Only kept matches are stored (cycle-consistent and landing inside the target mas
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Callable
@@ -157,6 +158,18 @@ def _without_cut_side(
   return targets
 
 
+def _overlaps_beyond(
+  i: int, j: int, targets: list[int], threshold: float, ratios_of, batch: int
+) -> bool:
+  """Whether a target of frame i farther than j on j's side has a share of at least
+  `threshold` (asked `batch` at a time, nearest first, until one has)."""
+  rest = [k for k in targets if (k > i) == (j > i) and abs(k - i) > abs(j - i)]
+  for s in range(0, len(rest), batch):
+    if any(r >= threshold for r in ratios_of(rest[s : s + batch])):
+      return True
+  return False
+
+
 def _open_partial(partial: Path, params: dict) -> h5py.File:
   """Resume a half-written output with the same params, else start a new one."""
   text = params_digest(params)
@@ -210,7 +223,10 @@ def match_dense(
   times that of the nearest target ends the frame's pairs (it and the farther ones are not
   stored; the stamp's `num_pairs` counts the stored ones). A side (earlier or later frames)
   none of whose targets reaches `window_falloff` times the other side's nearest is left out
-  (a cut: the frame is matched only into its own shot).
+  (a cut: the frame is matched only into its own shot). A target whose share also falls below
+  `window_falloff` times the last kept one's on its side (a sudden drop) does not end the
+  pairs when a farther target on that side still reaches the mark: it is a bad frame (dark,
+  a glitch), left out.
   Descriptors are passed to the matcher in `storage_dtype` unless `match_dtype` is given
   (ddl_jax.dense_match casts to its compute dtype inside the jitted program).
   subpixel=True refines each kept target to sub-pixel precision (a parabola through the
@@ -373,23 +389,27 @@ def match_dense(
     for i in sorted(by_source):
       targets = all_targets = by_source[i]
       computed = {}  # j -> (datasets, attrs) of pairs (i, j) matched and not yet written
+      share = functools.partial(ratios, i, computed=computed)  # share(js): pairs (i, j) shares
       if falloff:  # nearest first: the schedule stops at the first pair whose matches fell off
         targets = sorted(targets, key=lambda j, i=i: (abs(j - i), j))
-        targets = _without_cut_side(
-          i, targets, falloff, lambda js, i=i: ratios(i, js, computed), pair_batch_size
-        )
+        targets = _without_cut_side(i, targets, falloff, share, pair_batch_size)
       search = AdaptiveSearch(adaptive_max_extra)
-      first, kept, ended = None, 0, False
+      first, kept, ended, last = None, 0, False, {}  # last: the side's last kept share
       step = pair_batch_size if falloff else len(targets)  # falloff: decide after each batch
       for start in range(0, len(targets), step):
         if ended:  # the matches fell off: frame i's farther targets are left out
           break
         chunk = targets[start : start + step]
-        for j, ratio in zip(chunk, ratios(i, chunk, computed)):
+        for j, ratio in zip(chunk, share(chunk)):
           if falloff and first is not None and ratio < falloff * first:
+            sudden = ratio < falloff * last.get(j > i, first)  # against the side's last kept
+            if sudden and _overlaps_beyond(i, j, targets, falloff * first, share, pair_batch_size):
+              computed.pop(j, None)  # a bad frame (dark, a glitch) between overlapping ones
+              continue
             ended = True
             break
           first = ratio if first is None else first
+          last[j > i] = ratio
           if j in computed:
             _write_pair(f, names[i], names[j], *computed.pop(j))
           search.add(ratio)
