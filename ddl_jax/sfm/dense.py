@@ -135,6 +135,18 @@ def _write_pair(f: h5py.File, name0: str, name1: str, data: dict, attrs: dict) -
     g.attrs[k] = v
 
 
+def _overlaps_beyond(
+  i: int, j: int, targets: list[int], threshold: float, ratios_of, batch: int
+) -> bool:
+  """Whether a target of frame i farther than j on j's side has a share of at least
+  `threshold` (asked `batch` at a time, nearest first, until one has)."""
+  rest = [k for k in targets if (k > i) == (j > i) and abs(k - i) > abs(j - i)]
+  for s in range(0, len(rest), batch):
+    if any(r >= threshold for r in ratios_of(rest[s : s + batch])):
+      return True
+  return False
+
+
 def _without_cut_side(
   i: int, targets: list[int], falloff: float, ratios_of, batch: int
 ) -> list[int]:
@@ -150,24 +162,9 @@ def _without_cut_side(
   for weak in (0, 1):
     ref = falloff * near[1 - weak]
     if near[weak] < ref:  # then the other side is the better one
-      rest = sides[weak][1:]
-      for s in range(0, len(rest), batch):
-        if any(r >= ref for r in ratios_of(rest[s : s + batch])):
-          return targets
-      return sides[1 - weak]
+      beyond = _overlaps_beyond(i, sides[weak][0], targets, ref, ratios_of, batch)
+      return targets if beyond else sides[1 - weak]
   return targets
-
-
-def _overlaps_beyond(
-  i: int, j: int, targets: list[int], threshold: float, ratios_of, batch: int
-) -> bool:
-  """Whether a target of frame i farther than j on j's side has a share of at least
-  `threshold` (asked `batch` at a time, nearest first, until one has)."""
-  rest = [k for k in targets if (k > i) == (j > i) and abs(k - i) > abs(j - i)]
-  for s in range(0, len(rest), batch):
-    if any(r >= threshold for r in ratios_of(rest[s : s + batch])):
-      return True
-  return False
 
 
 def _open_partial(partial: Path, params: dict) -> h5py.File:

@@ -15,8 +15,9 @@ sequence of the geometry test bed (`planes` preset "slow", seed 1, 120x160: 1.12
 
 `probe_motion` measures the same thing before any matching, on a few frame pairs spread over
 the sequence (each frame against the one 2 and `window` frames later, every `window // 2`
-frames, `window` being the farthest a matched pair may be apart; a grid of query points, ddl's cycle-checked matches, OpenCV's RANSAC for the inliers):
-a static video then stops within seconds instead of after its whole matching. It stops only on
+frames, `window` being the farthest a matched pair may be apart; a grid of query points,
+ddl's cycle-checked matches, OpenCV's RANSAC for the inliers): a static video then stops
+within seconds instead of after its whole matching. It stops only on
 evidence (pairs with enough inliers); `check_motion` after verification stays the final word.
 """
 
