@@ -251,6 +251,8 @@ def _sfm_conf(args):
     conf = conf.replace(refine=dict(enabled=args.refine))
   if args.min_motion is not None:
     conf = conf.replace(mapping=dict(min_motion=args.min_motion))
+  if args.saturation is not None:
+    conf = conf.replace(matching=dict(saturation=args.saturation))
   return conf
 
 
@@ -294,6 +296,13 @@ def main(argv=None) -> int:
     help="share of the image diagonal the matched points must move in some frame pair, else "
     "the run stops with an error before mapping: the camera does not move (default 0.007; 0: "
     "map anyway)",
+  )
+  p.add_argument(
+    "--saturation",
+    type=int,
+    default=None,
+    help="pixels whose every channel reaches this value (over-exposed: highlights, glare) are "
+    "not matched (default 250; 0: match them)",
   )
   p.add_argument("-v", "--verbose", action="store_true", help="show COLMAP's messages")
   args = p.parse_args(argv)

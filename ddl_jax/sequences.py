@@ -248,6 +248,24 @@ def load_mask(seq_dir, shape: tuple[int, int], margin: int = 0) -> np.ndarray:
   return mask
 
 
+def saturated_pixels(image: np.ndarray, level: int, grow: int = 2) -> np.ndarray | None:
+  """Pixels of an ``(H, W, 3)`` uint8 frame whose every channel is at least ``level``
+  (over-exposed: a specular highlight, light reflected into the lens), grown by ``grow`` px,
+  as ``(H, W)`` bool; ``None`` when there are none (or ``level`` is 0)."""
+  image = np.asarray(image)
+  if image.ndim != 3 or image.dtype != np.uint8:
+    raise ValueError(f"saturated_pixels expects (H, W, C) uint8, got {image.dtype} {image.shape}")
+  if not level:
+    return None
+  sat = (image.min(axis=2) >= level).astype(np.uint8)
+  if not sat.any():
+    return None
+  if grow > 0:
+    yy, xx = np.mgrid[-grow : grow + 1, -grow : grow + 1]
+    sat = cv2.dilate(sat, (yy**2 + xx**2 <= grow**2).astype(np.uint8))  # a disk of radius grow
+  return sat > 0
+
+
 # ----------------------------------------------------------------------------- ground truth
 
 

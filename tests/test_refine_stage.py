@@ -208,7 +208,9 @@ def test_refine_options_by_flat_name_eval_and_command_line():
   options = dict(sfm_options(), refine=True)
   assert method_conf(options, "ddl").refine.enabled
   assert not method_conf(options, "sift").refine.enabled
-  args = argparse.Namespace(grid_step=None, window=None, refine=True, min_motion=None)
+  args = argparse.Namespace(
+    grid_step=None, window=None, refine=True, min_motion=None, saturation=None
+  )
   assert reconstruct._sfm_conf(args).refine.enabled
   args.refine = False
   assert not reconstruct._sfm_conf(args).refine.enabled

@@ -137,15 +137,18 @@ def test_no_frame_is_matched_across_a_cut(stages, tmp_path):
 def test_one_bad_frame_is_no_cut(stages, tmp_path):
   """Frame 3 matches nothing (a dark frame, a glitch): the frames before it skip it (a sudden
   drop with good frames beyond) and the pairs bridge it from both sides; frame 4's nearest
-  earlier target is weak, but frame 2 is not, so frame 4 keeps that side."""
+  earlier target is weak, but frame 2 is not, so frame 4 keeps that side. Skipped from both
+  sides, frame 3 is left out: none of its own pairs is stored either."""
   names, run, calls, cut = stages
   want = {(i, j) for i, j in _expected(8, 2, True) if 3 not in (i, j)}
-  clean, _ = run(tmp_path / "clean.h5", 0.6, bidirectional=True)
+  clean, clean_stamp = run(tmp_path / "clean.h5", 0.6, bidirectional=True)
   cut.update(bad=3)
-  stored, _ = run(tmp_path / "bad.h5", 0.6, bidirectional=True)
+  stored, stamp = run(tmp_path / "bad.h5", 0.6, bidirectional=True)
   assert want <= stored and want <= clean
   assert {(2, 4), (4, 2), (1, 5), (4, 1), (4, 0)} <= stored  # across frame 3, both ways
-  assert not {(0, 3), (1, 3), (2, 3)} & stored  # the bad frame left out of the earlier pairs
+  assert not [p for p in stored if 3 in p]  # the bad frame left out, its own pairs too
+  assert stamp["left_out"] == [names[3]] and stamp["num_pairs"] == len(stored)
+  assert clean_stamp["left_out"] == []
   for batch in (1, 3):
     assert run(tmp_path / f"bad{batch}.h5", 0.6, bidirectional=True, batch=batch)[0] == stored
 

@@ -37,6 +37,7 @@ _DENSE = (
   "matcher",
   "precision",
   "window_falloff",
+  "saturation",
 )
 _SIFT = ("colmap_preset",)
 
@@ -48,8 +49,8 @@ def sfm_options(name: str = "paper") -> dict:
   own when it differs; `keypoints`, `grid_step`, `cycle_threshold`, `subpixel`,
   `bidirectional`, `keyframes`, `keyframe_motion`, `refine` (featuremetric keypoint
   adjustment, `ddl_jax.sfm.refine`), `matcher` ('fast' or 'exhaustive'), `precision`
-  (of the matching products) and `window_falloff` (`MatchConf`) apply to the learned
-  descriptor; `max_keypoints` 0 is all
+  (of the matching products), `window_falloff` and `saturation` (`MatchConf`) apply to the
+  learned descriptor; `max_keypoints` 0 is all
   of them.
   """
   dense, sift = SfMConf.named(name, "dense").flat(), SfMConf.named(name, "sift").flat()
@@ -71,6 +72,7 @@ def sfm_options(name: str = "paper") -> dict:
     matcher=dense["matcher"],
     precision=dense["precision"],
     window_falloff=dense["window_falloff"],
+    saturation=dense["saturation"],
     mapper=dense["mapper"],
     mapping_retries=dense["mapping_retries"],
   )
@@ -107,6 +109,7 @@ def method_conf(options: dict, method: str, seed: int = 0) -> SfMConf:
     flat["refine"] = bool(flat["refine"])
     flat["keyframe_motion"] = float(flat["keyframe_motion"])
     flat["window_falloff"] = float(flat["window_falloff"])
+    flat["saturation"] = int(flat["saturation"])
   if method == "colmap_sift":  # (retried only when it makes no model, as before)
     flat.update(
       window=max(flat["window"], COLMAP_SEQUENTIAL_OVERLAP), threshold_scale="colmap", retry_below=0

@@ -131,7 +131,9 @@ class MatchConf:
   of the nearest target's (`match_dense`), so a window is as long as the frames still
   overlap (the full window on slow or planar footage), and not across a cut (a side none of
   whose targets reaches that fraction of the other side's nearest is left out), nor at a
-  single bad frame (a sudden drop with good frames beyond it is skipped). Speed and
+  single bad frame (a sudden drop with good frames beyond it is skipped); saturation (0:
+  off): pixels whose every channel reaches it, grown by 2 px (over-exposed: highlights,
+  glare), are neither source points nor targets, and count as failed matches. Speed and
   memory only (the matches do not depend on them): pair_batch_size, describe_batch_size,
   storage_dtype, match_dtype, point_bucket, cache_size; match_kwargs go to the matcher (e.g.
   {'compute_dtype': 'bfloat16'}). SIFT: sift_ratio (Lowe's ratio test on top of the mutual
@@ -146,6 +148,7 @@ class MatchConf:
   adaptive: bool = False
   adaptive_max_extra: int = 30
   window_falloff: float = 0.0
+  saturation: int = 250
   pair_batch_size: int = 2
   describe_batch_size: int = 4
   storage_dtype: str | None = "float16"
@@ -169,6 +172,8 @@ class MatchConf:
       self.window_falloff,
       "in [0, 1)",
     )
+    _check_int("matching.saturation", self.saturation, 0)
+    _check(self.saturation <= 255, "matching.saturation", self.saturation, "<= 255")
     _check_int("matching.pair_batch_size", self.pair_batch_size, 1)
     _check_int("matching.describe_batch_size", self.describe_batch_size, 1)
     _check_int("matching.point_bucket", self.point_bucket, 0)

@@ -12,10 +12,12 @@ per pair at hloc's pair name '{name0}/{name1}' with
   points0 (M, 2) source (x, y), points1 (M, 2) target (x, y)   (int32 dense, float32 SIFT
         and dense with subpixel=True: targets refined by `ddl_jax.matching.refine_subpixel`)
   scores (M,) float32, cycle_error (M,) float32 (dense only)
-  attrs: name0, name1, n_query, n_valid (cycle-consistent), inlier_ratio = n_valid / n_query
+  attrs: name0, name1, n_query, n_valid (cycle-consistent, not on over-exposed pixels),
+  inlier_ratio = n_valid / n_query
 and file attributes: format version, kind ('dense' | 'sift'), params_sha1 (full params in
 the .meta.json stamp).
-Only kept matches are stored (cycle-consistent and landing inside the target mask).
+Only kept matches are stored (cycle-consistent and landing inside the target mask). Over-exposed
+pixels (`MatchConf.saturation`) are neither source points nor targets.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 
 from ddl_jax.describers import DescriptorCache, stack
 from ddl_jax.errors import SequenceError
-from ddl_jax.sequences import image_size, list_images, load_image, load_mask
+from ddl_jax.sequences import image_size, list_images, load_image, load_mask, saturated_pixels
 
 from .common import (
   FORMAT_KEY,
@@ -145,6 +147,15 @@ def _overlaps_beyond(
     if any(r >= threshold for r in ratios_of(rest[s : s + batch])):
       return True
   return False
+
+
+def _drop_frame(f: h5py.File, names: list[str], k: int) -> int:
+  """Delete every stored pair of frame k, either way; how many there were."""
+  keys = [pair_key(names[k], n) for n in names] + [pair_key(n, names[k]) for n in names]
+  found = [key for key in keys if key in f]
+  for key in found:
+    del f[key]
+  return len(found)
 
 
 def _without_cut_side(
@@ -264,6 +275,7 @@ def match_dense(
     params["target_mask_margin"] = int(target_mask_margin)
   if falloff:
     params["window_falloff"] = float(falloff)
+  params["saturation"] = int(conf.saturation)
   if builtin:
     from ddl_jax.ops import precision_name
 
@@ -281,6 +293,11 @@ def match_dense(
       if name not in kf:
         raise SequenceError(f"keypoints file {keypoints_path} has no image {name}")
       queries[i] = source_points(kf[name]["keypoints"][()], shape)
+  # over-exposed pixels of each frame (None: none): no source point there, no target either
+  sat = {k: saturated_pixels(load_image(seq, n), conf.saturation) for k, n in enumerate(names)}
+  for i, s in sat.items():
+    if s is not None:
+      queries[i] = queries[i][~s[queries[i][:, 1], queries[i][:, 0]]]
   by_source: dict[int, list[int]] = {}
   for i, j in pairs:
     by_source.setdefault(i, []).append(j)
@@ -332,8 +349,8 @@ def match_dense(
         out["points_b_subpixel"] = refine_subpixel(desc_a, d_b, pts, out["points_b"])
     return outs
 
-  def keep(i: int, res: dict | None) -> tuple[dict, dict]:
-    """Filter one result -> (datasets, attrs)."""
+  def keep(i: int, j: int, res: dict | None) -> tuple[dict, dict]:
+    """Filter the result of pair (i, j) -> (datasets, attrs)."""
     pts = queries[i]
     if res is None:
       z = np.zeros((0, 2), np.int32)
@@ -348,6 +365,9 @@ def match_dense(
     h, w = shape
     inside = (pb[:, 0] >= 0) & (pb[:, 0] < w) & (pb[:, 1] >= 0) & (pb[:, 1] < h)
     inside[inside] = tgt_mask[pb[inside, 1], pb[inside, 0]]
+    if sat[j] is not None:  # a target on over-exposed pixels is no match
+      valid = valid.copy()
+      valid[inside] &= ~sat[j][pb[inside, 1], pb[inside, 0]]
     sel = valid & inside
     ratio = float(valid.mean()) if len(valid) else 0.0
     p1 = res["points_b_subpixel"][sel].astype(np.float32) if subpixel else pb[sel].astype(np.int32)
@@ -367,7 +387,7 @@ def match_dense(
     missing = [j for j in js if j not in computed and pair_key(names[i], names[j]) not in f]
     for s in range(0, len(missing), pair_batch_size):
       batch = missing[s : s + pair_batch_size]
-      computed.update((j, keep(i, r)) for j, r in zip(batch, run_batch(i, batch)))
+      computed.update((j, keep(i, j, r)) for j, r in zip(batch, run_batch(i, batch)))
     return [
       computed[j][1]["inlier_ratio"]
       if j in computed
@@ -380,7 +400,7 @@ def match_dense(
   f.attrs["kind"] = "dense"
   f.attrs["cycle_threshold"] = cycle_threshold
   f.attrs["subpixel"] = bool(subpixel)
-  n_pairs = 0
+  n_pairs, skipped_by = 0, {}  # skipped_by: bad frame -> the frames that skipped it
   try:
     pbar = bar(progress, total=len(pairs), desc="dense matching", unit="pair")
     for i in sorted(by_source):
@@ -402,6 +422,7 @@ def match_dense(
             sudden = ratio < falloff * last.get(j > i, first)  # against the side's last kept
             if sudden and _overlaps_beyond(i, j, targets, falloff * first, share, pair_batch_size):
               computed.pop(j, None)  # a bad frame (dark, a glitch) between overlapping ones
+              skipped_by.setdefault(j, set()).add(i)
               continue
             ended = True
             break
@@ -427,7 +448,7 @@ def match_dense(
           computed = dict(zip(missing, run_batch(i, missing))) if missing else {}
           for k, r in zip(batch, results):
             if r is None:
-              data, attrs = keep(i, computed[k])
+              data, attrs = keep(i, k, computed[k])
               ratio = attrs["inlier_ratio"]
             else:
               ratio = r[1]
@@ -442,10 +463,19 @@ def match_dense(
             n_pairs += 1
           j += pair_batch_size
     pbar.close()
+    # a frame skipped as bad from both sides is left out, its own pairs too (its few matches
+    # may well be wrong: a saturated frame's last unsaturated pixels)
+    bad = sorted(k for k, by in skipped_by.items() if min(by) < k < max(by))
+    for k in bad:
+      n_pairs -= _drop_frame(f, names, k)
+      logger.warning(
+        "dense matching: frame %s left out (its matches fell off from both sides)", names[k]
+      )
+    f.attrs["bad_frames"] = json.dumps([names[k] for k in bad])
     f.attrs["described_frames"] = cache.described
   finally:
     f.close()
   partial.rename(out_path)
-  write_stamp(out_path, STAGE, params, num_pairs=n_pairs)
+  write_stamp(out_path, STAGE, params, num_pairs=n_pairs, left_out=[names[k] for k in bad])
   logger.info("dense matching: %d pairs, %d frames described", n_pairs, cache.described)
   return out_path
