@@ -125,13 +125,14 @@ class MatchConf:
   precision: the matrix products' ('auto': float32 on the CPU, TF32/bf16 on GPU/TPU;
   'highest', 'high', 'default'); cycle_threshold (px, strict) of the cycle-consistency
   check; subpixel: targets refined to sub-pixel precision; target_mask_margin: drop
-  matches whose target lies within that many px of the field-of-view rim; adaptive (+ adaptive_max_extra): the authors'
-  search for further frames beyond the window; window_falloff (0: off): each frame's pairs
-  end at the first target, nearest first, whose cycle-consistent share is below that fraction
-  of the nearest target's (`match_dense`), so a window is as long as the frames still
-  overlap (the full window on slow or planar footage), and not across a cut (a side none of
-  whose targets reaches that fraction of the other side's nearest is left out), nor at a
-  single bad frame (a sudden drop with good frames beyond it is skipped); saturation (0:
+  matches whose target lies within that many px of the field-of-view rim; adaptive (+
+  adaptive_max_extra): the authors' search for further frames beyond the window;
+  window_falloff (0: off): each frame's pairs end at the first target, nearest first, whose
+  cycle-consistent share is below that fraction of the nearest target's (`match_dense`), so
+  a window is as long as the frames still overlap (the full window on slow or planar
+  footage), and not across a cut (a side none of whose targets reaches that fraction of the
+  other side's nearest is left out), nor at a single bad frame (a sudden drop with good
+  frames beyond it is skipped; skipped from both sides, it is left out); saturation (0:
   off): pixels whose every channel reaches it, grown by 2 px (over-exposed: highlights,
   glare), are neither source points nor targets, and count as failed matches. Speed and
   memory only (the matches do not depend on them): pair_batch_size, describe_batch_size,

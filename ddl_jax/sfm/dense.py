@@ -234,7 +234,8 @@ def match_dense(
   (a cut: the frame is matched only into its own shot). A target whose share also falls below
   `window_falloff` times the last kept one's on its side (a sudden drop) does not end the
   pairs when a farther target on that side still reaches the mark: it is a bad frame (dark,
-  a glitch), left out.
+  a glitch), left out. A frame skipped so from both sides is left out altogether, its own
+  pairs too (the stamp's `left_out`).
   Descriptors are passed to the matcher in `storage_dtype` unless `match_dtype` is given
   (ddl_jax.dense_match casts to its compute dtype inside the jitted program).
   subpixel=True refines each kept target to sub-pixel precision (a parabola through the
