@@ -33,17 +33,9 @@ def test_saturated_pixels_needs_every_channel_and_grows():
 
 @pytest.fixture()
 def matched(tmp_path):
-  """4 textured frames (values below 200), frame GLARE white in rows 0-9; a fake matcher that
-  sends every point to the same pixel, all cycle-consistent."""
-  seq = tmp_path / "seq"
-  (seq / "images").mkdir(parents=True)
-  rng = np.random.default_rng(0)
-  for i in range(4):
-    image = rng.integers(0, 200, (H, W, 3), dtype=np.uint8)
-    if i == GLARE:
-      image[:10] = 255
-    cv2.imwrite(str(seq / "images" / f"{i:08d}.png"), image)
-  names = list_images(seq)
+  """run(saturation, rows): 4 textured frames (values below 200), frame GLARE white in rows
+  0..rows-1, matched with a fake matcher that sends every point to the same pixel, all
+  cycle-consistent; {(i, j): stored pair}."""
 
   def match(desc_a, desc_b, points_a, cycle_threshold=3.0):
     n = len(points_a)
@@ -54,13 +46,22 @@ def matched(tmp_path):
       score=np.ones(n, np.float32),
     )
 
-  kp = sfm.extract_keypoints(
-    seq, tmp_path / "kp.h5", KeypointConf(method="grid", grid_step=1, mask_margin=0)
-  )
-  pairs = sfm.make_pairs(names, tmp_path / "pairs.txt", PairConf(window=3, bidirectional=True))
-
-  def run(saturation):
-    out = tmp_path / f"matches{saturation}.h5"
+  def run(saturation, rows=10):
+    seq = tmp_path / f"seq{rows}"
+    if not seq.is_dir():
+      (seq / "images").mkdir(parents=True)
+      rng = np.random.default_rng(0)
+      for i in range(4):
+        image = rng.integers(0, 200, (H, W, 3), dtype=np.uint8)
+        if i == GLARE:
+          image[:rows] = 255
+        cv2.imwrite(str(seq / "images" / f"{i:08d}.png"), image)
+    names = list_images(seq)
+    kp = sfm.extract_keypoints(
+      seq, seq / "kp.h5", KeypointConf(method="grid", grid_step=1, mask_margin=0)
+    )
+    pairs = sfm.make_pairs(names, seq / "pairs.txt", PairConf(window=3, bidirectional=True))
+    out = seq / f"matches{saturation}.h5"
     conf = MatchConf(saturation=saturation, point_bucket=0)
     describe = lambda images: np.zeros(images.shape[:3] + (2,), np.float32)  # noqa: E731
     sfm.match_dense(seq, kp, pairs, out, describe_fn=describe, conf=conf, match_fn=match)
@@ -94,3 +95,13 @@ def test_saturation_option_and_errors():
     MatchConf(saturation=300)
   with pytest.raises(ConfigError, match="saturation"):
     MatchConf(saturation=-1)
+
+
+def test_a_white_frame_matches_nothing(matched):
+  by_pair = matched(250, rows=H)
+  assert len(by_pair) == 12
+  for (i, j), r in by_pair.items():
+    if GLARE in (i, j):
+      assert len(r["points0"]) == 0 and r["inlier_ratio"] == 0.0
+    else:
+      assert len(r["points0"]) == H * W
