@@ -33,7 +33,8 @@ _GRID4 = dict(keypoints="grid", grid_step=4)
 #: (`MatchConf.window_falloff`); "kf": keyframes; "+ref": featuremetric keypoint adjustment
 #: (`RefineConf`; the matches and verified database are the run's without it, when that ran
 #: first); "+tracks": the model of the run without it, adjusted after mapping on its tracks and
-#: bundle-adjusted (`ddl_jax.sfm.refine_model.adjust_model`). "w10g2f6bi" is `SfMConf.named("video")`.
+#: bundle-adjusted (`ddl_jax.sfm.refine_model.adjust_model`); "s0": over-exposed pixels matched too
+#: (`MatchConf.saturation` 0). "w10g2f6bi" is `SfMConf.named("video")`.
 CANDIDATES = {
   "w3g2bi": dict(_GRID2, window=3, bidirectional=True),
   "w3g2bi+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
@@ -43,6 +44,7 @@ CANDIDATES = {
   "w10g2f6": dict(_GRID2, window=10, window_falloff=0.6),
   "w10g2f6bi": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True),
   "w10g2f6bi+ref": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True, refine=True),
+  "w10g2f6bis0": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True, saturation=0),
   "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
   "colmap": None,
 }
