@@ -33,8 +33,8 @@ def stages(tmp_path):
     cv2.imwrite(str(seq / "images" / f"{i:08d}.png"), image)
   names = list_images(seq)
   frame_of = {load_image(seq, n).tobytes(): i for i, n in enumerate(names)}
-  # cut: {"at": first frame after a cut, "share": of the pairs across it} or {"bad": a frame
-  # that matches nothing}
+  # cut: {"at": first frame after a cut, "share": of the pairs across it}, {"bad": a frame
+  # that matches nothing} or {"into": a frame nothing matches into}
   calls, cut = [], {}
 
   def describe(images):
@@ -49,7 +49,7 @@ def stages(tmp_path):
     share = SHARE.get(abs(fb - fa), 0.0)
     if "at" in cut and (fa < cut["at"]) != (fb < cut["at"]):
       share = cut["share"]
-    if cut.get("bad") in (fa, fb):
+    if cut.get("bad") in (fa, fb) or cut.get("into") == fb:
       share = 0.05
     n = len(points_a)
     return dict(
@@ -149,6 +149,11 @@ def test_one_bad_frame_is_no_cut(stages, tmp_path):
   assert not [p for p in stored if 3 in p]  # the bad frame left out, its own pairs too
   assert stamp["left_out"] == [names[3]] and stamp["num_pairs"] == len(stored)
   assert clean_stamp["left_out"] == []
+  cut.clear()
+  cut.update(into=3)  # frame 3's own matches are good: it is skipped, but not left out
+  stored, stamp = run(tmp_path / "into.h5", 0.6, bidirectional=True)
+  assert stamp["left_out"] == [] and {(3, 2), (3, 4)} <= stored
+  assert not {(0, 3), (1, 3), (2, 3)} & stored
   for batch in (1, 3):
     assert run(tmp_path / f"bad{batch}.h5", 0.6, bidirectional=True, batch=batch)[0] == stored
 

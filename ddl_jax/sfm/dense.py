@@ -296,6 +296,7 @@ def match_dense(
       queries[i] = source_points(kf[name]["keypoints"][()], shape)
   # over-exposed pixels of each frame (None: none): no source point there, no target either
   sat = {k: saturated_pixels(load_image(seq, n), conf.saturation) for k, n in enumerate(names)}
+  sources = {i: len(q) for i, q in queries.items()}  # before the over-exposed ones are dropped
   for i, s in sat.items():
     if s is not None:
       queries[i] = queries[i][~s[queries[i][:, 1], queries[i][:, 0]]]
@@ -401,7 +402,7 @@ def match_dense(
   f.attrs["kind"] = "dense"
   f.attrs["cycle_threshold"] = cycle_threshold
   f.attrs["subpixel"] = bool(subpixel)
-  n_pairs, skipped_by = 0, {}  # skipped_by: bad frame -> the frames that skipped it
+  n_pairs, skipped_by = 0, {}  # skipped_by: bad frame -> {frame that skipped it: its mark}
   try:
     pbar = bar(progress, total=len(pairs), desc="dense matching", unit="pair")
     for i in sorted(by_source):
@@ -423,7 +424,7 @@ def match_dense(
             sudden = ratio < falloff * last.get(j > i, first)  # against the side's last kept
             if sudden and _overlaps_beyond(i, j, targets, falloff * first, share, pair_batch_size):
               computed.pop(j, None)  # a bad frame (dark, a glitch) between overlapping ones
-              skipped_by.setdefault(j, set()).add(i)
+              skipped_by.setdefault(j, {})[i] = falloff * first
               continue
             ended = True
             break
@@ -464,9 +465,24 @@ def match_dense(
             n_pairs += 1
           j += pair_batch_size
     pbar.close()
-    # a frame skipped as bad from both sides is left out, its own pairs too (its few matches
-    # may well be wrong: a saturated frame's last unsaturated pixels)
-    bad = sorted(k for k, by in skipped_by.items() if min(by) < k < max(by))
+
+    def fails_too(k: int, i: int, mark: float) -> bool:
+      """Whether frame k's own matches into i fall below i's mark, over all of k's source
+      points (over-exposed ones count as failed)."""
+      key = pair_key(names[k], names[i])
+      n_valid = (
+        f[key].attrs["n_valid"] if key in f else keep(k, i, run_batch(k, [i])[0])[1]["n_valid"]
+      )
+      return int(n_valid) < mark * sources[k]
+
+    # a frame skipped as bad from both sides whose own matches fail into every frame that
+    # skipped it is left out, its own pairs too (a dark frame; a washed-out one's last
+    # unsaturated pixels match wrongly)
+    bad = sorted(
+      k
+      for k, by in skipped_by.items()
+      if min(by) < k < max(by) and all(fails_too(k, i, mark) for i, mark in by.items())
+    )
     for k in bad:
       n_pairs -= _drop_frame(f, names, k)
       logger.warning(
