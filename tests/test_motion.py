@@ -224,7 +224,9 @@ def test_the_reconstruct_flag_sets_the_floor():
 
   from ddl_jax import reconstruct
 
-  args = argparse.Namespace(grid_step=None, window=None, refine=None, min_motion=0.0)
+  args = argparse.Namespace(
+    grid_step=None, window=None, refine=None, min_motion=0.0, saturation=None
+  )
   assert reconstruct._sfm_conf(args).mapping.min_motion == 0.0
   args.min_motion = None
   assert reconstruct._sfm_conf(args).mapping.min_motion == MappingConf().min_motion == 0.007
