@@ -295,7 +295,9 @@ def match_dense(
         raise SequenceError(f"keypoints file {keypoints_path} has no image {name}")
       queries[i] = source_points(kf[name]["keypoints"][()], shape)
   # over-exposed pixels of each frame (None: none): no source point there, no target either
-  sat = {k: saturated_pixels(load_image(seq, n), conf.saturation) for k, n in enumerate(names)}
+  sat = dict.fromkeys(range(len(names)))
+  if conf.saturation:  # (the frames are read once more only when it is on)
+    sat = {k: saturated_pixels(load_image(seq, n), conf.saturation) for k, n in enumerate(names)}
   sources = {i: len(q) for i, q in queries.items()}  # before the over-exposed ones are dropped
   for i, s in sat.items():
     if s is not None:
@@ -488,7 +490,6 @@ def match_dense(
       logger.warning(
         "dense matching: frame %s left out (its matches fell off from both sides)", names[k]
       )
-    f.attrs["bad_frames"] = json.dumps([names[k] for k in bad])
     f.attrs["described_frames"] = cache.described
   finally:
     f.close()
