@@ -34,7 +34,7 @@ def stages(tmp_path):
   names = list_images(seq)
   frame_of = {load_image(seq, n).tobytes(): i for i, n in enumerate(names)}
   # cut: {"at": first frame after a cut, "share": of the pairs across it}, {"bad": a frame
-  # that matches nothing} or {"into": a frame nothing matches into}
+  # that matches nothing (but its "friend", if given)} or {"into": a frame nothing matches into}
   calls, cut = [], {}
 
   def describe(images):
@@ -49,7 +49,7 @@ def stages(tmp_path):
     share = SHARE.get(abs(fb - fa), 0.0)
     if "at" in cut and (fa < cut["at"]) != (fb < cut["at"]):
       share = cut["share"]
-    if cut.get("bad") in (fa, fb) or cut.get("into") == fb:
+    if cut.get("bad") in (fa, fb) and cut.get("friend") not in (fa, fb) or cut.get("into") == fb:
       share = 0.05
     n = len(points_a)
     return dict(
@@ -137,15 +137,17 @@ def test_no_frame_is_matched_across_a_cut(stages, tmp_path):
 def test_one_bad_frame_is_no_cut(stages, tmp_path):
   """Frame 3 matches nothing (a dark frame, a glitch): the frames before it skip it (a sudden
   drop with good frames beyond) and the pairs bridge it from both sides; frame 4's nearest
-  earlier target is weak, but frame 2 is not, so frame 4 keeps that side. Skipped from both
-  sides, frame 3 is left out: none of its own pairs is stored either."""
+  earlier target is weak, but frame 2 is not, so frame 4 keeps that side, and measures its
+  targets against frame 5's share, not frame 3's: its pairs end where a clean frame's do.
+  Skipped from both sides, frame 3 is left out: none of its own pairs is stored either."""
   names, run, calls, cut = stages
   want = {(i, j) for i, j in _expected(8, 2, True) if 3 not in (i, j)}
   clean, clean_stamp = run(tmp_path / "clean.h5", 0.6, bidirectional=True)
   cut.update(bad=3)
   stored, stamp = run(tmp_path / "bad.h5", 0.6, bidirectional=True)
   assert want <= stored and want <= clean
-  assert {(2, 4), (4, 2), (1, 5), (4, 1), (4, 0)} <= stored  # across frame 3, both ways
+  assert {(2, 4), (4, 2), (1, 5)} <= stored  # across frame 3, both ways
+  assert not {(4, 1), (4, 0)} & stored  # distance 3 (0.5) is below 0.6 of frame 5's 0.9
   assert not [p for p in stored if 3 in p]  # the bad frame left out, its own pairs too
   assert stamp["left_out"] == [names[3]] and stamp["num_pairs"] == len(stored)
   assert clean_stamp["left_out"] == []
@@ -156,6 +158,19 @@ def test_one_bad_frame_is_no_cut(stages, tmp_path):
   assert not {(0, 3), (1, 3), (2, 3)} & stored
   for batch in (1, 3):
     assert run(tmp_path / f"bad{batch}.h5", 0.6, bidirectional=True, batch=batch)[0] == stored
+
+
+def test_a_bad_frame_that_matches_a_frame_like_it_stays(stages, tmp_path):
+  """Frame 3 fails into its neighbours but matches frame 1 (say, both dark under flickering
+  gain): the others skip it from both sides, but it is no dark frame, so it stays with its
+  pairs into frame 1."""
+  names, run, calls, cut = stages
+  cut.update(bad=3, friend=1)
+  stored, stamp = run(tmp_path / "friend.h5", 0.6, bidirectional=True)
+  assert stamp["left_out"] == [] and {(3, 1), (1, 3)} <= stored
+  assert not {(2, 3), (4, 3), (5, 3)} & stored  # still skipped by the others
+  cut.update(friend=0)  # frame 0 is 3 frames away: SHARE 0.5 is below the mark (0.54)
+  assert run(tmp_path / "far.h5", 0.6, bidirectional=True)[1]["left_out"] == [names[3]]
 
 
 def test_window_falloff_option_and_errors():

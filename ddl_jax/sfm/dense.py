@@ -48,6 +48,7 @@ from .common import (
 from .conf import MatchConf
 from .output import bar
 from .pairs import AdaptiveSearch, read_pairs
+from .schedule import drop_frame, left_out, overlaps_beyond, without_cut_side
 
 STAGE = "dense_matches"
 
@@ -137,47 +138,6 @@ def _write_pair(f: h5py.File, name0: str, name1: str, data: dict, attrs: dict) -
     g.attrs[k] = v
 
 
-def _overlaps_beyond(
-  i: int, j: int, targets: list[int], threshold: float, ratios_of, batch: int
-) -> bool:
-  """Whether a target of frame i farther than j on j's side has a share of at least
-  `threshold` (asked `batch` at a time, nearest first, until one has)."""
-  rest = [k for k in targets if (k > i) == (j > i) and abs(k - i) > abs(j - i)]
-  for s in range(0, len(rest), batch):
-    if any(r >= threshold for r in ratios_of(rest[s : s + batch])):
-      return True
-  return False
-
-
-def _drop_frame(f: h5py.File, names: list[str], k: int) -> int:
-  """Delete every stored pair of frame k, either way; how many there were."""
-  keys = [pair_key(names[k], n) for n in names] + [pair_key(n, names[k]) for n in names]
-  found = [key for key in keys if key in f]
-  for key in found:
-    del f[key]
-  return len(found)
-
-
-def _without_cut_side(
-  i: int, targets: list[int], falloff: float, ratios_of, batch: int
-) -> list[int]:
-  """Frame i's `targets` (nearest first) less a side of i (earlier or later frames) that it
-  does not overlap: the side's nearest target has a share below `falloff` times the other
-  side's nearest, and so has each of its farther targets (a cut; one blurred or dark frame
-  in between is no cut). `ratios_of(js)` gives the shares, asked for `batch` at a time past
-  the two nearest. All of the targets when one side has none."""
-  sides = [j for j in targets if j < i], [j for j in targets if j > i]
-  if not all(sides):
-    return targets
-  near = ratios_of([sides[0][0], sides[1][0]])
-  for weak in (0, 1):
-    ref = falloff * near[1 - weak]
-    if near[weak] < ref:  # then the other side is the better one
-      beyond = _overlaps_beyond(i, sides[weak][0], targets, ref, ratios_of, batch)
-      return targets if beyond else sides[1 - weak]
-  return targets
-
-
 def _open_partial(partial: Path, params: dict) -> h5py.File:
   """Resume a half-written output with the same params, else start a new one."""
   text = params_digest(params)
@@ -228,14 +188,9 @@ def match_dense(
   it). `adaptive=True` extends each source frame's pairs past the window (`AdaptiveSearch`).
   `window_falloff` > 0 is the opposite schedule: each source frame's targets are matched
   nearest first, and the first one whose cycle-consistent share falls below `window_falloff`
-  times that of the nearest target ends the frame's pairs (it and the farther ones are not
-  stored; the stamp's `num_pairs` counts the stored ones). A side (earlier or later frames)
-  none of whose targets reaches `window_falloff` times the other side's nearest is left out
-  (a cut: the frame is matched only into its own shot). A target whose share also falls below
-  `window_falloff` times the last kept one's on its side (a sudden drop) does not end the
-  pairs when a farther target on that side still reaches the mark: it is a bad frame (dark,
-  a glitch), left out. A frame skipped so from both sides is left out altogether, its own
-  pairs too (the stamp's `left_out`).
+  times that of the nearest target ends the frame's pairs (the stamp's `num_pairs` counts the
+  stored ones); a cut, a bad frame and a frame left out are the rules of
+  `ddl_jax.sfm.schedule` (the stamp's `left_out` lists the frames left out).
   Descriptors are passed to the matcher in `storage_dtype` unless `match_dtype` is given
   (ddl_jax.dense_match casts to its compute dtype inside the jitted program).
   subpixel=True refines each kept target to sub-pixel precision (a parabola through the
@@ -413,9 +368,10 @@ def match_dense(
       share = functools.partial(ratios, i, computed=computed)  # share(js): pairs (i, j) shares
       if falloff:  # nearest first: the schedule stops at the first pair whose matches fell off
         targets = sorted(targets, key=lambda j, i=i: (abs(j - i), j))
-        targets = _without_cut_side(i, targets, falloff, share, pair_batch_size)
+        targets, reference = without_cut_side(i, targets, falloff, share, pair_batch_size)
       search = AdaptiveSearch(adaptive_max_extra)
-      first, kept, ended, last = None, 0, False, {}  # last: the side's last kept share
+      first = reference if falloff else None  # the share a target's is measured against
+      kept, ended, last = 0, False, {}  # last: the side's last kept share
       step = pair_batch_size if falloff else len(targets)  # falloff: decide after each batch
       for start in range(0, len(targets), step):
         if ended:  # the matches fell off: frame i's farther targets are left out
@@ -424,7 +380,7 @@ def match_dense(
         for j, ratio in zip(chunk, share(chunk)):
           if falloff and first is not None and ratio < falloff * first:
             sudden = ratio < falloff * last.get(j > i, first)  # against the side's last kept
-            if sudden and _overlaps_beyond(i, j, targets, falloff * first, share, pair_batch_size):
+            if sudden and overlaps_beyond(i, j, targets, falloff * first, share, pair_batch_size):
               computed.pop(j, None)  # a bad frame (dark, a glitch) between overlapping ones
               skipped_by.setdefault(j, {})[i] = falloff * first
               continue
@@ -468,25 +424,22 @@ def match_dense(
           j += pair_batch_size
     pbar.close()
 
-    def fails_too(k: int, i: int, mark: float) -> bool:
-      """Whether frame k's own matches into i fall below i's mark, over all of k's source
-      points (over-exposed ones count as failed)."""
-      key = pair_key(names[k], names[i])
-      n_valid = (
-        f[key].attrs["n_valid"] if key in f else keep(k, i, run_batch(k, [i])[0])[1]["n_valid"]
-      )
-      return int(n_valid) < mark * sources[k]
+    def own_shares(k: int, xs: list[int]) -> list[float]:
+      """Shares of frame k's own matches into xs over all of k's source points (over-exposed
+      ones count as failed): stored pairs read, the others matched."""
+      missing = [x for x in xs if pair_key(names[k], names[x]) not in f]
+      got = dict(zip(missing, run_batch(k, missing))) if missing else {}
+      n_valid = [
+        keep(k, x, got[x])[1]["n_valid"]
+        if x in got
+        else f[pair_key(names[k], names[x])].attrs["n_valid"]
+        for x in xs
+      ]
+      return [int(v) / max(sources[k], 1) for v in n_valid]
 
-    # a frame skipped as bad from both sides whose own matches fail into every frame that
-    # skipped it is left out, its own pairs too (a dark frame; a washed-out one's last
-    # unsaturated pixels match wrongly)
-    bad = sorted(
-      k
-      for k, by in skipped_by.items()
-      if min(by) < k < max(by) and all(fails_too(k, i, mark) for i, mark in by.items())
-    )
+    bad = left_out(skipped_by, lambda k: by_source.get(k, []), own_shares, pair_batch_size)
     for k in bad:
-      n_pairs -= _drop_frame(f, names, k)
+      n_pairs -= drop_frame(f, names, k)
       logger.warning(
         "dense matching: frame %s left out (its matches fell off from both sides)", names[k]
       )
