@@ -48,7 +48,7 @@ from .common import (
 from .conf import MatchConf
 from .output import bar
 from .pairs import AdaptiveSearch, read_pairs
-from .schedule import drop_frame, left_out, overlaps_beyond, without_cut_side
+from .schedule import SCHEDULE_RULES, drop_frame, left_out, overlaps_beyond, without_cut_side
 
 STAGE = "dense_matches"
 
@@ -231,6 +231,7 @@ def match_dense(
     params["target_mask_margin"] = int(target_mask_margin)
   if falloff:
     params["window_falloff"] = float(falloff)
+    params["schedule_rules"] = SCHEDULE_RULES  # outputs of earlier rules are recomputed
   params["saturation"] = int(conf.saturation)
   if builtin:
     from ddl_jax.ops import precision_name

@@ -23,6 +23,9 @@ import h5py
 
 from .common import pair_key
 
+#: version of these rules, in the matching stage's params (a change recomputes the matching)
+SCHEDULE_RULES = 2
+
 
 def overlaps_beyond(
   i: int, j: int, targets: list[int], threshold: float, ratios_of: Callable, batch: int
