@@ -34,7 +34,8 @@ def stages(tmp_path):
   names = list_images(seq)
   frame_of = {load_image(seq, n).tobytes(): i for i, n in enumerate(names)}
   # cut: {"at": first frame after a cut, "share": of the pairs across it}, {"bad": a frame
-  # that matches nothing (but its "friend", if given)} or {"into": a frame nothing matches into}
+  # or a set of frames that match nothing but each other (and a "friend", if given)},
+  # {"into": a frame nothing matches into}; "pairs": {(source, target): share} overrides
   calls, cut = [], {}
 
   def describe(images):
@@ -46,10 +47,12 @@ def stages(tmp_path):
   def match(desc_a, desc_b, points_a, cycle_threshold=3.0):
     fa, fb = (int(round(float(d[0, 0, 0]))) for d in (desc_a, desc_b))
     calls.append(abs(fb - fa))
-    share = SHARE.get(abs(fb - fa), 0.0)
+    share = cut.get("pairs", {}).get((fa, fb), SHARE.get(abs(fb - fa), 0.0))
     if "at" in cut and (fa < cut["at"]) != (fb < cut["at"]):
       share = cut["share"]
-    if cut.get("bad") in (fa, fb) and cut.get("friend") not in (fa, fb) or cut.get("into") == fb:
+    bad = cut.get("bad", ())
+    bad = set(bad) if isinstance(bad, (set, tuple)) else {bad}
+    if (fa in bad) != (fb in bad) and cut.get("friend") not in (fa, fb) or cut.get("into") == fb:
       share = 0.05
     n = len(points_a)
     return dict(
@@ -171,6 +174,18 @@ def test_a_bad_frame_that_matches_a_frame_like_it_stays(stages, tmp_path):
   assert not {(2, 3), (4, 3), (5, 3)} & stored  # still skipped by the others
   cut.update(friend=0)  # frame 0 is 3 frames away: SHARE 0.5 is below the mark (0.54)
   assert run(tmp_path / "far.h5", 0.6, bidirectional=True)[1]["left_out"] == [names[3]]
+
+
+def test_pairs_bridge_a_run_of_bad_frames(stages, tmp_path):
+  """Frames 3 and 4 are bad (blurred): frame 5 skips them, and its later side ends at frame 7
+  (0.3) before frame 5 has reached a good frame beyond them (frame 2, 0.8): the earlier side
+  goes on, so the pairs bridge the bad frames; both are left out."""
+  names, run, calls, cut = stages
+  cut.update(bad={3, 4}, pairs={(5, 7): 0.3, (5, 2): 0.8})  # 3 and 4 match each other only
+  stored, stamp = run(tmp_path / "bridge.h5", 0.6, bidirectional=True)
+  assert {(5, 6), (5, 2), (5, 1)} <= stored and (5, 7) not in stored
+  assert stamp["left_out"] == [names[3], names[4]]
+  assert not [p for p in stored if {3, 4} & set(p)]
 
 
 def test_window_falloff_option_and_errors():

@@ -372,23 +372,29 @@ def match_dense(
         targets, reference = without_cut_side(i, targets, falloff, share, pair_batch_size)
       search = AdaptiveSearch(adaptive_max_extra)
       first = reference if falloff else None  # the share a target's is measured against
-      kept, ended, last = 0, False, {}  # last: the side's last kept share
+      kept, ended, last = 0, set(), {}  # ended: sides (j > i) whose pairs ended; last: kept
+      gap = {}  # side -> bad frames skipped there and no farther target kept yet
       step = pair_batch_size if falloff else len(targets)  # falloff: decide after each batch
       for start in range(0, len(targets), step):
-        if ended:  # the matches fell off: frame i's farther targets are left out
+        if len(ended) == 2:  # the matches fell off: frame i's farther targets are left out
           break
-        chunk = targets[start : start + step]
-        for j, ratio in zip(chunk, share(chunk)):
+        chunk = [j for j in targets[start : start + step] if (j > i) not in ended]
+        for j, ratio in zip(chunk, share(chunk) if chunk else []):
+          side = j > i
+          if side in ended:
+            continue
           if falloff and first is not None and ratio < falloff * first:
-            sudden = ratio < falloff * last.get(j > i, first)  # against the side's last kept
+            sudden = ratio < falloff * last.get(side, first)  # against the side's last kept
             if sudden and overlaps_beyond(i, j, targets, falloff * first, share, pair_batch_size):
               computed.pop(j, None)  # a bad frame (dark, a glitch) between overlapping ones
               skipped_by.setdefault(j, {})[i] = falloff * first
+              gap[side] = True
               continue
-            ended = True
-            break
+            # the pairs end, but a side with bad frames skipped goes on past them (a bridge)
+            ended.update([side] if gap.get(not side) else [False, True])
+            continue
           first = ratio if first is None else first
-          last[j > i] = ratio
+          last[side], gap[side] = ratio, False
           if j in computed:
             _write_pair(f, names[i], names[j], *computed.pop(j))
           search.add(ratio)

@@ -10,7 +10,9 @@ is asked `batch` targets at a time, so no more pairs are matched than a decision
 - A bad frame: a target whose share falls below the mark (`falloff` times the reference,
   the nearest share) and also below `falloff` times the last kept share on its side (a sudden drop)
   is skipped when a farther target on that side still reaches the mark
-  (`overlaps_beyond`); otherwise the frame's pairs end there.
+  (`overlaps_beyond`); otherwise the frame's pairs end there, except on the other side when
+  that side has skipped bad frames and kept no farther target yet: it goes on past them (a
+  bridge over blurred frames, whose far side would otherwise come after the first side ended).
 - A frame skipped so from both sides whose own matches fail too is left out with its own
   pairs (`left_out`, `drop_frame`).
 """
