@@ -19,7 +19,7 @@ rotation error of the largest model (deg, after the best global rotation alignme
 `cut`) and, for `cut`, whether a model holds frames of both halves. Prints a table and writes
 JSON:
 
-  python experiments/video_defects.py --data D --seeds 6006,6008 \
+  python experiments/video_defects.py --data D --seeds 6006-6009 \
     --out benchmarks/results/video_defects.json
   python experiments/video_defects.py --data D --geometry slow --seeds 0 \
     --out benchmarks/results/video_defects_slow.json
