@@ -371,7 +371,7 @@ def match_dense(
         targets = sorted(targets, key=lambda j, i=i: (abs(j - i), j))
         targets, reference = without_cut_side(i, targets, falloff, share, pair_batch_size)
       search = AdaptiveSearch(adaptive_max_extra)
-      first = reference if falloff else None  # the share a target's is measured against
+      first = reference if falloff else None  # the share each target's is measured against
       kept, ended, last = 0, set(), {}  # ended: sides (j > i) whose pairs ended; last: kept
       gap = {}  # side -> bad frames skipped there and no farther target kept yet
       step = pair_batch_size if falloff else len(targets)  # falloff: decide after each batch
