@@ -1,11 +1,11 @@
 """How much does COLMAP's mapping alone vary? Re-run only the mapping stage of a finished
 `run_sfm` output on the same verified database, N times, and print each run's statistics.
 
-  python experiments/mapping_repeats.py SEQ_DIR SFM_OUT [--runs 3]
+  python experiments/mapping_repeats.py SEQ_DIR SFM_OUT [--runs 3] [--threads N]
 
 SFM_OUT: a `run_sfm` output folder (its stats.json gives the mapper settings). Each run maps
 into a temporary folder (SFM_OUT is not modified); the differences between runs are COLMAP's
-multi-threaded run-to-run variation, not that of the matches.
+multi-threaded run-to-run variation, not that of the matches (`--threads 1`: none).
 """
 
 import argparse
@@ -63,6 +63,7 @@ def main(argv=None):
   p.add_argument("seq", type=Path)
   p.add_argument("sfm_out", type=Path)
   p.add_argument("--runs", type=int, default=3)
+  p.add_argument("--threads", type=int, help="COLMAP's threads (default: the run's)")
   args = p.parse_args(argv)
   from ddl_jax.sequences import list_images, load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
@@ -80,7 +81,7 @@ def main(argv=None):
         args.seq / "images",
         tmp,
         seed=params["seed"],
-        num_threads=params["num_threads"],
+        num_threads=args.threads or params["num_threads"],
         fix_intrinsics=params["intrinsics_fixed"],
         options=params.get("mapper_options") or {},
       )
