@@ -341,19 +341,20 @@ def match_dense(
       dict(n_query=len(pts), n_valid=int(valid.sum()), inlier_ratio=ratio),
     )
 
-  def ratios(i: int, js: list[int], computed: dict) -> list[float]:
-    """Cycle-consistent shares of the pairs (i, j), j in js: stored ones read, the others
-    matched (their results added to `computed`)."""
+  def pair_attrs(i: int, js: list[int], computed: dict) -> list[dict]:
+    """Attrs (n_query, n_valid, inlier_ratio) of the pairs (i, j), j in js: stored ones read,
+    the others matched (their results added to `computed`)."""
     missing = [j for j in js if j not in computed and pair_key(names[i], names[j]) not in f]
     for s in range(0, len(missing), pair_batch_size):
       batch = missing[s : s + pair_batch_size]
       computed.update((j, keep(i, j, r)) for j, r in zip(batch, run_batch(i, batch)))
     return [
-      computed[j][1]["inlier_ratio"]
-      if j in computed
-      else float(f[pair_key(names[i], names[j])].attrs["inlier_ratio"])
-      for j in js
+      computed[j][1] if j in computed else dict(f[pair_key(names[i], names[j])].attrs) for j in js
     ]
+
+  def ratios(i: int, js: list[int], computed: dict) -> list[float]:
+    """Cycle-consistent shares of the pairs (i, j), j in js (`pair_attrs`)."""
+    return [float(a["inlier_ratio"]) for a in pair_attrs(i, js, computed)]
 
   partial = out_path.with_name(out_path.name + ".partial")
   f = _open_partial(partial, params)
@@ -367,11 +368,11 @@ def match_dense(
       targets = all_targets = by_source[i]
       computed = {}  # j -> (datasets, attrs) of pairs (i, j) matched and not yet written
       share = functools.partial(ratios, i, computed=computed)  # share(js): pairs (i, j) shares
+      first = None  # the share each target's is measured against (None: the first one's)
       if falloff:  # nearest first: the schedule stops at the first pair whose matches fell off
         targets = sorted(targets, key=lambda j, i=i: (abs(j - i), j))
-        targets, reference = without_cut_side(i, targets, falloff, share, pair_batch_size)
+        targets, first = without_cut_side(i, targets, falloff, share, pair_batch_size)
       search = AdaptiveSearch(adaptive_max_extra)
-      first = reference if falloff else None  # the share each target's is measured against
       kept, ended, last = 0, set(), {}  # ended: sides (j > i) whose pairs ended; last: kept
       gap = {}  # side -> bad frames skipped there and no farther target kept yet
       step = pair_batch_size if falloff else len(targets)  # falloff: decide after each batch
@@ -379,7 +380,7 @@ def match_dense(
         if len(ended) == 2:  # the matches fell off: frame i's farther targets are left out
           break
         chunk = [j for j in targets[start : start + step] if (j > i) not in ended]
-        for j, ratio in zip(chunk, share(chunk) if chunk else []):
+        for j, ratio in zip(chunk, share(chunk)):
           side = j > i
           if side in ended:
             continue
@@ -433,16 +434,8 @@ def match_dense(
 
     def own_shares(k: int, xs: list[int]) -> list[float]:
       """Shares of frame k's own matches into xs over all of k's source points (over-exposed
-      ones count as failed): stored pairs read, the others matched."""
-      missing = [x for x in xs if pair_key(names[k], names[x]) not in f]
-      got = dict(zip(missing, run_batch(k, missing))) if missing else {}
-      n_valid = [
-        keep(k, x, got[x])[1]["n_valid"]
-        if x in got
-        else f[pair_key(names[k], names[x])].attrs["n_valid"]
-        for x in xs
-      ]
-      return [int(v) / max(sources[k], 1) for v in n_valid]
+      ones count as failed)."""
+      return [int(a["n_valid"]) / max(sources[k], 1) for a in pair_attrs(k, xs, {})]
 
     bad = left_out(skipped_by, lambda k: by_source.get(k, []), own_shares, pair_batch_size)
     for k in bad:
