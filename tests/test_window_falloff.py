@@ -188,6 +188,22 @@ def test_pairs_bridge_a_run_of_bad_frames(stages, tmp_path):
   assert not [p for p in stored if {3, 4} & set(p)]
 
 
+def test_frames_beyond_bad_frames_are_measured_against_frames_as_far(stages, tmp_path):
+  """Frames 4 and 5 are bad (blurred); frame 6, beyond them, keeps less of frame 3's points
+  (0.45) than the mark (0.54), but about as many as frame 0, as far on the other side (0.5):
+  the later side is no cut, frame 3 skips 4 and 5, and keeps frame 6 (the bridge's pair);
+  its next, frame 7, is below the mark again, and the pairs end there."""
+  names, run, calls, cut = stages
+  shares = {(3, 6): 0.45, (3, 7): 0.4, (3, 0): 0.5, (6, 3): 0.45, (7, 3): 0.4}
+  cut.update(bad={4, 5}, pairs=shares)
+  stored, stamp = run(tmp_path / "far.h5", 0.6, bidirectional=True)
+  assert {(3, 2), (3, 1), (3, 6)} <= stored and not {(3, 7), (3, 0)} & stored
+  assert stamp["left_out"] == [names[4], names[5]]
+  cut.update(pairs={**shares, (3, 0): 0.8})  # frame 6 far below frame 0: a cut after 3
+  stored = run(tmp_path / "cut.h5", 0.6, bidirectional=True)[0]
+  assert (3, 6) not in stored and {(3, 2), (3, 1)} <= stored
+
+
 def test_window_falloff_option_and_errors():
   assert MatchConf().window_falloff == 0.0 and "window_falloff" in SfMConf().flat()
   conf = method_conf(dict(sfm_options("video"), window_falloff=0.6), "ddl")

@@ -48,7 +48,15 @@ from .common import (
 from .conf import MatchConf
 from .output import bar
 from .pairs import AdaptiveSearch, read_pairs
-from .schedule import SCHEDULE_RULES, drop_frame, left_out, overlaps_beyond, without_cut_side
+from .schedule import (
+  SCHEDULE_RULES,
+  Shares,
+  bridges,
+  drop_frame,
+  left_out,
+  overlaps_beyond,
+  without_cut_side,
+)
 
 STAGE = "dense_matches"
 
@@ -368,10 +376,11 @@ def match_dense(
       targets = all_targets = by_source[i]
       computed = {}  # j -> (datasets, attrs) of pairs (i, j) matched and not yet written
       share = functools.partial(ratios, i, computed=computed)  # share(js): pairs (i, j) shares
+      shares = Shares(i, frozenset(all_targets), share, pair_batch_size, falloff)
       first = None  # the share each target's is measured against (None: the first one's)
       if falloff:  # nearest first: the schedule stops at the first pair whose matches fell off
         targets = sorted(targets, key=lambda j, i=i: (abs(j - i), j))
-        targets, first = without_cut_side(i, targets, falloff, share, pair_batch_size)
+        targets, first = without_cut_side(shares, targets)
       search = AdaptiveSearch(adaptive_max_extra)
       kept, ended, last = 0, set(), {}  # ended: sides (j > i) whose pairs ended; last: kept
       gap = {}  # side -> bad frames skipped there and no farther target kept yet
@@ -384,11 +393,12 @@ def match_dense(
           side = j > i
           if side in ended:
             continue
-          if falloff and first is not None and ratio < falloff * first:
+          mark = falloff * first if falloff and first is not None else 0.0
+          if ratio < mark and not (gap.get(side) and bridges(shares, j, ratio)):
             sudden = ratio < falloff * last.get(side, first)  # against the side's last kept
-            if sudden and overlaps_beyond(i, j, targets, falloff * first, share, pair_batch_size):
+            if sudden and overlaps_beyond(shares, j, ratio, targets, mark):
               computed.pop(j, None)  # a bad frame (dark, a glitch) between overlapping ones
-              skipped_by.setdefault(j, {})[i] = falloff * first
+              skipped_by.setdefault(j, {})[i] = mark
               gap[side] = True
               continue
             # the pairs end, but a side with bad frames skipped goes on past them (a bridge)

@@ -1,64 +1,100 @@
 """The falloff pair schedule's rules (`MatchConf.window_falloff`, used by `match_dense`).
 
-Each source frame's targets are matched nearest first. `ratios_of(js)` gives the
-cycle-consistent shares of the pairs (i, j), j in js (read when stored, else matched), and
-is asked `batch` targets at a time, so no more pairs are matched than a decision needs.
+Each source frame's targets are matched nearest first. `Shares` gives the cycle-consistent
+shares of frame i's pairs (i, j) (read when stored, else matched), asked `batch` targets at a
+time, so no more pairs are matched than a decision needs.
 
-- A cut: a side of frame i (earlier or later frames) none of whose targets reaches
-  `falloff` times the other side's nearest share is left out (`without_cut_side`); when a
-  farther one does, the better of the two nearest shares is the reference.
+- A cut: a side of frame i (earlier or later frames) none of whose targets overlaps i beyond
+  its nearest one is left out (`without_cut_side`); when a farther one does, the better of
+  the two nearest shares is the reference.
 - A bad frame: a target whose share falls below the mark (`falloff` times the reference,
   the nearest share) and also below `falloff` times the last kept share on its side (a sudden drop)
-  is skipped when a farther target on that side still reaches the mark
-  (`overlaps_beyond`); otherwise the frame's pairs end there, except on the other side when
-  that side has skipped bad frames and kept no farther target yet: it goes on past them (a
-  bridge over blurred frames, whose far side would otherwise come after the first side ended).
+  is skipped when a farther target on that side still overlaps i (`overlaps_beyond`);
+  otherwise the frame's pairs end there, except on the other side when that side has skipped
+  bad frames and kept no farther target yet: it goes on past them (a bridge over blurred
+  frames, whose far side would otherwise come after the first side ended).
+- A farther target overlaps i when its share reaches the mark, or when it matches better
+  than the bad one (the bad share below `falloff` times its share) and as well as the frame
+  at the same distance on the other side does (at least `falloff` times that share): frames
+  far beyond a run of bad frames are measured against frames as far. The first target past
+  skipped bad frames that does so is kept although it is below the mark (the bridge's pair).
 - A frame skipped so from both sides whose own matches fail too is left out with its own
   pairs (`left_out`, `drop_frame`).
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import h5py
 
 from .common import pair_key
 
 #: version of these rules, in the matching stage's params (a change recomputes the matching)
-SCHEDULE_RULES = 2
+SCHEDULE_RULES = 3
 
 
-def overlaps_beyond(
-  i: int, j: int, targets: list[int], threshold: float, ratios_of: Callable, batch: int
-) -> bool:
-  """Whether a target of frame i farther than j on j's side has a share of at least
-  `threshold` (asked `batch` at a time, nearest first, until one has)."""
-  rest = [k for k in targets if (k > i) == (j > i) and abs(k - i) > abs(j - i)]
-  for s in range(0, len(rest), batch):
-    if any(r >= threshold for r in ratios_of(rest[s : s + batch])):
+class Shares(NamedTuple):
+  """Frame i's shares: `of(js)` the cycle-consistent shares of the pairs (i, j), j in js;
+  `listed`: i's listed targets; `batch`: targets asked at a time; `falloff`: the schedule's."""
+
+  i: int
+  listed: frozenset
+  of: Callable
+  batch: int
+  falloff: float
+
+  def as_far(self, ks: list[int]) -> list[float | None]:
+    """Shares of the frames at the same distance as each of ks on the other side of i
+    (2 i - k), None where that frame is not listed."""
+    far = [2 * self.i - k for k in ks]
+    known = [m for m in far if m in self.listed]
+    got = dict(zip(known, self.of(known))) if known else {}
+    return [got.get(m) for m in far]
+
+
+def overlaps_beyond(s: Shares, j: int, share_j: float, targets: list[int], mark: float) -> bool:
+  """Whether a target of frame s.i farther than j (share `share_j`) on j's side overlaps
+  s.i: its share reaches `mark`, or it is above share_j / falloff and at least falloff times
+  the share of the frame as far on the other side (module docs). Asked `batch` at a time,
+  nearest first, until one does."""
+  rest = [k for k in targets if (k > s.i) == (j > s.i) and abs(k - s.i) > abs(j - s.i)]
+  for b in range(0, len(rest), s.batch):
+    ks = rest[b : b + s.batch]
+    got = s.of(ks)
+    if any(r >= mark for r in got):
+      return True
+    better = [(k, r) for k, r in zip(ks, got) if share_j < s.falloff * r]
+    far = s.as_far([k for k, _ in better]) if better else []
+    if any(m is not None and r >= s.falloff * m for (_, r), m in zip(better, far)):
       return True
   return False
 
 
-def without_cut_side(
-  i: int, targets: list[int], falloff: float, ratios_of: Callable, batch: int
-) -> tuple[list[int], float | None]:
-  """Frame i's `targets` (nearest first) less a side of i (earlier or later frames) that it
+def bridges(s: Shares, j: int, share_j: float) -> bool:
+  """Whether target j, the first past bad frames skipped on its side, is kept below the
+  mark: its share is at least falloff times that of the frame as far on the other side."""
+  (far,) = s.as_far([j])
+  return far is not None and share_j >= s.falloff * far
+
+
+def without_cut_side(s: Shares, targets: list[int]) -> tuple[list[int], float | None]:
+  """Frame s.i's `targets` (nearest first) less a side of i (earlier or later frames) that it
   does not overlap, and the share the schedule measures against (None: that of the first
   target). A side goes when its nearest target has a share below `falloff` times the other
-  side's nearest, and so has each of its farther targets (a cut). When a farther one reaches
-  it, the nearest one is a bad frame (one blurred or dark frame in between is no cut), and
-  the other side's nearest share is the reference, so a bad nearest frame does not lower the
-  bar for the others. All of the targets when one side has none."""
+  side's nearest, and none of its farther targets overlaps i (`overlaps_beyond`: a cut).
+  When one does, the nearest one is a bad frame (blurred or dark frames in between are no
+  cut), and the other side's nearest share is the reference, so a bad nearest frame does not
+  lower the bar for the others. All of the targets when one side has none."""
+  i = s.i
   sides = [j for j in targets if j < i], [j for j in targets if j > i]
   if not all(sides):
     return targets, None
-  near = ratios_of([sides[0][0], sides[1][0]])
+  near = s.of([sides[0][0], sides[1][0]])
   for weak in (0, 1):
-    ref = falloff * near[1 - weak]
+    ref = s.falloff * near[1 - weak]
     if near[weak] < ref:  # then the other side is the better one
-      if overlaps_beyond(i, sides[weak][0], targets, ref, ratios_of, batch):
+      if overlaps_beyond(s, sides[weak][0], near[weak], targets, ref):
         return targets, near[1 - weak]
       return sides[1 - weak], None
   return targets, None
