@@ -187,8 +187,9 @@ def test_evaluate_is_the_cli_as_a_library_call(seq, tmp_path):
   with pytest.raises(E.EvalError, match="config.task='nope'"):
     E.evaluate(bad, tmp_path / "bad")
   assert not (tmp_path / "bad").exists()
-  # the paper protocol stays the default; "video" is the one set of video settings
-  paper, video = E.get_config("sfm").sfm, E.get_config("sfm,video").sfm
+  # the video conf is the default, as in the demo and reconstruct; "paper" the paper protocol
+  paper, video = E.get_config("sfm,paper").sfm, E.get_config("sfm").sfm
+  assert video.to_dict() == E.get_config("sfm,video").sfm.to_dict() == E.sfm_options()
   assert paper.window == 30 and paper.keypoints == "dog" and paper.ddl_window == 0
   assert (video.window, video.ddl_window, video.keypoints, video.grid_step) == (4, 10, "grid", 2)
   assert video.bidirectional and not paper.bidirectional

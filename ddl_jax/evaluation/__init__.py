@@ -1,7 +1,7 @@
 """The paper's three kinds of evaluation, for any model and the SIFT baselines.
 
     from ddl_jax.evaluation import evaluate, get_config
-    config = get_config("sfm")          # or "pck", "flow"; "sfm,video": the video settings
+    config = get_config("sfm")          # or "pck", "flow"; "sfm,paper": the paper protocol
     config.sequences = "data/seq1,data/seq2"
     results = evaluate(config, "out/sfm")   # = out/sfm/results.json
 

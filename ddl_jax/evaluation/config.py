@@ -5,11 +5,11 @@ r"""The evaluation's configuration: the paper's PCK, dense-flow and SfM tables.
   python eval.py --config=configs/eval.py --config.task=sfm  --config.sequences=SEQ        --workdir=out/sfm
 
 Variants (`--config=configs/eval.py:VARIANT`, comma-separated): a task (`pck`, `flow`,
-`sfm`) and/or a named SfM conf for `config.sfm` (`ddl_jax.sfm.CONFS`): `paper` (the paper's
-protocol, the default) or `video` (the settings for videos that the demo uses: a 2-px
-grid of source points, pairs at most 10 frames apart for ddl, matched both ways, each frame's
-ending where its matches fall off (`window_falloff` 0.6), and 4 for SIFT), e.g.
-`--config=configs/eval.py:sfm,video`.
+`sfm`) and/or a named SfM conf for `config.sfm` (`ddl_jax.sfm.CONFS`): `video` (the default, the
+settings of the demo and `ddl_jax.reconstruct`: a 2-px grid of source points, pairs at most
+10 frames apart for ddl, matched both ways, each frame's ending where its matches fall off
+(`window_falloff` 0.6), and 4 for SIFT) or `paper` (the paper's protocol: DoG keypoints,
+pairs at most 30 frames apart), e.g. `--config=configs/eval.py:sfm,paper`.
 
 --config.model: "pretrained" (the shipped model), an original PyTorch .pt checkpoint, a
 NAME.msgpack, a converted model directory (python -m ddl_jax.convert) or a training workdir
@@ -35,7 +35,7 @@ from .sfm import sfm_options
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   """The evaluation config; `arg`: comma-separated variants (see the module docs)."""
-  task, sfm_conf = "pck", "paper"
+  task, sfm_conf = "pck", "video"
   for v in [v.strip() for v in (arg or "").split(",") if v.strip()]:
     if v in TASK_METHODS:
       task = v

@@ -42,7 +42,7 @@ _DENSE = (
 _SIFT = ("colmap_preset",)
 
 
-def sfm_options(name: str = "paper") -> dict:
+def sfm_options(name: str = "video") -> dict:
   """The eval config's `sfm` options for the named conf (`ddl_jax.sfm.CONFS`).
 
   `window` is the SIFT baselines' pair window, `ddl_window` (> 0) the learned descriptor's
@@ -160,7 +160,7 @@ def sfm_task(
 ) -> dict:
   """Registered views, sparse points, track lengths (and pose error with ground truth).
 
-  `options`: the eval config's `sfm` keys (`sfm_options()`, the paper protocol, for those
+  `options`: the eval config's `sfm` keys (`sfm_options()`, the video conf, for those
   not given). Each method's run goes to WORKDIR/sfm/SEQ/METHOD (COLMAP's output in its
   colmap.log unless `verbose`). `rotation_error_deg` is the mean camera rotation error after
   aligning the estimated rotations to the ground truth with the best global rotation

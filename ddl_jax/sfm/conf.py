@@ -14,11 +14,11 @@ count and whether frames may have gaps. Every conf checks its values when it is 
 
 Named confs (`CONFS`, `SfMConf.named(name, method)`):
 
-* `"paper"`: the paper's protocol, the evaluation's default (`eval.py --config.task=sfm`):
-  DoG keypoints, every pair at most 30 frames apart, COLMAP's SIFT with the paper's DoG settings.
-* `"video"`: the settings for a video (the demo's and `ddl_jax.reconstruct`'s): a 2-px grid of
-  source points, pairs at most 10 frames apart, both ways, with `window_falloff` 0.6 for the
-  dense methods (4 for SIFT).
+* `"video"`: the settings for a video (the default of the demo, `ddl_jax.reconstruct` and
+  `eval.py --config.task=sfm`): a 2-px grid of source points, pairs at most 10 frames apart,
+  both ways, with `window_falloff` 0.6 for the dense methods (4 for SIFT).
+* `"paper"`: the paper's protocol (`eval.py --config=configs/eval.py:sfm,paper`): DoG
+  keypoints, every pair at most 30 frames apart, COLMAP's SIFT with the paper's DoG settings.
 
 Flat names (`SfMConf.from_flat`, `SfMConf.flat`): every stage field by its own name, except
 `keypoints` (KeypointConf.method), `mapping_retries` (MappingConf.retries) and
