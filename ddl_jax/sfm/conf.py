@@ -402,7 +402,7 @@ class SfMConf:
 
   @classmethod
   def paper(cls, method: str = "dense") -> SfMConf:
-    """The paper's protocol (the evaluation's default): run_sfm's defaults, and COLMAP's
+    """The paper's protocol (`eval.py`'s `:sfm,paper`): run_sfm's defaults, and COLMAP's
     SIFT with the paper's DoG settings (its defaults find almost no features on
     texture-scarce frames)."""
     return cls(colmap_sift=ColmapSiftConf(preset="paper_dog"))
