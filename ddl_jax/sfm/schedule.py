@@ -72,8 +72,9 @@ def overlaps_beyond(s: Shares, j: int, share_j: float, targets: list[int], mark:
 
 
 def bridges(s: Shares, j: int, share_j: float) -> bool:
-  """Whether target j, the first past bad frames skipped on its side, is kept below the
-  mark: its share is at least falloff times that of the frame as far on the other side."""
+  """Whether target j, on a side where bad frames were skipped and nothing kept since, is
+  kept below the mark: its share is at least falloff times that of the frame as far on the
+  other side."""
   (far,) = s.as_far([j])
   return far is not None and share_j >= s.falloff * far
 
