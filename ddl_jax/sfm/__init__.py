@@ -12,7 +12,8 @@ Stages (each returns the Path it wrote and skips work already on disk):
 Options: `SfMConf` (per-stage confs, `ddl_jax.sfm.conf`). Errors in the input:
 `SequenceError` naming the file or folder. The stage modules (`keypoints`, `pairs`, `dense`
 with its pair `schedule`, `sift`, `refine`, `refine_stage`, `database`, `mapping`,
-`evaluate`) hold the helpers; `refine_matches` (featuremetric keypoint adjustment) runs when `conf.refine.enabled`;
+`evaluate`) hold the helpers; `refine_matches` (featuremetric keypoint adjustment) runs
+when `conf.refine.enabled`;
 `adjust_model` (`refine_model`) adjusts a finished model's tracks and bundle-adjusts it.
 """
 
