@@ -58,3 +58,28 @@ def tiny_model():
 
   model = ddl_jax.FCDenseNet(**TINY)
   return model, ddl_jax.init_variables(model, seed=1)
+
+
+@pytest.fixture(scope="session")
+def toy_seq(tmp_path_factory):
+  """8 frames, 96x128, textured box interior with known poses/depth/K (`sfm_toy`)."""
+  from sfm_toy import write_toy_sequence
+
+  return write_toy_sequence(tmp_path_factory.mktemp("toy") / "seq", seed=0, frames=8)
+
+
+@pytest.fixture(scope="session")
+def oracle_run(toy_seq, tmp_path_factory):
+  """(output folder, stats) of the dense pipeline with ground-truth position-code descriptors
+  and the numpy matcher (`sfm_oracle`). Tests that change the folder work on a copy."""
+  import time
+
+  from sfm_oracle import ORACLE_CONF, oracle_kw
+
+  from ddl_jax import sfm
+
+  out = tmp_path_factory.mktemp("oracle") / "out"
+  t0 = time.perf_counter()
+  stats = sfm.run_sfm(toy_seq, out, conf=ORACLE_CONF, **oracle_kw(toy_seq))
+  stats["_wall"] = time.perf_counter() - t0
+  return out, stats
