@@ -45,11 +45,12 @@ CANDIDATES = {
   "w10g2f6bi": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True),
   "w19g2f6bi": dict(_GRID2, window=19, window_falloff=0.6, bidirectional=True),
   "w10g2f6bi+ref": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True, refine=True),
+  "w19g2f6bi+ref": dict(_GRID2, window=19, window_falloff=0.6, bidirectional=True, refine=True),
   "w10g2f6bis0": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True, saturation=0),
   "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
   "colmap": None,
 }
-for _base in ("w10g2f6bi", "w10g2f6bi+ref"):  # the base run's model, adjusted after mapping
+for _base in ("w10g2f6bi", "w10g2f6bi+ref", "w19g2f6bi", "w19g2f6bi+ref"):  # the base run's model, adjusted after mapping
   CANDIDATES[_base + "+tracks"] = CANDIDATES[_base]
 
 
