@@ -25,7 +25,8 @@ def scripted_mapping(**job) -> None:
   environment's DDL_TEST_MAP_SCRIPT. Each call appends [random_seed, mapper.random_seed,
   database name] to the script's `log`; call k (from 1) aborts if k <= `crash_first`, makes
   no model if k <= `fail_first` or the database is in `fail_db`, maps only the first
-  `limits[k - 1]` of `names` if given, else maps as the worker does."""
+  `limits[k - 1]` of `names` if given, else maps as the worker does; if k <= `pointless_first`,
+  its models then lose every 3D point (as when COLMAP's filters remove them all)."""
   from pathlib import Path
 
   import pycolmap
@@ -46,6 +47,12 @@ def scripted_mapping(**job) -> None:
   if call <= len(limits):
     opts.image_names = script["names"][: limits[call - 1]]
   pycolmap.incremental_mapping(job["db_path"], job["image_dir"], job["models_dir"], opts)
+  if call <= script.get("pointless_first", 0):
+    for d in Path(job["models_dir"]).iterdir():
+      rec = pycolmap.Reconstruction(str(d))
+      for point_id in list(rec.point3D_ids()):
+        rec.delete_point3D(point_id)
+      rec.write(str(d))
 
 
 def script_mapper(monkeypatch, tmp_path, **script):

@@ -285,6 +285,24 @@ def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(
     sfm.run_mapping(out / "database.db", toy_seq / "images", out, retries=-1)
 
 
+def test_a_model_without_3d_points_is_no_model(oracle_run, toy_seq, tmp_path, monkeypatch):
+  """COLMAP may keep a model whose cameras are posed but whose points were all filtered out:
+  it counts as no model, so the mapper is retried, and it is never the kept model."""
+  src, _ = oracle_run
+  out = tmp_path / "out"
+  shutil.copytree(src, out)
+  calls = script_mapper(monkeypatch, tmp_path, pointless_first=1)
+  kw = oracle_kw(toy_seq)
+  st = sfm.run_sfm(toy_seq, out, conf=ORACLE_CONF.replace(seed=3, mapping=dict(retries=1)), **kw)
+  assert [c[0] for c in calls(clear=True, pointless_first=99)] == [3, 4]
+  assert st["registered"] == 8 and st["points"] > 0 and st["mapping_seed"] == 4
+  (out / "mapping.done").unlink()
+  st = sfm.run_sfm(toy_seq, out, conf=ORACLE_CONF.replace(seed=3, mapping=dict(retries=1)), **kw)
+  assert [c[0] for c in calls()] == [3, 4]
+  assert st["registered"] == 0 and not (out / "sparse").exists()
+  assert not list((out / "models").iterdir())
+
+
 def test_a_mapper_crash_is_an_attempt_without_a_model(oracle_run, toy_seq, tmp_path, monkeypatch):
   """The mapper runs in a child process: a crash (here SIGABRT, as a failed COLMAP check) is
   retried with the next seed like an attempt without a model and recorded in the stamp; a

@@ -15,7 +15,8 @@
   images, then points); `mapping_info(OUT)` reads the seed used and the number of attempts.
   The mapper runs in a child process (`ddl_jax.colmap_child.map_worker`; COLMAP's checks
   abort the process on some degenerate input): a crash counts as an attempt without a
-  model, and a crash in every attempt is a `SequenceError`.
+  model, and a crash in every attempt is a `SequenceError`. A model without 3D points (its
+  points all filtered out, e.g. after a failed bundle adjustment) counts as no model.
 * Pixel thresholds: COLMAP's defaults (RANSAC 4 px, absolute pose 12 px, reprojection
   filters 4 px) are meant for photographs of a thousand pixels and more. `pixel_thresholds`
   scales them with the image size: by max(H, W) / 640 below 640 px (so 1 px RANSAC and
@@ -218,8 +219,8 @@ def _map_once(
   log_file,
 ):
   """One run of COLMAP's mapper with `seed` into models_dir, in a child process
-  (`ddl_jax.colmap_child.map_worker`): {index: Reconstruction}. Raises `ChildCrash` when
-  COLMAP crashed."""
+  (`ddl_jax.colmap_child.map_worker`): {index: Reconstruction} of its models with 3D points
+  (those without are removed). Raises `ChildCrash` when COLMAP crashed."""
   import pycolmap
 
   build = global_mapper_options if mapper == "global" else mapper_options
@@ -250,11 +251,16 @@ def _map_once(
         run_isolated(MAP_TARGET, job, events=lambda e: events[e]())
     finally:
       pbar.close()
-  return {
-    int(d.name): pycolmap.Reconstruction(str(d))
-    for d in sorted(Path(models_dir).iterdir())
-    if d.is_dir() and d.name.isdigit()
-  }
+  models = {}
+  for d in sorted(Path(models_dir).iterdir()):
+    if d.is_dir() and d.name.isdigit():
+      rec = pycolmap.Reconstruction(str(d))
+      if rec.num_points3D():
+        models[int(d.name)] = rec
+      else:  # posed cameras and nothing triangulated (every point filtered): no model
+        logger.warning("COLMAP's model %s has no 3D points: left out", d)
+        remove_output(d)
+  return models
 
 
 #: COLMAP's initial-pair thresholds, relaxed on each retry after a run that made no model:
