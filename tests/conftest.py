@@ -83,3 +83,20 @@ def oracle_run(toy_seq, tmp_path_factory):
   stats = sfm.run_sfm(toy_seq, out, conf=ORACLE_CONF, **oracle_kw(toy_seq))
   stats["_wall"] = time.perf_counter() - t0
   return out, stats
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory):
+  """A folder for the quick training config's synthetic sequences (rendered once, on use)."""
+  return tmp_path_factory.mktemp("synthetic_data")
+
+
+@pytest.fixture(scope="session")
+def quick_run(synth_root, tmp_path_factory):
+  """One uninterrupted quick run (8 steps): the end-to-end test and the resume reference."""
+  from train_helpers import quick_config
+
+  from ddl_jax import train
+
+  wd = tmp_path_factory.mktemp("quick_run")
+  return wd, train.train_and_evaluate(quick_config(synth_root), wd)
