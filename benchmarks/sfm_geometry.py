@@ -50,7 +50,8 @@ CANDIDATES = {
   "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
   "colmap": None,
 }
-for _base in ("w10g2f6bi", "w10g2f6bi+ref", "w19g2f6bi", "w19g2f6bi+ref"):  # the base run's model, adjusted after mapping
+# "+tracks": the base run's model, adjusted after mapping
+for _base in ("w10g2f6bi", "w10g2f6bi+ref", "w19g2f6bi", "w19g2f6bi+ref"):
   CANDIDATES[_base + "+tracks"] = CANDIDATES[_base]
 
 
