@@ -2,15 +2,17 @@
 
 Every figure in the docs names the command that reproduces it, so a renamed script, flag,
 config field or API function must not leave a command behind that no longer runs. Checked
-statically (nothing is run): each script or module a command invokes exists, each `--flag`
-it passes is one the script defines (argparse literal, absl flag or `--config.<field>` of the
-config file the command names), each `ddl_jax.<name>` in code resolves, and each linked or
-named repository file exists.
+statically (nothing is run), in the markdown docs and in the scripts' docstrings: each script
+or module a command invokes exists, each `--flag` it passes is one the script defines
+(argparse literal, absl flag or `--config.<field>` of the config file the command names),
+each `ddl_jax.<name>` in code resolves, and each linked or named repository file exists.
 """
 
 from __future__ import annotations
 
+import ast
 import importlib
+import importlib.util
 import re
 from pathlib import Path
 
@@ -57,9 +59,28 @@ def _commands(span: str) -> list[tuple[str, bool, list[str]]]:
   return out
 
 
+SCRIPTS = sorted(
+  [*ROOT.glob("benchmarks/*.py"), *ROOT.glob("experiments/*.py"), *ROOT.glob("configs/*.py")]
+  + [ROOT / "train.py", ROOT / "eval.py"]
+)
+
+
+def _docstring_lines(script: Path) -> list[str]:
+  """The command lines (`python ...`, `\\`-continued) of a script's module docstring."""
+  doc = ast.get_docstring(ast.parse(script.read_text())) or ""
+  lines = doc.replace("\\\n", " ").splitlines()
+  out = []
+  for line in (re.sub(r"\s#\s.*$", "", line) for line in lines):
+    spans = re.findall(r"`([^`]+)`", line) or [line]  # a command in prose is in backticks
+    out.extend(s for s in spans if re.search(r"python3?\s", s))
+  return out
+
+
 def _all_commands():
-  for doc in DOCS:
-    for span in _code_spans(doc.read_text()):
+  sources = [(doc, _code_spans(doc.read_text())) for doc in DOCS]
+  sources += [(script, _docstring_lines(script)) for script in SCRIPTS]
+  for doc, spans in sources:
+    for span in spans:
       for target, is_module, args in _commands(span):
         yield doc, target, is_module, args
 
