@@ -151,10 +151,16 @@ def reconstruct(
   frames = frames or video.FrameConf(stride=stride)
   timings = {}
   t0 = time.perf_counter()
+  created = not out.exists()
   out.mkdir(parents=True, exist_ok=True)
   frames_dir = out / "frames"
   before = (frames_dir / video.STAMP).read_text() if (frames_dir / video.STAMP).is_file() else None
-  video.extract_frames(input_path, frames_dir, frames, progress=progress)
+  try:
+    video.extract_frames(input_path, frames_dir, frames, progress=progress)
+  except BaseException:
+    if created and not any(out.iterdir()):  # bad input: no empty OUT left behind
+      out.rmdir()
+    raise
   if (frames_dir / video.STAMP).read_text() != before:  # other frames: the stage files are stale
     remove_output(out / "sfm")
   for name in ("summary.json", "sparse", "points.ply", "reprojection.png", "trajectory.png"):

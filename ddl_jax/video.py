@@ -253,22 +253,23 @@ def extract_frames(input_path, out_dir, conf: FrameConf = FrameConf(), progress=
     (tmp / "images").mkdir()
     total = frame_count(src, conf.every, conf.max_frames)
     bar = tqdm(total=total, desc="frames", unit="frame", disable=not progress, leave=False)
-    size, first_shape, kept = conf.size, None, []
-    for k, img in enumerate(iter_frames(src, conf.every, conf.max_frames)):
-      if first_shape is None:
-        first_shape = img.shape[:2]
-        size = size or default_size(first_shape, conf.stride)
-      elif img.shape[:2] != first_shape:
-        raise SequenceError(
-          f"{src}: frame {k} is {img.shape[1]}x{img.shape[0]}, the first frame "
-          f"{first_shape[1]}x{first_shape[0]}; all frames must have one size"
-        )
-      img = fit_frame(img, tuple(size))
-      cv2.imwrite(str(tmp / "images" / f"{k:08d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-      if len(kept) < 64 or k % max(1, k // 64) == 0:
-        kept.append(img)
-      bar.update(1)
-    bar.close()
+    with bar:  # closed (cleared) on an error too, so the error line starts a line
+      size, first_shape, kept = conf.size, None, []
+      for k, img in enumerate(iter_frames(src, conf.every, conf.max_frames)):
+        if first_shape is None:
+          first_shape = img.shape[:2]
+          size = size or default_size(first_shape, conf.stride)
+        elif img.shape[:2] != first_shape:
+          which = _folder_frames(src)[:: int(conf.every)][k].name if src.is_dir() else f"frame {k}"
+          raise SequenceError(
+            f"{src}: {which} is {img.shape[1]}x{img.shape[0]}, the first frame "
+            f"{first_shape[1]}x{first_shape[0]}; all frames must have one size"
+          )
+        img = fit_frame(img, tuple(size))
+        cv2.imwrite(str(tmp / "images" / f"{k:08d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        if len(kept) < 64 or k % max(1, k // 64) == 0:
+          kept.append(img)
+        bar.update(1)
     n = len(list((tmp / "images").iterdir()))
     if n < 2:
       raise SequenceError(f"{src}: {n} frame(s) taken; a reconstruction needs at least 2")

@@ -86,11 +86,27 @@ def test_errors_are_one_line_naming_the_input(synth_video, tmp_path, capfd):
     ([str(synth_video), str(tmp_path / "o3"), "--model", str(bad_model)], r"broken\.msgpack"),
     ([str(synth_video), str(tmp_path / "o4"), "--every", "0"], r"--every must be >= 1"),
   ]
+  # folders that fail while their frames are read, after OUT was made: no empty OUT is left
+  frame = cv2.VideoCapture(str(synth_video)).read()[1]
+  for name, images in (
+    ("one", [frame]),
+    ("sizes", [frame, frame, cv2.resize(frame, (96, 96))]),
+    ("corrupt", [frame, b"not a png"]),
+  ):
+    (tmp_path / name).mkdir()
+    for k, im in enumerate(images):
+      f = tmp_path / name / f"{k:03d}.png"
+      f.write_bytes(im) if isinstance(im, bytes) else cv2.imwrite(str(f), im)
+  cases += [
+    ([str(tmp_path / "one"), str(tmp_path / "o5")], r"one: 1 frame\(s\) taken"),
+    ([str(tmp_path / "sizes"), str(tmp_path / "o6")], r"sizes: 002\.png is 96x96"),
+    ([str(tmp_path / "corrupt"), str(tmp_path / "o7")], r"corrupt/001\.png \(corrupt"),
+  ]
   for argv, pattern in cases:
     assert reconstruct.main(argv) == 2
-    err = capfd.readouterr().err.strip().splitlines()
+    err = _lines(capfd.readouterr().err)
     assert len(err) == 1 and err[0].startswith("error: ") and re.search(pattern, err[0]), err
-  assert not any((tmp_path / f"o{k}").exists() for k in range(1, 5))  # nothing written
+  assert not any((tmp_path / f"o{k}").exists() for k in range(1, 8))  # nothing written
 
 
 def test_a_static_camera_is_an_error_before_matching(synth_video, tmp_path, capfd):

@@ -112,7 +112,7 @@ def test_errors_name_the_input(tmp_path):
   mixed.mkdir()
   cv2.imwrite(str(mixed / "a0.png"), np.zeros((64, 64, 3), np.uint8))
   cv2.imwrite(str(mixed / "a1.png"), np.zeros((64, 96, 3), np.uint8))
-  with pytest.raises(SequenceError, match="frame 1 is 96x64, the first frame 64x64"):
+  with pytest.raises(SequenceError, match="a1.png is 96x64, the first frame 64x64"):
     video.extract_frames(mixed, tmp_path / "o", progress=False)
   (mixed / "a1.png").write_bytes(b"corrupt")
   with pytest.raises(SequenceError, match="cannot read image file .*a1.png"):
