@@ -146,6 +146,8 @@ def reconstruct(
   from ddl_jax.sfm.common import remove_output
 
   out = Path(out_dir).absolute()
+  if out.exists() and not out.is_dir():
+    raise SequenceError(f"{out_dir}: exists and is not a folder (OUT must be a folder)")
   loaded = checkpoints.load(model)  # a bad model spec fails before any work
   stride = 2 ** len(loaded[0].down_blocks)
   frames = frames or video.FrameConf(stride=stride)

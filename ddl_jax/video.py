@@ -208,9 +208,11 @@ def auto_mask(frames: list[np.ndarray], min_share: float = 0.2) -> np.ndarray | 
 
 
 def _read_mask(path: Path, size: tuple[int, int]) -> np.ndarray:
+  if not path.is_file():  # (not left to imread, which also prints a warning)
+    raise SequenceError(f"cannot read mask {path} (no such file)")
   m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
   if m is None:
-    raise SequenceError(f"cannot read mask {path} (missing or corrupt image)")
+    raise SequenceError(f"cannot read mask {path} (corrupt or not an image)")
   m = fit_frame(m, tuple(size), nearest=True)  # as the frames (a mask of their size or aspect)
   return np.where(m > 127, 255, 0).astype(np.uint8)
 

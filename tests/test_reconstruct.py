@@ -101,12 +101,16 @@ def test_errors_are_one_line_naming_the_input(synth_video, tmp_path, capfd):
     ([str(tmp_path / "one"), str(tmp_path / "o5")], r"one: 1 frame\(s\) taken"),
     ([str(tmp_path / "sizes"), str(tmp_path / "o6")], r"sizes: 002\.png is 96x96"),
     ([str(tmp_path / "corrupt"), str(tmp_path / "o7")], r"corrupt/001\.png \(corrupt"),
+    ([str(synth_video), str(tmp_path / "o8"), "--mask", "none.png"], r"mask none\.png \(no such"),
+    ([str(synth_video), str(tmp_path / "afile")], r"afile: exists and is not a folder"),
   ]
+  (tmp_path / "afile").write_text("keep")
   for argv, pattern in cases:
     assert reconstruct.main(argv) == 2
     err = _lines(capfd.readouterr().err)
     assert len(err) == 1 and err[0].startswith("error: ") and re.search(pattern, err[0]), err
-  assert not any((tmp_path / f"o{k}").exists() for k in range(1, 8))  # nothing written
+  assert not any((tmp_path / f"o{k}").exists() for k in range(1, 9))  # nothing written
+  assert (tmp_path / "afile").read_text() == "keep"
 
 
 def test_a_static_camera_is_an_error_before_matching(synth_video, tmp_path, capfd):
