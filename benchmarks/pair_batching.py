@@ -1,8 +1,8 @@
 """Dense matching of a whole sequence (SfM stage 3) by pair batch size: time and padding.
 
 `match_dense` matches one source frame into up to `pair_batch_size` targets per call of
-the batched matcher. With the demo's settings (20 frames at 128x160, 2-px grid, pairs up
-to 3 frames apart, both directions) a frame has 3 to 6 targets, so a fixed batch of 4
+the batched matcher. With 20 frames at 128x160, a 2-px grid and pairs up to 3 frames apart
+in both directions (`--window`), a frame has 3 to 6 targets, so a fixed batch of 4
 matched a third more pairs than there are (padding); a shorter last
 batch is now padded only to the next power of two (`ddl_jax.sfm.dense.batch_bucket`), and the
 default batch is 2, the fastest setting here.
