@@ -5,7 +5,8 @@ config field or API function must not leave a command behind that no longer runs
 statically (nothing is run), in the markdown docs and in the scripts' docstrings: each script
 or module a command invokes exists, each `--flag` it passes is one the script defines
 (argparse literal, absl flag or `--config.<field>` of the config file the command names),
-each `ddl_jax.<name>` in code resolves, and each linked or named repository file exists.
+each `ddl_jax.<name>` in code resolves, each documented signature `ddl_jax.f(a, b=1)` matches
+the code (names, order, literal defaults), and each linked or named repository file exists.
 """
 
 from __future__ import annotations
@@ -210,3 +211,43 @@ def test_every_file_the_docs_link_or_name_exists():
       if not Path(path).stem.isupper() and not (ROOT / path).exists():
         problems.append(f"{doc.name}: {path}")
   assert not problems, "\n".join(sorted(problems))
+
+
+def test_documented_signatures_match_the_code():
+  """`ddl_jax.f(a, b=1)` in a doc: f takes a and b, in that order, and b defaults to 1."""
+  import inspect
+
+  problems, checked = [], 0
+  for doc in DOCS:
+    for span in _code_spans(doc.read_text()):
+      for name, params in re.findall(r"^(ddl_jax(?:\.\w+)+)\(([^()]*)\)$", span.strip()):
+        obj = importlib.import_module("ddl_jax")
+        for attr in name.split(".")[1:]:
+          obj = (
+            getattr(obj, attr)
+            if hasattr(obj, attr)
+            else importlib.import_module(f"{obj.__name__}.{attr}")
+          )
+        sig = inspect.signature(obj)
+        names = list(sig.parameters)
+        checked += 1
+        for p in (p.strip() for p in params.split(",") if p.strip()):
+          key, _, default = p.partition("=")
+          if not key.isidentifier():  # a call's literal argument (`load("pretrained")`)
+            continue
+          if key not in sig.parameters:
+            problems.append(f"{doc.name}: {name}: no parameter {key!r} (has {names})")
+            continue
+          want = sig.parameters[key].default
+          try:
+            doc_default = ast.literal_eval(default) if default else inspect.Parameter.empty
+          except ValueError:
+            continue  # not a literal (SfMConf()): not compared
+          if default and doc_default != want:
+            problems.append(f"{doc.name}: {name}: {key}={default}, the code's default {want!r}")
+        order = [p.strip().partition("=")[0] for p in params.split(",") if p.strip()]
+        order = [k for k in order if k in names]  # (literals and unknown names left out)
+        if order != sorted(order, key=names.index):
+          problems.append(f"{doc.name}: {name}: parameters out of order {order}")
+  assert checked >= 5, checked  # the README's API table
+  assert not problems, "\n".join(problems)
