@@ -211,6 +211,21 @@ def image_size(seq_dir, names: list[str]) -> tuple[int, int]:
   return load_image(seq_dir, names[0]).shape[:2]
 
 
+def check_frames(seq_dir, names: list[str]) -> tuple[int, int]:
+  """Read every frame ``names`` of a sequence folder once and return their ``(H, W)``.
+
+  For a pipeline to call before it writes anything, so that a bad frame stops it at once
+  rather than stages later. Raises SequenceError naming the first bad file: unreadable,
+  truncated, or not of the first frame's size.
+  """
+  if not names:
+    raise SequenceError(f"sequence {seq_dir} has no frames")
+  shape = image_size(seq_dir, names)
+  for name in names[1:]:
+    load_image(seq_dir, name, shape)
+  return shape
+
+
 def read_mask(
   seq_dir, shape: tuple[int, int] | None = None, mask_name: str = MASK_FILE
 ) -> np.ndarray | None:

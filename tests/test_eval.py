@@ -69,6 +69,21 @@ def test_flow_task_with_oracle(seq, tmp_path):
   assert (tmp_path / "flow.png").is_file()
 
 
+def test_flow_task_names_a_resized_frame(seq, tmp_path):
+  import shutil
+
+  import cv2
+
+  from ddl_jax.errors import SequenceError
+
+  bad = tmp_path / "s"
+  shutil.copytree(seq, bad)
+  last = sorted((bad / "images").iterdir())[-1]
+  cv2.imwrite(str(last), np.zeros((32, 40, 3), np.uint8))
+  with pytest.raises(SequenceError, match=f"{last.name} is 40x32 pixels"):
+    E.flow_task([bad], methods=["ddl"], model_spec=oracle_describe_fn(seq), gaps=(1,))
+
+
 def test_sfm_task_registers_all_frames_with_oracle(seq, tmp_path):
   res = E.sfm_task(
     [seq], methods=["ddl"], model_spec=oracle_describe_fn(seq), workdir=tmp_path, window=5

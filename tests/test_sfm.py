@@ -273,6 +273,24 @@ def test_missing_frames_error_names_input(toy_seq, tmp_path):
     list_images(tmp_path / "nowhere")
 
 
+@pytest.mark.parametrize("defect", ["corrupt", "resized"])
+def test_a_bad_frame_stops_run_sfm_before_it_writes(toy_seq, tmp_path, defect):
+  import cv2
+
+  seq = tmp_path / "seq"
+  shutil.copytree(toy_seq, seq)
+  last = seq / "images" / "00000007.png"  # the last frame: no stage reads it first
+  if defect == "corrupt":
+    last.write_bytes(b"garbage")
+  else:
+    cv2.imwrite(str(last), np.zeros((48, 64, 3), np.uint8))
+  out = tmp_path / "out"
+  with pytest.raises(SequenceError, match=r"00000007\.png") as err:
+    sfm.run_sfm(seq, out, method="sift")
+  assert ("corrupt" if defect == "corrupt" else "64x48 pixels") in str(err.value)
+  assert not out.exists()  # nothing half-written
+
+
 def test_confs_are_frozen_replaceable_and_checked():
   from ddl_jax import ops
   from ddl_jax.sfm import conf as conf_module

@@ -39,7 +39,7 @@ def flow_task(
   """KITTI-style putative match ratio, precision and matching score on dense ground truth."""
   import ddl_jax
   from ddl_jax.data import synthetic
-  from ddl_jax.sequences import list_images, load_image
+  from ddl_jax.sequences import check_frames, list_images, load_image
 
   methods = check_methods("flow", methods)
   fns = describe_fns(methods, model_spec)
@@ -53,9 +53,10 @@ def flow_task(
         "ground_truth.npz, as written by ddl_jax.data.synthetic)"
       )
     names = list_images(sd)
+    shape = check_frames(sd, names)
 
     def img(k, sd=sd, names=names):
-      return load_image(sd, names[k])
+      return load_image(sd, names[k], shape)
 
     caches = {m: frame_cache(fns[m], img, len(names), len(gaps) + 2) for m in fns}
     for i, j in progress(

@@ -32,7 +32,7 @@ from typing import Callable
 
 from ddl_jax.describers import dense_sift_describe_fn
 from ddl_jax.errors import SequenceError
-from ddl_jax.sequences import image_size, list_images, load_ground_truth
+from ddl_jax.sequences import check_frames, list_images, load_ground_truth
 
 from .common import (
   FORMAT_KEY,
@@ -140,8 +140,8 @@ def run_sfm(
   if not seq.is_dir():
     raise SequenceError(f"sequence folder {seq} does not exist")
   names = list_images(seq, allow_gaps=conf.allow_gaps)
+  shape = check_frames(seq, names)  # a bad frame stops the run before anything is written
   out.mkdir(parents=True, exist_ok=True)
-  shape = image_size(seq, names)
   camera = _resolve_camera(camera or conf.database.intrinsics, seq, shape)
   fix = camera is not None and not mapc.refine_intrinsics
   scaled_v, scaled_m = pixel_thresholds(shape, mapc.threshold_scale, mapc.mapper)
