@@ -105,6 +105,8 @@ def iter_frames(path, every: int = 1, max_frames: int = 0) -> Iterator[np.ndarra
     return
   if not path.is_file():
     raise SequenceError(f"{path}: no such video file or frames folder")
+  if path.stat().st_size == 0:  # (not left to FFmpeg, which also prints a warning)
+    raise SequenceError(f"{path}: an empty file, not a video")
   cap = cv2.VideoCapture(str(path))
   try:
     if not cap.isOpened():

@@ -104,6 +104,9 @@ def test_errors_name_the_input(tmp_path):
   bad.write_bytes(b"\x00not a video" * 100)
   with pytest.raises(SequenceError, match="bad.mp4: not a video OpenCV can read"):
     video.extract_frames(bad, tmp_path / "o", progress=False)
+  (tmp_path / "zero.mp4").write_bytes(b"")
+  with pytest.raises(SequenceError, match="zero.mp4: an empty file"):
+    video.extract_frames(tmp_path / "zero.mp4", tmp_path / "o", progress=False)
   empty = tmp_path / "empty"
   empty.mkdir()
   with pytest.raises(SequenceError, match="empty: no frames"):
