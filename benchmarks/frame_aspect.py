@@ -51,17 +51,17 @@ def stretched_frames(seq: Path, out: Path, area: int, stride: int = 32) -> Path:
   return out
 
 
-def run_one(seq: Path, variant: str, runs: Path, area: int) -> dict:
+def run_one(seq: Path, variant: str, runs: Path, area: int, window: int | None = None) -> dict:
   from ddl_jax import reconstruct
   from ddl_jax.sequences import load_ground_truth
   from ddl_jax.sfm.evaluate import reconstruction_stats
   from ddl_jax.sfm.mapping import load_model
 
   src = seq if variant == "cropped" else stretched_frames(seq, runs / f"{seq.name}_frames", area)
-  out = runs / f"{seq.name}_{variant}"
+  out = runs / (f"{seq.name}_{variant}" + (f"_w{window}" if window else ""))
   t0 = time.perf_counter()
-  if not (out / "summary.json").is_file():
-    reconstruct.main([str(src), str(out)])  # summary.json also when no view registers
+  if not (out / "summary.json").is_file():  # summary.json is written also when no view registers
+    reconstruct.main([str(src), str(out)] + (["--window", str(window)] if window else []))
   summary = json.loads((out / "summary.json").read_text())
   rec = load_model(out / "sparse" / "0") if (out / "sparse" / "0").is_dir() else None
   st = reconstruction_stats(rec, summary["frames"], load_ground_truth(seq))
@@ -88,6 +88,7 @@ def main(argv=None):
   ap.add_argument("--height", type=int, default=240)
   ap.add_argument("--width", type=int, default=320)
   ap.add_argument("--area", type=int, default=128 * 160, help="the model's training area (px)")
+  ap.add_argument("--window", type=int, help="the reconstruction's --window (default: its own)")
   ap.add_argument("--out")
   a = ap.parse_args(argv)
   from sfm_geometry import render
@@ -108,7 +109,7 @@ def main(argv=None):
   for domain, seed in jobs:
     seq = render(data, domain, seed, r)
     for variant in VARIANTS:
-      res = dict(domain=domain, seed=seed, **run_one(seq, variant, data / "runs", a.area))
+      res = dict(domain=domain, seed=seed, **run_one(seq, variant, data / "runs", a.area, a.window))
       results.append(res)
       print(json.dumps(res), flush=True)
 

@@ -34,7 +34,7 @@ _GRID4 = dict(keypoints="grid", grid_step=4)
 #: (`RefineConf`; the matches and verified database are the run's without it, when that ran
 #: first); "+tracks": the model of the run without it, adjusted after mapping on its tracks and
 #: bundle-adjusted (`ddl_jax.sfm.refine_model.adjust_model`); "s0": over-exposed pixels matched too
-#: (`MatchConf.saturation` 0). "w10g2f6bi" is `SfMConf.named("video")`.
+#: (`MatchConf.saturation` 0). "w19g2f6bi" is `SfMConf.named("video")`.
 CANDIDATES = {
   "w3g2bi": dict(_GRID2, window=3, bidirectional=True),
   "w3g2bi+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),

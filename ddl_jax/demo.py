@@ -97,6 +97,9 @@ def main(argv=None) -> int:
   p.add_argument("--tasks", default="pck,flow,sfm")
   p.add_argument("--refine", action="store_true", help="SfM with keypoint adjustment (ddl)")
   p.add_argument(
+    "--window", type=int, default=None, help="ddl's SfM pairs at most this many frames apart"
+  )
+  p.add_argument(
     "-v", "--verbose", action="store_true", help="COLMAP's output on the terminal (else colmap.log)"
   )
   args = p.parse_args(argv)
@@ -108,6 +111,11 @@ def main(argv=None) -> int:
   if bad:
     p.error(f"--tasks: unknown task(s) {bad}; choose from {sorted(TASK_CONFIGS)}")
 
+  if args.window is not None and args.window < 1:
+    p.error(f"--window must be >= 1, got {args.window}")
+  sfm_changes = {"refine": True} if args.refine else {}
+  if args.window is not None:
+    sfm_changes["ddl_window"] = args.window
   h, w = (int(v) for v in args.size.lower().split("x"))
   out = args.out.absolute()
   out.mkdir(parents=True, exist_ok=True)
@@ -119,7 +127,7 @@ def main(argv=None) -> int:
   ]
   for task in tasks:
     try:
-      extra = {"refine": True} if task == "sfm" and args.refine else None
+      extra = sfm_changes if task == "sfm" else None
       res = _run_task(task, seq, out, args.model, args.verbose, extra)
     except (DDLError, FileNotFoundError) as e:
       print(f"error: {e}", file=sys.stderr)

@@ -288,7 +288,7 @@ def main(argv=None) -> int:
     help="px between source points (default 2; larger is faster and sparser)",
   )
   p.add_argument(
-    "--window", type=int, default=None, help="match frames at most this many apart (default 10)"
+    "--window", type=int, default=None, help="match frames at most this many apart (default 19)"
   )
   p.add_argument(
     "--refine",

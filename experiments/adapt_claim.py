@@ -127,7 +127,7 @@ def _pck(seqs: list[Path], model: str, workdir: Path, max_pairs: int) -> dict:
 
 
 #: the SfM tables' settings: the video conf with ddl's pairs up to 10 apart, one way
-SFM_OPTIONS = dict(bidirectional=False, window_falloff=0.0)
+SFM_OPTIONS = dict(ddl_window=10, bidirectional=False, window_falloff=0.0)
 
 
 def _sfm(seqs: list[Path], model: str, workdir: Path, method: str = "ddl") -> dict:

@@ -4,7 +4,7 @@ Per database: the largest median displacement of a verified pair's inlier matche
 of the image diagonal (`ddl_jax.sfm.motion`), and whether `MappingConf.min_motion`'s default
 floor stops the run there. Prints a table and writes JSON. The databases of
 benchmarks/results/camera_motion.json (a static camera, opencv-doc's tree.avi, mapped anyway;
-a film clip of people before still cameras; the geometry test bed and endoscopy with the video conf):
+a film clip of people before still cameras; the geometry test bed and endoscopy, pairs up to 10 apart):
 
   python -m ddl_jax.reconstruct /usr/share/doc/opencv-doc/examples/data/tree.avi T --min-motion 0
   python -m ddl_jax.reconstruct /usr/share/doc/opencv-doc/examples/data/Megamind.avi M --every 2 \

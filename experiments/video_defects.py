@@ -98,15 +98,19 @@ def both_halves(run: Path, frames: int) -> bool:
   return False
 
 
-def run_one(seq: Path, clean: Path, describe_fn) -> dict:
-  """`run_sfm` of `seq` with the video conf into seq/runs/video (or its finished stats); the
-  intrinsics of the `clean` sequence, held fixed."""
+def run_one(seq: Path, clean: Path, describe_fn, window: int | None = None) -> dict:
+  """`run_sfm` of `seq` with the video conf (pairs at most `window` apart if given) into
+  seq/runs/video[_w<window>] (or its finished stats); the intrinsics of the `clean` sequence,
+  held fixed."""
   from ddl_jax.sequences import image_size, list_images
   from ddl_jax.sfm.common import known_camera
   from ddl_jax.sfm.conf import SfMConf
   from ddl_jax.sfm.pipeline import run_sfm
 
-  run = seq / "runs" / "video"
+  run = seq / "runs" / ("video" + (f"_w{window}" if window else ""))
+  conf = SfMConf.named("video")
+  if window:
+    conf = conf.replace(pairs=dict(window=window))
   done = run / "stats.json"
   if done.is_file():
     return json.loads(done.read_text())
@@ -114,7 +118,7 @@ def run_one(seq: Path, clean: Path, describe_fn) -> dict:
     seq,
     run,
     method="dense",
-    conf=SfMConf.named("video"),
+    conf=conf,
     camera=known_camera(clean, image_size(clean, list_images(clean))),
     describe_fn=describe_fn,
     export=False,
@@ -131,6 +135,7 @@ def main(argv=None):
   ap.add_argument("--seeds", default="6006", help="development seeds (6000-6022; planes: 0-4)")
   ap.add_argument("--defects", default=",".join(DEFECTS))
   ap.add_argument("--model", default="pretrained")
+  ap.add_argument("--window", type=int, help="ddl's pair window (default: the video conf's)")
   ap.add_argument("--out")
   a = ap.parse_args(argv)
   defects = [d for d in a.defects.split(",") if d]
@@ -147,7 +152,7 @@ def main(argv=None):
     for defect in defects:
       other = render(data, a.geometry, seed + 1) if defect == "cut" else None
       name = f"{defect}{seed}" if a.geometry == "endoscopy" else f"{a.geometry}_{defect}{seed}"
-      st = run_one(with_defect(seq, other, defect, data / name), seq, ddl)
+      st = run_one(with_defect(seq, other, defect, data / name), seq, ddl, a.window)
       rot = st.get("rotation_error_deg_rotation_aligned")
       r = dict(
         geometry=a.geometry,
@@ -161,7 +166,9 @@ def main(argv=None):
         pairs=st.get("pairs"),
       )
       if defect == "cut":
-        r["model_with_both_halves"] = both_halves(data / name / "runs" / "video", 20)
+        r["model_with_both_halves"] = both_halves(
+          data / name / "runs" / ("video" + (f"_w{a.window}" if a.window else "")), 20
+        )
       results.append(r)
       print(json.dumps(r), flush=True)
   rows = [

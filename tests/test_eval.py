@@ -178,7 +178,7 @@ def test_eval_cli_bad_variant_or_key_is_one_line(tmp_path):
     assert text in err[0]
 
 
-def test_evaluate_is_the_cli_as_a_library_call(seq, tmp_path):
+def test_evaluate_is_the_cli_as_a_library_call(seq, tmp_path, capsys):
   """evaluate(config, workdir) writes results.json and returns what it holds; its config comes
   from the package (configs/eval.py is a thin copy) and names the SfM settings by conf."""
   import importlib.util
@@ -206,7 +206,7 @@ def test_evaluate_is_the_cli_as_a_library_call(seq, tmp_path):
   paper, video = E.get_config("sfm,paper").sfm, E.get_config("sfm").sfm
   assert video.to_dict() == E.get_config("sfm,video").sfm.to_dict() == E.sfm_options()
   assert paper.window == 30 and paper.keypoints == "dog" and paper.ddl_window == 0
-  assert (video.window, video.ddl_window, video.keypoints, video.grid_step) == (4, 10, "grid", 2)
+  assert (video.window, video.ddl_window, video.keypoints, video.grid_step) == (4, 19, "grid", 2)
   assert video.bidirectional and not paper.bidirectional
   assert (video.window_falloff, paper.window_falloff) == (0.6, 0.0)
   assert E.method_conf(dict(video), "ddl") == SfMConf.named("video", "dense")
@@ -220,6 +220,14 @@ def test_evaluate_is_the_cli_as_a_library_call(seq, tmp_path):
   plain = demo.task_config("sfm", tmp_path, "pretrained")
   refined = demo.task_config("sfm", tmp_path, "pretrained", extra={"refine": True})
   assert not plain.sfm.refine and refined.sfm.refine
+  # --window: ddl's pair window alone
+  windowed = demo.task_config("sfm", tmp_path, "pretrained", extra={"ddl_window": 10})
+  assert E.method_conf(dict(windowed.sfm), "ddl").pairs.window == 10
+  assert E.method_conf(dict(windowed.sfm), "sift") == SfMConf.named("video", "sift")
+  with pytest.raises(SystemExit):
+    demo.main(["--window", "0", "--out", str(tmp_path / "w0")])
+  assert "--window must be >= 1, got 0" in capsys.readouterr().err
+  assert not (tmp_path / "w0").exists()
   refined.sfm.refine = False
   assert (
     refined.to_dict() == plain.to_dict()

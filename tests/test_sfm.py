@@ -299,7 +299,7 @@ def test_confs_are_frozen_replaceable_and_checked():
   assert SfMConf.from_flat({"matcher": "exhaustive"}).matching.matcher == "exhaustive"
   conf = SfMConf.named("video")
   assert conf == sfm.CONFS["video"] and conf.keypoints.method == "grid"
-  assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (10, True, 2)
+  assert (conf.pairs.window, conf.pairs.bidirectional, conf.keypoints.grid_step) == (19, True, 2)
   assert conf.matching.window_falloff == 0.6 and SfMConf.paper().matching.window_falloff == 0
   sift = SfMConf.named("video", "sift")
   assert sift.pairs.window == 4 and sift.keypoints.method == "dog" and not sift.pairs.bidirectional

@@ -7,7 +7,7 @@ r"""The evaluation's configuration: the paper's PCK, dense-flow and SfM tables.
 Variants (`--config=configs/eval.py:VARIANT`, comma-separated): a task (`pck`, `flow`,
 `sfm`) and/or a named SfM conf for `config.sfm` (`ddl_jax.sfm.CONFS`): `video` (the default, the
 settings of the demo and `ddl_jax.reconstruct`: a 2-px grid of source points, pairs at most
-10 frames apart for ddl, matched both ways, each frame's ending where its matches fall off
+19 frames apart for ddl, matched both ways, each frame's ending where its matches fall off
 (`window_falloff` 0.6), and 4 for SIFT) or `paper` (the paper's protocol: DoG keypoints,
 pairs at most 30 frames apart), e.g. `--config=configs/eval.py:sfm,paper`.
 

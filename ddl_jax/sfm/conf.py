@@ -15,7 +15,7 @@ count and whether frames may have gaps. Every conf checks its values when it is 
 Named confs (`CONFS`, `SfMConf.named(name, method)`):
 
 * `"video"`: the settings for a video (the default of the demo, `ddl_jax.reconstruct` and
-  `eval.py --config.task=sfm`): a 2-px grid of source points, pairs at most 10 frames apart,
+  `eval.py --config.task=sfm`): a 2-px grid of source points, pairs at most 19 frames apart,
   both ways, with `window_falloff` 0.6 for the dense methods (4 for SIFT).
 * `"paper"`: the paper's protocol (`eval.py --config=configs/eval.py:sfm,paper`): DoG
   keypoints, every pair at most 30 frames apart, COLMAP's SIFT with the paper's DoG settings.
@@ -410,7 +410,7 @@ class SfMConf:
   @classmethod
   def video(cls, method: str = "dense") -> SfMConf:
     """Videos (the demo's, the one-command reconstruction's settings): a 2-px grid of source
-    points, pairs at most 10 frames apart matched both ways (dense methods), each frame's
+    points, pairs at most 19 frames apart matched both ways (dense methods), each frame's
     ending where its matches fall below 0.6 of the nearest pair's (`window_falloff`): a
     slowly moving camera keeps the whole window, so the mapper's initial pair has parallax,
     and a fast one only the frames it still overlaps (`benchmarks/sfm_geometry.py`). SIFT
@@ -418,7 +418,7 @@ class SfMConf:
     if method in ("dense", "dense_sift"):
       return cls.paper(method).replace(
         keypoints=dict(method="grid", grid_step=2),
-        pairs=dict(window=10, bidirectional=True),
+        pairs=dict(window=19, bidirectional=True),
         matching=dict(window_falloff=0.6),
       )
     return cls.paper(method).replace(pairs=dict(window=4))
