@@ -98,6 +98,11 @@ def both_halves(run: Path, frames: int) -> bool:
   return False
 
 
+def run_name(window: int | None) -> str:
+  """A run's folder name under seq/runs: `video`, or `video_w<window>` for another window."""
+  return "video" + (f"_w{window}" if window else "")
+
+
 def run_one(seq: Path, clean: Path, describe_fn, window: int | None = None) -> dict:
   """`run_sfm` of `seq` with the video conf (pairs at most `window` apart if given) into
   seq/runs/video[_w<window>] (or its finished stats); the intrinsics of the `clean` sequence,
@@ -107,7 +112,7 @@ def run_one(seq: Path, clean: Path, describe_fn, window: int | None = None) -> d
   from ddl_jax.sfm.conf import SfMConf
   from ddl_jax.sfm.pipeline import run_sfm
 
-  run = seq / "runs" / ("video" + (f"_w{window}" if window else ""))
+  run = seq / "runs" / run_name(window)
   conf = SfMConf.named("video")
   if window:
     conf = conf.replace(pairs=dict(window=window))
@@ -166,9 +171,7 @@ def main(argv=None):
         pairs=st.get("pairs"),
       )
       if defect == "cut":
-        r["model_with_both_halves"] = both_halves(
-          data / name / "runs" / ("video" + (f"_w{a.window}" if a.window else "")), 20
-        )
+        r["model_with_both_halves"] = both_halves(data / name / "runs" / run_name(a.window), 20)
       results.append(r)
       print(json.dumps(r), flush=True)
   rows = [
