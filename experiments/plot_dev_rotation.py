@@ -133,7 +133,7 @@ def draw(
         cv2.drawMarker(img, (x, y), COLORS[1], cv2.MARKER_TILTED_CROSS, 9, 2, cv2.LINE_AA)
       else:
         cv2.circle(img, (x, y), 4, COLORS[i % len(COLORS)], 1, cv2.LINE_AA)
-    if k % 2 == 0:
+    if step >= 40 or k % 2 == 0:  # every label where they fit, else every other one
       _text(img, str(s), (x - 14, bottom + 16), 0.33)
   _text(img, f"per sequence, sorted by {labels[0]}'s error (deg)", (rx0, top - 14), 0.45)
   lx, ly = 20, height - 12  # legend: one row under both panels
