@@ -95,9 +95,17 @@ def test_keyframe_on_lost_overlap(tmp_path):
 
 
 def test_relaxed_initialisation():
-  assert relaxed_init(0) == {}
-  assert relaxed_init(1) == {"mapper.init_min_tri_angle": 8.0, "mapper.init_min_num_inliers": 50}
-  assert relaxed_init(2) == {"mapper.init_min_tri_angle": 4.0, "mapper.init_min_num_inliers": 25}
-  assert relaxed_init(5)["mapper.init_min_tri_angle"] == 2.0
-  # what the caller set stays as set
-  assert relaxed_init(1, {"mapper.init_min_tri_angle": 12.0}) == {"mapper.init_min_num_inliers": 50}
+  a, n = "mapper.init_min_tri_angle", "mapper.init_min_num_inliers"
+  # no model: COLMAP relaxed to 4 deg / 25 itself; the retry resumes one angle halving below
+  assert relaxed_init({}, made_model=False) == {a: 2.0, n: 25}
+  assert relaxed_init({a: 2.0, n: 25}, made_model=False) == {a: 2.0, n: 25}  # the floor
+  # a model too small to keep: both halved, as many times as it happens
+  assert relaxed_init(None, made_model=True) == {a: 8.0, n: 50}
+  assert relaxed_init({a: 8.0, n: 50}, made_model=True) == {a: 4.0, n: 25}
+  assert relaxed_init({a: 4.0, n: 25}, made_model=True) == {a: 2.0, n: 25}
+  assert relaxed_init({a: 8.0, n: 50}, made_model=False) == {a: 2.0, n: 25}
+  assert isinstance(relaxed_init({}, True)[n], int)
+  # what the caller set stays as set, and the other threshold is relaxed from its value
+  assert relaxed_init({}, True, {a: 12.0}) == {n: 50}
+  assert relaxed_init({}, False, {n: 400}) == {a: 2.0}
+  assert relaxed_init({}, True, {a: 32.0, "mapper.ba_refine_focal_length": False}) == {n: 50}

@@ -267,6 +267,8 @@ def test_mapper_is_retried_with_the_next_seed_only_when_it_makes_no_model(
   r = sfm.run_sfm(toy_seq, out, conf=conf(3, 2), **kw)
   assert [c[:2] for c in calls(clear=True, fail_first=99)] == [[3, 3], [4, 4]]
   assert r["registered"] == 8 and r["mapping_seed"] == 4 and r["mapping_attempts"] == 2
+  # no model: the retry resumes below where COLMAP's own relaxation (to 4 deg, 25) stopped
+  assert r["mapping_init"] == {"mapper.init_min_tri_angle": 2.0, "mapper.init_min_num_inliers": 25}
   info = sfm.mapping.mapping_info(out)
   assert info["seed_used"] == 4 and info["attempts"] == 2 and info["registered"] == 8
   assert "crashes" not in info

@@ -263,25 +263,33 @@ def _map_once(
   return models
 
 
-#: COLMAP's initial-pair thresholds, relaxed on each retry after a run that made no model:
-#: small camera motion (a slow camera, a distant scene) gives no pair with COLMAP's default
-#: 16 deg triangulation angle and 100 inliers
+#: COLMAP's initial-pair thresholds, relaxed on each retry after a run that made no model (or
+#: too small a one): small camera motion (a slow camera, a distant scene) gives no pair with
+#: COLMAP's default 16 deg triangulation angle and 100 inliers
 _INIT_DEFAULTS = {"mapper.init_min_tri_angle": 16.0, "mapper.init_min_num_inliers": 100}
+_INIT_FLOOR = {"mapper.init_min_tri_angle": 2.0, "mapper.init_min_num_inliers": 25}
 
 
-def relaxed_init(attempt: int, options: dict | None = None) -> dict:
-  """Initial-pair options of mapping attempt `attempt` (0: COLMAP's defaults, {}): each
-  retry halves the minimum triangulation angle and inlier count, down to 2 deg and 25;
-  options the caller set in `options` are kept as they are."""
-  if attempt <= 0:
-    return {}
+def relaxed_init(previous: dict | None, made_model: bool, options: dict | None = None) -> dict:
+  """Initial-pair options of the retry after an attempt run with `previous` (its relaxed
+  options, {} or None: COLMAP's defaults, with `options` over them).
+
+  A run that found no initial pair has already relaxed its thresholds itself (COLMAP halves
+  the inlier count, then the angle, twice: down to a quarter of each), so the retry resumes
+  there, with the angle halved once more (16 deg, 100 -> 2 deg, 25). A run that made a model
+  too small to keep is retried with both halved (16 deg, 100 -> 8 deg, 50). Never below
+  2 deg and 25 inliers; options the caller set in `options` are kept as they are.
+  """
+  options = options or {}
+  start = {**_INIT_DEFAULTS, **{k: v for k, v in options.items() if k in _INIT_DEFAULTS}}
+  start.update(previous or {})
+  factor = {"mapper.init_min_tri_angle": 2, "mapper.init_min_num_inliers": 2}
+  if not made_model:
+    factor = {"mapper.init_min_tri_angle": 8, "mapper.init_min_num_inliers": 4}
   out = {
-    "mapper.init_min_tri_angle": max(2.0, _INIT_DEFAULTS["mapper.init_min_tri_angle"] / 2**attempt),
-    "mapper.init_min_num_inliers": max(
-      25, _INIT_DEFAULTS["mapper.init_min_num_inliers"] // 2**attempt
-    ),
+    k: max(_INIT_FLOOR[k], type(_INIT_DEFAULTS[k])(start[k] / factor[k])) for k in _INIT_DEFAULTS
   }
-  return {k: v for k, v in out.items() if k not in (options or {})}
+  return {k: v for k, v in out.items() if k not in options}
 
 
 def min_registered(retry_below: float, num_images: int) -> int:
@@ -313,7 +321,8 @@ def run_mapping(
   GlobalPipelineOptions (mapper="global"). retries: when the mapper returns no model (e.g.
   it finds no initial pair), or its largest model registers fewer than `retry_below` (a
   share, 0: any model will do) of the images, run it again with seed+1, ..., seed+retries and
-  a relaxed initial pair (`relaxed_init`); the first attempt that registers enough is kept,
+  a relaxed initial pair (`relaxed_init`: after a run without a model, from where COLMAP's own
+  relaxation stopped); the first attempt that registers enough is kept,
   else the attempt with the most registered images (then points), whose models are in
   OUT/models. The stamp's `init_options` are the kept attempt's.
   OUT/mapping.done's stamp records `seed_used`, `attempts` and, if any, `crashes` (the
@@ -358,10 +367,10 @@ def run_mapping(
   best = None  # (registered, points, attempt, init, models) of the best attempt so far
   enough = min_registered(retry_below, num_images)
   crashes = []  # signal names of the attempts COLMAP crashed in
+  init = {}  # the attempt's initial-pair options (relaxed on each retry)
   for attempt in range(retries + 1):
     remove_output(trial_dir)
     trial_dir.mkdir(parents=True, exist_ok=True)
-    init = relaxed_init(attempt, options) if mapper == "incremental" else {}
     try:
       models = _map_once(
         mapper,
@@ -395,13 +404,15 @@ def run_mapping(
       break
     if attempt < retries:
       what = "no model" if not models else f"a model of {score[0]}/{num_images} images"
+      if mapper == "incremental":
+        init = relaxed_init(init, bool(models), options)
       logger.warning(
         "mapping %s with seed %d produced %s: retrying with seed %d, %s",
         db_path,
         seed + attempt,
         what,
         seed + attempt + 1,
-        relaxed_init(attempt + 1, options) or "the same initialisation",
+        init or "the same initialisation",
       )
   remove_output(trial_dir)
   tried = attempt + 1
