@@ -51,7 +51,8 @@ def compare(a, b) -> dict:
   for i, x in enumerate(names):
     for y in names[i + 1 :]:
       r = (ra[y] @ ra[x].T) @ (rb[y] @ rb[x].T).T
-      worst = max(worst, float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))))
+      sin = np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2
+      worst = max(worst, float(np.degrees(np.arctan2(sin, (np.trace(r) - 1) / 2))))
   return {"same_images": True, "max_rotation_deg": worst}
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from types import SimpleNamespace
 
 import cv2
 import h5py
@@ -404,3 +405,44 @@ def test_mapper_progress_counts_the_images_of_the_model_being_built():
     shown.next_image()
   assert bar.n == 15 and shown.models == 2
   bar.close()
+
+
+def test_mapping_retry_benchmark_maps_both_starts_and_compares(oracle_run, tmp_path):
+  """benchmarks/mapping_retry.py maps a run's database with the former and the current
+  retry start (and the current one again) and compares the models frame-free."""
+  import importlib.util
+
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  spec = importlib.util.spec_from_file_location(
+    "mapping_retry", os.path.join(root, "benchmarks", "mapping_retry.py")
+  )
+  bench = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(bench)
+  run, st = oracle_run
+  model = pycolmap.Reconstruction(str(run / "sparse"))
+  assert bench.compare(model, model) == {"same_images": True, "max_rotation_deg": 0.0}  # exactly
+  assert bench.compare(None, model) == {"same_images": False}
+
+  def fake(*angles):  # a model of cameras turned by `angles` (rad) about z
+    def image(i, a):
+      rot = pycolmap.Rotation3d(np.array([0.0, 0.0, a]))
+      pose = SimpleNamespace(rotation=rot)
+      return SimpleNamespace(name=f"{i}.png", has_pose=True, cam_from_world=lambda: pose)
+
+    return SimpleNamespace(images={i: image(i, a) for i, a in enumerate(angles)})
+
+  # a relative rotation 0.3 -> 0.32 rad: 0.02 rad apart, whatever frame each model is in
+  assert abs(bench.compare(fake(0.0, 0.3), fake(1.0, 1.32))["max_rotation_deg"] - 1.14592) < 1e-4
+  assert bench.compare(fake(0.0, 0.3), fake(0.0))["same_images"] is False
+
+  out = tmp_path / "retry.json"
+  assert bench.main([str(run), "--out", str(out)]) == 0
+  data = json.loads(out.read_text())
+  assert data["current"] == {"mapper.init_min_tri_angle": 2.0, "mapper.init_min_num_inliers": 25}
+  (r,) = data["results"]
+  for k in ("former", "current", "again"):
+    assert r[k]["registered"] == st["registered"] and r[k]["seconds"] > 0
+  assert r["former_vs_current"]["same_images"] and r["again_vs_current"]["same_images"]
+  assert r["former_vs_current"]["max_rotation_deg"] < 0.5
+  with pytest.raises(SystemExit, match="no mapping stamp"):
+    bench.main([str(tmp_path), "--out", str(out)])
