@@ -4,7 +4,8 @@ When COLMAP's incremental mapper finds no initial pair, it relaxes its threshold
 (16 deg, 100 inliers down to 4 deg, 25) and gives up; `run_mapping` then retries with the
 next seed. The former retry started again at 8 deg / 50, repeating searches the failed
 run had already made; the current one (`relaxed_init`) resumes at 2 deg / 25. For each
-given run of `run_sfm` (its OUT folder: database and stamps), this maps the database
+given run of `run_sfm` (its OUT folder: database and stamps) whose first attempt made no
+model (others are listed as skipped), this maps the database
 again with the retry's seed and each of the two starts (one attempt each, the run's own
 mapper options, `num_threads`, intrinsics), timing both, and compares the two models:
 registered images, points, and the largest difference of a relative rotation between two
@@ -85,13 +86,19 @@ def main(argv=None) -> int:
   p.add_argument("runs", nargs="+", help="run_sfm OUT folders")
   p.add_argument("--out", default=None)
   args = p.parse_args(argv)
-  from ddl_jax.sfm.mapping import relaxed_init
+  from ddl_jax.sfm.mapping import mapping_info, relaxed_init
 
   current = relaxed_init({}, made_model=False)
   rows, results = [], []
+  skipped = []
   for run in map(Path, args.runs):
     if not (run / "mapping.done.meta.json").exists():
       raise SystemExit(f"{run}: no mapping stamp (not a run_sfm output folder)")
+    info = mapping_info(run)
+    if info.get("attempts", 1) < 2 or info.get("init_options") != current:
+      skipped.append(str(run))  # its first attempt made a model (or an older code mapped it)
+      print(f"{run}: not retried after a first attempt without a model, skipped", flush=True)
+      continue
     with tempfile.TemporaryDirectory() as tmp:
       former = _map(run, FORMER, Path(tmp) / "former")
       now = _map(run, current, Path(tmp) / "current")
@@ -127,6 +134,7 @@ def main(argv=None) -> int:
       "former": FORMER,
       "current": current,
       "results": results,
+      "skipped": skipped,
       "table_md": table,
     },
   )

@@ -407,7 +407,7 @@ def test_mapper_progress_counts_the_images_of_the_model_being_built():
   bar.close()
 
 
-def test_mapping_retry_benchmark_maps_both_starts_and_compares(oracle_run, tmp_path):
+def test_mapping_retry_benchmark_maps_both_starts_and_compares(oracle_run, toy_seq, tmp_path):
   """benchmarks/mapping_retry.py maps a run's database with the former and the current
   retry start (and the current one again) and compares the models frame-free."""
   import importlib.util
@@ -435,14 +435,24 @@ def test_mapping_retry_benchmark_maps_both_starts_and_compares(oracle_run, tmp_p
   assert abs(bench.compare(fake(0.0, 0.3), fake(1.0, 1.32))["max_rotation_deg"] - 1.14592) < 1e-4
   assert bench.compare(fake(0.0, 0.3), fake(0.0))["same_images"] is False
 
-  out = tmp_path / "retry.json"
-  assert bench.main([str(run), "--out", str(out)]) == 0
-  data = json.loads(out.read_text())
+  # a run whose first attempt made no model (a scripted mapper), then the real mapper's two
+  # starts on its database
+  out = tmp_path / "run"
+  shutil.copytree(run, out)
+  (out / "mapping.done").unlink()
+  with pytest.MonkeyPatch.context() as mp:
+    script_mapper(mp, tmp_path / "script", fail_first=1)
+    conf = ORACLE_CONF.replace(seed=3, mapping=dict(retries=1))
+    assert sfm.run_sfm(toy_seq, out, conf=conf, **oracle_kw(toy_seq))["mapping_attempts"] == 2
+  res = tmp_path / "retry.json"
+  assert bench.main([str(run), str(out), "--out", str(res)]) == 0
+  data = json.loads(res.read_text())
   assert data["current"] == {"mapper.init_min_tri_angle": 2.0, "mapper.init_min_num_inliers": 25}
+  assert data["skipped"] == [str(run)]  # mapped at its first attempt
   (r,) = data["results"]
   for k in ("former", "current", "again"):
     assert r[k]["registered"] == st["registered"] and r[k]["seconds"] > 0
   assert r["former_vs_current"]["same_images"] and r["again_vs_current"]["same_images"]
   assert r["former_vs_current"]["max_rotation_deg"] < 0.5
   with pytest.raises(SystemExit, match="no mapping stamp"):
-    bench.main([str(tmp_path), "--out", str(out)])
+    bench.main([str(tmp_path), "--out", str(res)])
