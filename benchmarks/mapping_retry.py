@@ -13,10 +13,10 @@ cameras. COLMAP's multithreaded mapper does not repeat itself exactly, so the
 current start is mapped twice: the second model's difference from the first is the noise
 floor the former one's is measured against.
 
-  python benchmarks/sfm_geometry.py --data D --slow 0-2 --planar 0-2 --endoscopy "" \\
-      --candidates w19g2f6bi
-  python benchmarks/mapping_retry.py D/slow*_20_120x160/runs/w19g2f6bi \\
-      D/planar*_20_120x160/runs/w19g2f6bi --out benchmarks/results/mapping_retry.json
+  python benchmarks/sfm_geometry.py --data D --slow 0-2 --planar 0-2 --pause "" \\
+      --endoscopy "" --candidates w19g2f6bi,colmap
+  python benchmarks/mapping_retry.py D/*/runs/w19g2f6bi D/*/runs/colmap \\
+      --out benchmarks/results/mapping_retry.json
 """
 
 from __future__ import annotations
