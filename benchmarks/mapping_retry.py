@@ -88,7 +88,7 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   from ddl_jax.sfm.mapping import mapping_info, relaxed_init
 
-  current = relaxed_init({}, made_model=False)
+  current = relaxed_init({}, no_initial_pair=True)
   rows, results = [], []
   skipped = []
   for run in map(Path, args.runs):

@@ -96,16 +96,16 @@ def test_keyframe_on_lost_overlap(tmp_path):
 
 def test_relaxed_initialisation():
   a, n = "mapper.init_min_tri_angle", "mapper.init_min_num_inliers"
-  # no model: COLMAP relaxed to 4 deg / 25 itself; the retry resumes one angle halving below
-  assert relaxed_init({}, made_model=False) == {a: 2.0, n: 25}
-  assert relaxed_init({a: 2.0, n: 25}, made_model=False) == {a: 2.0, n: 25}  # the floor
-  # a model too small to keep: both halved, as many times as it happens
-  assert relaxed_init(None, made_model=True) == {a: 8.0, n: 50}
-  assert relaxed_init({a: 8.0, n: 50}, made_model=True) == {a: 4.0, n: 25}
-  assert relaxed_init({a: 4.0, n: 25}, made_model=True) == {a: 2.0, n: 25}
-  assert relaxed_init({a: 8.0, n: 50}, made_model=False) == {a: 2.0, n: 25}
-  assert isinstance(relaxed_init({}, True)[n], int)
+  # no initial pair: COLMAP relaxed to 4 deg / 25 itself; the retry resumes one angle halving below
+  assert relaxed_init({}, no_initial_pair=True) == {a: 2.0, n: 25}
+  assert relaxed_init({a: 2.0, n: 25}, no_initial_pair=True) == {a: 2.0, n: 25}  # the floor
+  # a model too small to keep (or a crash): both halved, as many times as it happens
+  assert relaxed_init(None, no_initial_pair=False) == {a: 8.0, n: 50}
+  assert relaxed_init({a: 8.0, n: 50}, no_initial_pair=False) == {a: 4.0, n: 25}
+  assert relaxed_init({a: 4.0, n: 25}, no_initial_pair=False) == {a: 2.0, n: 25}
+  assert relaxed_init({a: 8.0, n: 50}, no_initial_pair=True) == {a: 2.0, n: 25}
+  assert isinstance(relaxed_init({}, False)[n], int)
   # what the caller set stays as set, and the other threshold is relaxed from its value
-  assert relaxed_init({}, True, {a: 12.0}) == {n: 50}
-  assert relaxed_init({}, False, {n: 400}) == {a: 2.0}
-  assert relaxed_init({}, True, {a: 32.0, "mapper.ba_refine_focal_length": False}) == {n: 50}
+  assert relaxed_init({}, False, {a: 12.0}) == {n: 50}
+  assert relaxed_init({}, True, {n: 400}) == {a: 2.0}
+  assert relaxed_init({}, False, {a: 32.0, "mapper.ba_refine_focal_length": False}) == {n: 50}

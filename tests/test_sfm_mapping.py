@@ -321,6 +321,8 @@ def test_a_mapper_crash_is_an_attempt_without_a_model(oracle_run, toy_seq, tmp_p
   assert [c[0] for c in calls(clear=True, crash_first=99)] == [3, 4]
   assert info["crashes"] == ["SIGABRT"] and info["seed_used"] == 4 and info["registered"] == 8
   assert st["mapping_crashes"] == ["SIGABRT"] and st["registered"] == 8
+  # a crash may come before COLMAP's own relaxation: the retry halves the thresholds once
+  assert st["mapping_init"] == {"mapper.init_min_tri_angle": 8.0, "mapper.init_min_num_inliers": 50}
   assert (out / "sparse").is_dir()
   with pytest.raises(SequenceError, match=r"mapper crashed \(SIGABRT\) on .*database.db"):
     sfm.run_mapping(db, images, out, seed=3, retries=1, overwrite=True, progress=False)

@@ -270,21 +270,22 @@ _INIT_DEFAULTS = {"mapper.init_min_tri_angle": 16.0, "mapper.init_min_num_inlier
 _INIT_FLOOR = {"mapper.init_min_tri_angle": 2.0, "mapper.init_min_num_inliers": 25}
 
 
-def relaxed_init(previous: dict | None, made_model: bool, options: dict | None = None) -> dict:
+def relaxed_init(previous: dict | None, no_initial_pair: bool, options: dict | None = None) -> dict:
   """Initial-pair options of the retry after an attempt run with `previous` (its relaxed
   options, {} or None: COLMAP's defaults, with `options` over them).
 
-  A run that found no initial pair has already relaxed its thresholds itself (COLMAP halves
-  the inlier count, then the angle, twice: down to a quarter of each), so the retry resumes
-  there, with the angle halved once more (16 deg, 100 -> 2 deg, 25). A run that made a model
-  too small to keep is retried with both halved (16 deg, 100 -> 8 deg, 50). Never below
-  2 deg and 25 inliers; options the caller set in `options` are kept as they are.
+  An attempt that ended without a model and without a crash (`no_initial_pair`) has already
+  relaxed its thresholds itself (COLMAP halves the inlier count, then the angle, twice: down
+  to a quarter of each), so the retry resumes there, with the angle halved once more (16 deg,
+  100 -> 2 deg, 25). After a model too small to keep, or a crash, both are halved (16 deg,
+  100 -> 8 deg, 50). Never below 2 deg and 25 inliers; options the caller set in `options`
+  are kept as they are.
   """
   options = options or {}
   start = {**_INIT_DEFAULTS, **{k: v for k, v in options.items() if k in _INIT_DEFAULTS}}
   start.update(previous or {})
   factor = {"mapper.init_min_tri_angle": 2, "mapper.init_min_num_inliers": 2}
-  if not made_model:
+  if no_initial_pair:
     factor = {"mapper.init_min_tri_angle": 8, "mapper.init_min_num_inliers": 4}
   out = {
     k: max(_INIT_FLOOR[k], type(_INIT_DEFAULTS[k])(start[k] / factor[k])) for k in _INIT_DEFAULTS
@@ -371,6 +372,7 @@ def run_mapping(
   for attempt in range(retries + 1):
     remove_output(trial_dir)
     trial_dir.mkdir(parents=True, exist_ok=True)
+    crashed = False
     try:
       models = _map_once(
         mapper,
@@ -387,6 +389,7 @@ def run_mapping(
         log_file or out_dir / LOG_NAME,
       )
     except ChildCrash as e:  # an attempt without a model; what it left is not kept
+      crashed = True
       logger.warning(
         "COLMAP's mapper crashed (%s) on %s with seed %d", e.signal_name, db_path, seed + attempt
       )
@@ -405,7 +408,7 @@ def run_mapping(
     if attempt < retries:
       what = "no model" if not models else f"a model of {score[0]}/{num_images} images"
       if mapper == "incremental":
-        init = relaxed_init(init, bool(models), options)
+        init = relaxed_init(init, not models and not crashed, options)
       logger.warning(
         "mapping %s with seed %d produced %s: retrying with seed %d, %s",
         db_path,
