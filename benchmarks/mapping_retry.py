@@ -28,8 +28,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
@@ -40,6 +38,8 @@ def compare(a, b) -> dict:
   """Two models (pycolmap Reconstructions, None: no model): whether they register the same
   images and the largest difference of a relative rotation between two of them (deg; free
   of each model's own frame)."""
+  from ddl_jax.sfm.evaluate import rotation_angle_deg
+
   if a is None or b is None:
     return {"same_images": a is None and b is None}
   ra, rb = (
@@ -52,8 +52,7 @@ def compare(a, b) -> dict:
   for i, x in enumerate(names):
     for y in names[i + 1 :]:
       r = (ra[y] @ ra[x].T) @ (rb[y] @ rb[x].T).T
-      sin = np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2
-      worst = max(worst, float(np.degrees(np.arctan2(sin, (np.trace(r) - 1) / 2))))
+      worst = max(worst, float(rotation_angle_deg(r)))
   return {"same_images": True, "max_rotation_deg": worst}
 
 

@@ -325,3 +325,17 @@ def test_confs_are_frozen_replaceable_and_checked():
       SfMConf.from_flat(bad)
   with pytest.raises(ConfigError, match="SfM conf 'fast'"):
     SfMConf.named("fast")
+
+
+def test_rotation_angle_matches_axis_angle_at_every_size():
+  """`rotation_angle_deg` against the angle a rotation was built from (OpenCV's Rodrigues),
+  including exactly 0, tiny angles (where arccos of the trace loses them) and 180 deg."""
+  from ddl_jax.sfm.evaluate import rotation_angle_deg
+
+  rng = np.random.default_rng(0)
+  angles = np.array([0.0, 1e-7, 1e-3, 0.5, 30.0, 90.0, 150.0, 179.999, 180.0])
+  axes = rng.normal(size=(len(angles), 3))
+  axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+  rots = np.stack([cv2.Rodrigues(a * np.radians(t))[0] for a, t in zip(axes, angles)])
+  np.testing.assert_allclose(rotation_angle_deg(rots), angles, rtol=1e-9, atol=1e-9)
+  assert rotation_angle_deg(np.eye(3)) == 0.0

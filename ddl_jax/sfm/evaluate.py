@@ -37,9 +37,19 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True):
 
 
 def rotation_angle_deg(rot: np.ndarray) -> np.ndarray:
-  """Angle (deg) of rotation matrices (..., 3, 3)."""
-  tr = np.trace(rot, axis1=-2, axis2=-1)
-  return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+  """Angle (deg) of rotation matrices (..., 3, 3): atan2 of its sine (the antisymmetric
+  part) and cosine (the trace), accurate near 0 and 180 deg, where arccos is not."""
+  rot = np.asarray(rot)
+  cos = (np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0
+  axis = np.stack(
+    [
+      rot[..., 2, 1] - rot[..., 1, 2],
+      rot[..., 0, 2] - rot[..., 2, 0],
+      rot[..., 1, 0] - rot[..., 0, 1],
+    ],
+    axis=-1,
+  )
+  return np.degrees(np.arctan2(np.linalg.norm(axis, axis=-1) / 2.0, cos))
 
 
 def camera_poses(rec) -> dict:
