@@ -240,6 +240,90 @@ def global_mapper_options(
   return set_fields(opts, overrides, "GlobalPipelineOptions")
 
 
+def last_init_thresholds(opts) -> tuple[float, int]:
+  """(min triangulation angle deg, min inliers) of the last initial-pair search COLMAP's
+  incremental pipeline makes when it finds none: from its `mapper.init_*` values it halves
+  the inlier count, then the angle, twice (16 deg, 100 -> 4 deg, 25)."""
+  return opts.mapper.init_min_tri_angle / 4, opts.mapper.init_min_num_inliers // 2 // 2
+
+
+def initial_pair_search(db_path: str, opts, num_threads: int = 2) -> dict:
+  """Whether COLMAP's incremental mapper, run with `opts` (`mapper_options`), can find an
+  initial image pair in the verified database db_path, even at its most relaxed thresholds
+  (`last_init_thresholds`).
+
+  It makes COLMAP's own test of each candidate pair, in both directions (the mapper's
+  threads may try either): the calibrated two-view geometry of the pair's verified matches
+  (ordered as COLMAP's correspondence graph gives them; RANSAC seeded and with the mapper's
+  error), then its pose, kept when it has enough inliers, little forward motion and a large
+  enough median triangulation angle. Pairs are tried by decreasing median match motion and
+  the search stops at the first that passes. Returns {possible, tests (pair directions
+  tried), max_tri_angle (deg, over those), min_tri_angle, min_inliers}.
+  """
+  import threading
+  from concurrent.futures import ThreadPoolExecutor
+
+  import numpy as np
+  import pycolmap
+
+  min_angle, min_inliers = last_init_thresholds(opts)
+  db = pycolmap.Database.open(db_path)
+  try:
+    images = {im.image_id: im for im in db.read_all_images()}
+    cameras = {c.camera_id: c for c in db.read_all_cameras()}
+    points = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in images}
+    pair_ids, geometries = db.read_two_view_geometries()
+  finally:
+    db.close()
+  tests = []  # (median motion, image a, image b, matches a -> b)
+  for pair_id, geometry in zip(pair_ids, geometries):
+    matches = np.asarray(geometry.inlier_matches, dtype=np.uint32).reshape(-1, 2)
+    if len(matches) < min_inliers:
+      continue
+    a, b = pycolmap.pair_id_to_image_pair(pair_id)
+    motion = np.median(np.linalg.norm(points[a][matches[:, 0]] - points[b][matches[:, 1]], axis=1))
+    tests.append((motion, a, b, matches))
+  tests.sort(key=lambda t: -t[0])
+  two_view = pycolmap.TwoViewGeometryOptions()
+  two_view.ransac.min_num_trials = 30
+  two_view.ransac.max_error = opts.mapper.init_max_error
+  two_view.ransac.random_seed = opts.mapper.random_seed
+  found, angles, tried = threading.Event(), [], []
+
+  def passes(test) -> bool:
+    _, a, b, matches = test
+    for i, j, m in ((a, b, matches), (b, a, matches[:, ::-1])):
+      if found.is_set():
+        return False
+      tried.append((i, j))
+      m = np.ascontiguousarray(m[np.argsort(m[:, 0], kind="stable")])
+      cam_i, cam_j = cameras[images[i].camera_id], cameras[images[j].camera_id]
+      g = pycolmap.estimate_calibrated_two_view_geometry(
+        cam_i, points[i], cam_j, points[j], m, two_view
+      )
+      if not pycolmap.estimate_two_view_geometry_pose(cam_i, points[i], cam_j, points[j], g):
+        continue
+      angles.append(float(np.degrees(g.tri_angle)))
+      if (
+        len(g.inlier_matches) >= min_inliers
+        and abs(g.cam2_from_cam1.translation[2]) < opts.mapper.init_max_forward_motion
+        and g.tri_angle > np.radians(min_angle)
+      ):
+        found.set()
+        return True
+    return False
+
+  with ThreadPoolExecutor(max(1, num_threads)) as pool:
+    list(pool.map(passes, tests))
+  return dict(
+    possible=found.is_set(),
+    tests=len(tried),
+    max_tri_angle=max(angles, default=None),
+    min_tri_angle=min_angle,
+    min_inliers=min_inliers,
+  )
+
+
 def map_worker(
   mapper: str,
   db_path: str,
@@ -250,10 +334,17 @@ def map_worker(
   fix_intrinsics: bool,
   options: dict,
   events_fd: int | None = None,
+  skip_hopeless: bool = False,
 ) -> None:
   """One run of COLMAP's mapper ('incremental' or 'global') into models_dir/<k>
   (`ddl_jax.sfm.run_mapping`'s child). With `events_fd`, the incremental mapper's callbacks
-  write 'initial' (an initial pair) and 'next' (one more image) lines to it."""
+  write 'initial' (an initial pair) and 'next' (one more image) lines to it.
+
+  skip_hopeless (incremental): first make COLMAP's initial-pair test on every pair
+  (`initial_pair_search`); when no pair can pass it, write no model (and a 'hopeless {...}'
+  line with the search's result) instead of running the mapper, whose searches at each of
+  its relaxed thresholds would all fail.
+  """
   import pycolmap
 
   events = None if events_fd is None else os.fdopen(events_fd, "w", buffering=1)
@@ -263,6 +354,20 @@ def map_worker(
     models = pycolmap.global_mapping(db_path, image_dir, models_dir, opts)
   else:
     opts = mapper_options(seed, num_threads, fix_intrinsics, options)
+    if skip_hopeless:
+      search = initial_pair_search(db_path, opts, num_threads)
+      if not search["possible"]:
+        print(
+          f"ddl_jax: no image pair passes COLMAP's initial-pair test at its most relaxed "
+          f"thresholds ({search['min_tri_angle']:g} deg, {search['min_inliers']} inliers; "
+          f"largest triangulation angle {search['max_tri_angle'] or 0:.2f} deg in "
+          f"{search['tests']} tests): mapper not run",
+          flush=True,
+        )
+        if events is not None:
+          events.write("hopeless " + json.dumps(search) + "\n")
+          events.close()
+        return
     hooks = {}
     if events is not None:
       hooks = dict(

@@ -11,7 +11,7 @@ Stages (each returns the Path it wrote and skips work already on disk):
 
 Options: `SfMConf` (per-stage confs, `ddl_jax.sfm.conf`). Errors in the input:
 `SequenceError` naming the file or folder. The stage modules (`keypoints`, `pairs`, `dense`
-with its pair `schedule`, `sift`, `refine`, `refine_stage`, `database`, `mapping`,
+with its pair `schedule`, `sift`, `refine`, `refine_stage`, `database`, `verify`, `mapping`,
 `evaluate`) hold the helpers; `refine_matches` (featuremetric keypoint adjustment) runs
 when `conf.refine.enabled`;
 `adjust_model` (`refine_model`) adjusts a finished model's tracks and bundle-adjusts it.
@@ -35,12 +35,13 @@ from .database import build_database
 from .dense import match_dense
 from .evaluate import reconstruction_stats
 from .keypoints import extract_keypoints
-from .mapping import run_mapping, verify_database
+from .mapping import run_mapping
 from .pairs import make_pairs
 from .pipeline import run_sfm
 from .refine_model import adjust_model
 from .refine_stage import refine_matches
 from .sift import colmap_sift_database, match_sift
+from .verify import verify_database
 
 __all__ = [
   "run_sfm",

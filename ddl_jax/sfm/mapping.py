@@ -1,7 +1,5 @@
-"""Stage 5: geometric verification and COLMAP mapping (pycolmap 4.x), incremental or global.
+"""Stage 5b: COLMAP mapping (pycolmap 4.x), incremental or global (5a, verification: `verify`).
 
-* Verification: `pycolmap.geometric_verification` over every matched pair of the database
-  (thread count via GeometricVerifierOptions; RANSAC seeded), with TwoViewGeometryOptions.
 * Mapping: `pycolmap.incremental_mapping` with a fixed random seed (also
   `pycolmap.set_random_seed`) and thread count; known intrinsics are held constant
   (no focal / principal point / extra-parameter refinement in BA or absolute pose). All
@@ -31,13 +29,7 @@ import json
 import math
 from pathlib import Path
 
-from ddl_jax.colmap_child import (
-  ChildCrash,
-  global_mapper_options,
-  mapper_options,
-  run_isolated,
-  verify_isolated,
-)
+from ddl_jax.colmap_child import ChildCrash, global_mapper_options, mapper_options, run_isolated
 from ddl_jax.errors import SequenceError
 from ddl_jax.sequences import read_sparse_model
 
@@ -50,7 +42,7 @@ from .common import (
   write_stamp,
 )
 from .conf import MAPPERS
-from .database import check_database, database_summary, open_database
+from .database import database_summary
 from .dense import upstream_params
 from .output import LOG_NAME, bar, colmap_output
 
@@ -74,7 +66,6 @@ COLMAP_PIXEL_THRESHOLDS = {
 #: image size (longest side, px) from which COLMAP's pixel thresholds are used unchanged
 REFERENCE_SIZE = 640
 
-VERIFY_STAGE = "verification"
 MAP_STAGE = "mapping"
 #: the mapper's child process (`_map_once`)
 MAP_TARGET = "ddl_jax.colmap_child:map_worker"
@@ -104,75 +95,6 @@ def pixel_thresholds(
     raise ValueError(f"pixel threshold scale must be > 0, 'auto' or 'colmap', got {scale}")
   groups = ("verification", "mapping" if mapper == "incremental" else "global_mapping")
   return tuple({k: v * scale for k, v in COLMAP_PIXEL_THRESHOLDS[g].items()} for g in groups)
-
-
-def verify_database(
-  db_path,
-  seed: int = 0,
-  num_threads: int = 2,
-  options: dict | None = None,
-  verbose: bool = False,
-  overwrite: bool = False,
-  progress: bool = True,
-  log_file=None,
-) -> Path:
-  """Stage 5a: geometric verification of all matched pairs in db_path (in place).
-
-  Writes db_path.verified as the done-marker (with its stamp). Existing two-view
-  geometries are cleared first. SequenceError naming the file if the database is corrupt.
-  COLMAP's output goes to `log_file` (default: colmap.log next to the database) unless
-  `verbose`. COLMAP runs in a child process (`ddl_jax.colmap_child`); if it crashes, verification is
-  retried without the stationary matches (TwoViewGeometryOptions.filter_stationary_matches,
-  threshold: the RANSAC error), and a second crash is a SequenceError. The marker's stats
-  say which ran (`stationary_filtered`).
-  """
-  db_path = Path(db_path)
-  marker = db_path.with_name(db_path.name + ".verified")
-  params = dict(seed=seed, options=options or {}, database=upstream_params(db_path))
-  check_database(db_path)  # validates (read-only) even when skipping
-  if is_done(marker, VERIFY_STAGE, params, overwrite):
-    return marker
-  log_file = log_file or db_path.parent / LOG_NAME
-
-  def clear():
-    db = open_database(db_path)
-    try:
-      db.clear_two_view_geometries()
-    finally:
-      db.close()
-
-  clear()
-  try:
-    with colmap_output(log_file, verbose, "geometric verification") as term:
-      pbar = bar(progress, total=1, desc="geometric verification", file=term)
-      try:
-        crashed = verify_isolated(
-          "ddl_jax.colmap_child:verify_worker",
-          dict(db_path=str(db_path), seed=seed, num_threads=num_threads),
-          options,
-          clear,
-        )
-        pbar.update(1)
-      finally:
-        pbar.close()
-  except ChildCrash as e:
-    raise SequenceError(
-      f"{db_path}: COLMAP's geometric verification crashed ({e.signal_name}), also without the"
-      " stationary matches; the frames may barely move (take frames further apart)"
-    ) from None
-  if crashed:
-    logger.warning(
-      "%s: COLMAP's geometric verification crashed (%s); verified without stationary matches",
-      db_path,
-      crashed,
-    )
-  summary = database_summary(db_path)
-  stats = {k: summary[k] for k in ("verified_pairs", "inlier_matches", "matched_pairs")}
-  stats["stationary_filtered"] = bool(crashed)
-  marker.write_text(str(stats) + "\n")
-  write_stamp(marker, VERIFY_STAGE, params, **stats)
-  logger.info("verification: %s", stats)
-  return marker
 
 
 def largest_model(models: dict):
@@ -217,10 +139,12 @@ def _map_once(
   verbose,
   progress,
   log_file,
+  skip_hopeless=False,
 ):
   """One run of COLMAP's mapper with `seed` into models_dir, in a child process
-  (`ddl_jax.colmap_child.map_worker`): {index: Reconstruction} of its models with 3D points
-  (those without are removed). Raises `ChildCrash` when COLMAP crashed."""
+  (`ddl_jax.colmap_child.map_worker`): ({index: Reconstruction} of its models with 3D points
+  (those without are removed), the initial-pair search's result if it found COLMAP's
+  mapper could not start, else None). Raises `ChildCrash` when COLMAP crashed."""
   import pycolmap
 
   build = global_mapper_options if mapper == "global" else mapper_options
@@ -235,6 +159,9 @@ def _map_once(
     fix_intrinsics=fix_intrinsics,
     options=dict(options or {}),
   )
+  if skip_hopeless and mapper != "global":  # only when set: scripted test workers lack it
+    job["skip_hopeless"] = True
+  hopeless = []
   with colmap_output(log_file, verbose, f"{mapper} mapping, seed {seed}") as term:
     if mapper == "global":
       pbar = bar(progress, total=1, desc=f"global mapping (seed {seed})", file=term)
@@ -247,8 +174,17 @@ def _map_once(
         pbar.update(1)
       else:
         shown = _ModelProgress(pbar)
-        events = {"initial": shown.initial_pair, "next": shown.next_image}
-        run_isolated(MAP_TARGET, job, events=lambda e: events[e]())
+        events = {
+          "initial": lambda _: shown.initial_pair(),
+          "next": lambda _: shown.next_image(),
+          "hopeless": lambda search: hopeless.append(json.loads(search)),
+        }
+
+        def on_event(line):
+          name, _, arg = line.partition(" ")
+          events[name](arg)
+
+        run_isolated(MAP_TARGET, job, events=on_event)
     finally:
       pbar.close()
   models = {}
@@ -260,7 +196,7 @@ def _map_once(
       else:  # posed cameras and nothing triangulated (every point filtered): no model
         logger.warning("COLMAP's model %s has no 3D points: left out", d)
         remove_output(d)
-  return models
+  return models, (hopeless[0] if hopeless else None)
 
 
 #: COLMAP's initial-pair thresholds, relaxed on each retry after a run that made no model (or
@@ -314,6 +250,7 @@ def run_mapping(
   progress: bool = True,
   log_file=None,
   retry_below: float = 0.0,
+  skip_hopeless: bool = True,
 ) -> Path:
   """Stage 5b: incremental or global mapping; returns OUT/sparse (largest model; may be absent if none).
 
@@ -325,7 +262,12 @@ def run_mapping(
   a relaxed initial pair (`relaxed_init`: after a run without a model, from where COLMAP's own
   relaxation stopped); the first attempt that registers enough is kept,
   else the attempt with the most registered images (then points), whose models are in
-  OUT/models. The stamp's `init_options` are the kept attempt's.
+  OUT/models. The stamp's `init_options` are the kept attempt's. skip_hopeless (incremental):
+  an attempt first makes COLMAP's own initial-pair test on the database's pairs
+  (`ddl_jax.colmap_child.initial_pair_search`) and, when none can pass it at COLMAP's most
+  relaxed thresholds (a slow camera: too little parallax), ends without a model at once
+  instead of running the mapper's failing searches (the same outcome, sooner); the stamp's
+  `hopeless_attempts` lists such attempts.
   OUT/mapping.done's stamp records `seed_used`, `attempts` and, if any, `crashes` (the
   signal of each crashed attempt) (`mapping_info`). The progress
   bar counts the images registered in the model being built (incremental) or the one global
@@ -369,12 +311,13 @@ def run_mapping(
   enough = min_registered(retry_below, num_images)
   crashes = []  # signal names of the attempts COLMAP crashed in
   init = {}  # the attempt's initial-pair options (relaxed on each retry)
+  hopeless = []  # attempts the initial-pair search ended before COLMAP's mapper ran
   for attempt in range(retries + 1):
     remove_output(trial_dir)
     trial_dir.mkdir(parents=True, exist_ok=True)
-    crashed = False
+    crashed, search = False, None
     try:
-      models = _map_once(
+      models, search = _map_once(
         mapper,
         db_path,
         image_dir,
@@ -387,6 +330,7 @@ def run_mapping(
         verbose,
         progress,
         log_file or out_dir / LOG_NAME,
+        skip_hopeless,
       )
     except ChildCrash as e:  # an attempt without a model; what it left is not kept
       crashed = True
@@ -397,6 +341,17 @@ def run_mapping(
       remove_output(trial_dir)
       trial_dir.mkdir(parents=True)
       models = {}
+    if search is not None:
+      hopeless.append(attempt)
+      logger.info(
+        "%s: no image pair can start COLMAP's mapper at %g deg / %d inliers (largest "
+        "triangulation angle %.2f deg): attempt with seed %d ends without a model",
+        db_path,
+        search["min_tri_angle"],
+        search["min_inliers"],
+        search["max_tri_angle"] or 0.0,
+        seed + attempt,
+      )
     _, rec = largest_model(models)
     score = (0, 0) if rec is None else (rec.num_reg_images(), rec.num_points3D())
     if best is None or score > best[:2] or score == best[:2] == (0, 0):  # (none: the last)
@@ -439,6 +394,8 @@ def run_mapping(
   )
   if crashes:  # only then, so the stamps of runs without a crash stay as they were
     info["crashes"] = crashes
+  if hopeless:
+    info["hopeless_attempts"] = hopeless
   if rec is not None:
     best_dir.mkdir(parents=True, exist_ok=True)
     rec.write(best_dir)

@@ -58,12 +58,12 @@ from .mapping import (
   min_registered,
   pixel_thresholds,
   run_mapping,
-  verify_database,
 )
 from .motion import check_motion, check_motion_early
 from .pairs import make_pairs, pairs_info
 from .refine_stage import refine_matches, refined_database
 from .sift import colmap_sift_database, match_sift
+from .verify import verify_database
 
 
 def _resolve_camera(intrinsics, seq: Path, shape):
