@@ -6,8 +6,8 @@ process inside PoseLib's shared-focal relative-pose solver. `run_isolated` runs 
 function in a fresh Python process, which inherits the descriptors 1 and 2 (so
 `ddl_jax.sfm.output.colmap_output` still sends its output to the log), and reports how it
 ended. The workers the SfM stages run that way (`verify_worker`, `sift_match_worker`,
-`map_worker`) and the option builders they share with the stages live here too, so a child
-imports only this module and pycolmap. A worker can report progress to the parent as lines
+`map_worker`, with its initial-pair test `initial_pair_search`) and the option builders
+they share with the stages live here too, so a child imports only this module and pycolmap. A worker can report progress to the parent as lines
 on a pipe (`run_isolated`'s `events`): the mapper's progress bar is drawn by the parent, on
 whatever stream the parent's bars use.
 """
@@ -250,7 +250,7 @@ def last_init_thresholds(opts) -> tuple[float, int]:
 def initial_pair_search(db_path: str, opts, num_threads: int = 2) -> dict:
   """Whether COLMAP's incremental mapper, run with `opts` (`mapper_options`), can find an
   initial image pair in the verified database db_path, even at its most relaxed thresholds
-  (`last_init_thresholds`).
+  (`last_init_thresholds`); on `num_threads` threads (<= 0: one per core).
 
   It makes COLMAP's own test of each candidate pair, in both directions (the mapper's
   threads may try either): the calibrated two-view geometry of the pair's verified matches
@@ -313,7 +313,7 @@ def initial_pair_search(db_path: str, opts, num_threads: int = 2) -> dict:
         return True
     return False
 
-  with ThreadPoolExecutor(max(1, num_threads)) as pool:
+  with ThreadPoolExecutor(num_threads if num_threads > 0 else os.cpu_count()) as pool:
     list(pool.map(passes, tests))
   return dict(
     possible=found.is_set(),

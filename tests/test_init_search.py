@@ -57,7 +57,7 @@ def test_the_search_makes_colmaps_decision_at_the_largest_angle(oracle_run, toy_
     assert "hopeless_attempts" not in mapping_info(out)
 
 
-def test_a_hopeless_attempt_ends_without_the_mapper(oracle_run, toy_seq, tmp_path):
+def test_a_hopeless_attempt_ends_without_the_mapper(oracle_run, toy_seq, tmp_path, caplog):
   """No pair can start the mapper: the attempt ends at once, without a model, says so in the
   log and the stamp; where a pair can, the model is the mapper's own (one thread: the same)."""
   run, _ = oracle_run
@@ -74,6 +74,7 @@ def test_a_hopeless_attempt_ends_without_the_mapper(oracle_run, toy_seq, tmp_pat
   out = tmp_path / "retried"
   sfm.run_mapping(db, toy_seq / "images", out, 0, 1, True, hopeless, retries=1, progress=False)
   assert mapping_info(out)["hopeless_attempts"] == [0, 1]
+  assert "seed 0 produced no initial pair (none passes COLMAP's test at 179 deg" in caplog.text
 
   models = []
   for skip in (True, False):

@@ -15,6 +15,10 @@
   abort the process on some degenerate input): a crash counts as an attempt without a
   model, and a crash in every attempt is a `SequenceError`. A model without 3D points (its
   points all filtered out, e.g. after a failed bundle adjustment) counts as no model.
+  Before an incremental attempt the child makes COLMAP's own initial-pair test on the
+  database's pairs (`ddl_jax.colmap_child.initial_pair_search`); when none passes even at
+  the mapper's most relaxed thresholds, the attempt ends without a model without running
+  the mapper (its five failing searches), so the retry starts sooner.
 * Pixel thresholds: COLMAP's defaults (RANSAC 4 px, absolute pose 12 px, reprojection
   filters 4 px) are meant for photographs of a thousand pixels and more. `pixel_thresholds`
   scales them with the image size: by max(H, W) / 640 below 640 px (so 1 px RANSAC and
@@ -343,15 +347,6 @@ def run_mapping(
       models = {}
     if search is not None:
       hopeless.append(attempt)
-      logger.info(
-        "%s: no image pair can start COLMAP's mapper at %g deg / %d inliers (largest "
-        "triangulation angle %.2f deg): attempt with seed %d ends without a model",
-        db_path,
-        search["min_tri_angle"],
-        search["min_inliers"],
-        search["max_tri_angle"] or 0.0,
-        seed + attempt,
-      )
     _, rec = largest_model(models)
     score = (0, 0) if rec is None else (rec.num_reg_images(), rec.num_points3D())
     if best is None or score > best[:2] or score == best[:2] == (0, 0):  # (none: the last)
@@ -362,6 +357,12 @@ def run_mapping(
       break
     if attempt < retries:
       what = "no model" if not models else f"a model of {score[0]}/{num_images} images"
+      if search is not None:  # the mapper did not run
+        what = (
+          f"no initial pair (none passes COLMAP's test at {search['min_tri_angle']:g} deg, "
+          f"{search['min_inliers']} inliers; largest triangulation angle "
+          f"{search['max_tri_angle'] or 0:.2f} deg)"
+        )
       if mapper == "incremental":
         init = relaxed_init(init, not models and not crashed, options)
       logger.warning(
