@@ -19,49 +19,12 @@ difference of a relative rotation between two cameras).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
-from mapping_retry import compare  # noqa: E402
-
-
-def _map(run: Path, skip: bool, work: Path) -> dict:
-  from ddl_jax.sfm.mapping import load_model, mapping_info, run_mapping
-
-  params = json.loads((run / "mapping.done.meta.json").read_text())["params"]
-  stats = json.loads((run / "stats.json").read_text())
-  db = run / ("database_refined.db" if (run / "database_refined.db").exists() else "database.db")
-  t0 = time.perf_counter()
-  sparse = run_mapping(
-    db,
-    Path(stats["sequence"]) / "images",
-    work,
-    seed=params["seed"],
-    num_threads=params["num_threads"],
-    fix_intrinsics=params["fix_intrinsics"],
-    options=params["options"],
-    mapper=params.get("mapper", "incremental"),
-    retries=params.get("retries", 0),
-    retry_below=params.get("retry_below", 0.0),
-    progress=False,
-    skip_hopeless=skip,
-  )
-  seconds = time.perf_counter() - t0
-  model, info = load_model(sparse), mapping_info(work)
-  return {
-    "seconds": round(seconds, 2),
-    "registered": 0 if model is None else model.num_reg_images(),
-    "points": 0 if model is None else model.num_points3D(),
-    "attempts": info["attempts"],
-    "seed_used": info["seed_used"],
-    "hopeless_attempts": info.get("hopeless_attempts", []),
-    "model": model,
-  }
+from mapping_retry import map_and_compare, remap  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -73,23 +36,21 @@ def main(argv=None) -> int:
   for run in map(Path, args.runs):
     if not (run / "mapping.done.meta.json").exists():
       raise SystemExit(f"{run}: no mapping stamp (not a run_sfm output folder)")
-    with tempfile.TemporaryDirectory() as tmp:
-      without = _map(run, False, Path(tmp) / "without")
-      with_ = _map(run, True, Path(tmp) / "with")
-      again = _map(run, True, Path(tmp) / "again")
-    diff = compare(without.pop("model"), with_["model"])
-    noise = compare(again.pop("model"), with_.pop("model"))
-    ratio = without["seconds"] / with_["seconds"]
-    results.append(
-      {"run": str(run), "without": without, "with": with_, "again": again, "ratio": ratio}
-      | {"without_vs_with": diff, "again_vs_with": noise}
+    r = map_and_compare(
+      run,
+      lambda k, work: remap(run, work, lambda _: dict(skip_hopeless=k == "with")),
+      "without",
+      "with",
     )
+    results.append(r)
+    without, with_, again = r["without"], r["with"], r["again"]
+    diff, noise = r["without_vs_with"], r["again_vs_with"]
     rows.append(
       [
         run.parent.parent.name,
         without["seconds"],
         with_["seconds"],
-        round(ratio, 2),
+        round(r["ratio"], 2),
         len(with_["hopeless_attempts"]),
         f"{without['registered']} / {with_['registered']}",
         f"{without['points']} / {with_['points']} / {again['points']}",

@@ -56,28 +56,67 @@ def compare(a, b) -> dict:
   return {"same_images": True, "max_rotation_deg": worst}
 
 
-def _map(run: Path, init: dict, work: Path) -> dict:
-  from ddl_jax.sfm.mapping import load_model, run_mapping
+def map_and_compare(run: Path, map_one, a: str, b: str) -> dict:
+  """Map `run`'s database with setting `a`, with `b`, and with `b` again (`map_one(name,
+  work folder) -> {seconds, registered, points, model, ...}`), and compare the models:
+  {run, a, b, again, ratio (a's seconds / b's), a_vs_b, again_vs_b}."""
+  with tempfile.TemporaryDirectory() as tmp:
+    first, second, again = (map_one(k, Path(tmp) / f"{k}{i}") for i, k in enumerate((a, b, b)))
+  return {
+    "run": str(run),
+    a: first,
+    b: second,
+    "again": again,
+    "ratio": first["seconds"] / second["seconds"],
+    f"{a}_vs_{b}": compare(first.pop("model"), second["model"]),
+    f"again_vs_{b}": compare(again.pop("model"), second.pop("model")),
+  }
 
-  meta = json.loads((run / "mapping.done.meta.json").read_text())["params"]
+
+def remap(run: Path, work: Path, settings=lambda params: {}) -> dict:
+  """Map `run`'s database again into `work` as the run did (its mapping stamp's seed,
+  threads, intrinsics, options, retries), with `settings(params)` (run_mapping arguments)
+  over those; timed: {seconds, registered, points, attempts, seed_used, hopeless_attempts,
+  model}."""
+  from ddl_jax.sfm.mapping import load_model, mapping_info, run_mapping
+
+  params = json.loads((run / "mapping.done.meta.json").read_text())["params"]
   stats = json.loads((run / "stats.json").read_text())
   db = run / ("database_refined.db" if (run / "database_refined.db").exists() else "database.db")
-  t0 = time.perf_counter()
-  sparse = run_mapping(
-    db,
-    Path(stats["sequence"]) / "images",
-    work,
-    seed=meta["seed"] + 1,
-    num_threads=meta["num_threads"],
-    fix_intrinsics=meta["fix_intrinsics"],
-    options={**meta["options"], **init},
+  args = dict(
+    seed=params["seed"],
+    num_threads=params["num_threads"],
+    fix_intrinsics=params["fix_intrinsics"],
+    options=params["options"],
+    mapper=params.get("mapper", "incremental"),
+    retries=params.get("retries", 0),
+    retry_below=params.get("retry_below", 0.0),
     progress=False,
   )
+  args.update(settings(params))
+  t0 = time.perf_counter()
+  sparse = run_mapping(db, Path(stats["sequence"]) / "images", work, **args)
   seconds = time.perf_counter() - t0
-  model = load_model(sparse)
-  reg = 0 if model is None else model.num_reg_images()
-  pts = 0 if model is None else model.num_points3D()
-  return {"seconds": round(seconds, 2), "registered": reg, "points": pts, "model": model}
+  model, info = load_model(sparse), mapping_info(work)
+  return {
+    "seconds": round(seconds, 2),
+    "registered": 0 if model is None else model.num_reg_images(),
+    "points": 0 if model is None else model.num_points3D(),
+    "attempts": info["attempts"],
+    "seed_used": info["seed_used"],
+    "hopeless_attempts": info.get("hopeless_attempts", []),
+    "model": model,
+  }
+
+
+def _map(run: Path, init: dict, work: Path) -> dict:
+  """One attempt at the retry's seed with the initial-pair options `init`."""
+
+  def settings(params):
+    options = {**params["options"], **init}
+    return dict(seed=params["seed"] + 1, options=options, retries=0, retry_below=0.0)
+
+  return remap(run, work, settings)
 
 
 def main(argv=None) -> int:
@@ -98,23 +137,17 @@ def main(argv=None) -> int:
       skipped.append(str(run))  # its first attempt made a model (or an older code mapped it)
       print(f"{run}: not retried after a first attempt without a model, skipped", flush=True)
       continue
-    with tempfile.TemporaryDirectory() as tmp:
-      former = _map(run, FORMER, Path(tmp) / "former")
-      now = _map(run, current, Path(tmp) / "current")
-      again = _map(run, current, Path(tmp) / "again")
-    diff = compare(former.pop("model"), now["model"])
-    noise = compare(again.pop("model"), now.pop("model"))
-    ratio = former["seconds"] / now["seconds"]
-    results.append(
-      {"run": str(run), "former": former, "current": now, "again": again, "ratio": ratio}
-      | {"former_vs_current": diff, "again_vs_current": noise}
-    )
+    starts = {"former": FORMER, "current": current}
+    r = map_and_compare(run, lambda k, work: _map(run, starts[k], work), "former", "current")
+    results.append(r)
+    former, now, again = r["former"], r["current"], r["again"]
+    diff, noise = r["former_vs_current"], r["again_vs_current"]
     rows.append(
       [
         run.parent.parent.name,
         former["seconds"],
         now["seconds"],
-        round(ratio, 2),
+        round(r["ratio"], 2),
         f"{former['registered']} / {now['registered']}",
         f"{former['points']} / {now['points']} / {again['points']}",
         f"{diff.get('max_rotation_deg', float('nan')):.1e}",
