@@ -7,9 +7,10 @@ function in a fresh Python process, which inherits the descriptors 1 and 2 (so
 `ddl_jax.sfm.output.colmap_output` still sends its output to the log), and reports how it
 ended. The workers the SfM stages run that way (`verify_worker`, `sift_match_worker`,
 `map_worker`, with its initial-pair test `initial_pair_search`) and the option builders
-they share with the stages live here too, so a child imports only this module and pycolmap. A worker can report progress to the parent as lines
-on a pipe (`run_isolated`'s `events`): the mapper's progress bar is drawn by the parent, on
-whatever stream the parent's bars use.
+they share with the stages live here too, so a child imports only this module and
+pycolmap. A worker can report progress to the parent as lines on a pipe (`run_isolated`'s
+`events`): the mapper's progress bar is drawn by the parent, on whatever stream the
+parent's bars use.
 """
 
 from __future__ import annotations

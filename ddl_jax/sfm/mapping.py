@@ -163,7 +163,7 @@ def _map_once(
     fix_intrinsics=fix_intrinsics,
     options=dict(options or {}),
   )
-  if skip_hopeless and mapper != "global":  # only when set: scripted test workers lack it
+  if skip_hopeless and mapper != "global":  # (the worker does not search unless told)
     job["skip_hopeless"] = True
   hopeless = []
   with colmap_output(log_file, verbose, f"{mapper} mapping, seed {seed}") as term:
