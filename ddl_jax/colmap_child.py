@@ -356,7 +356,11 @@ def map_worker(
   else:
     opts = mapper_options(seed, num_threads, fix_intrinsics, options)
     if skip_hopeless:
-      search = initial_pair_search(db_path, opts, num_threads)
+      try:
+        search = initial_pair_search(db_path, opts, num_threads)
+      except Exception as e:  # the mapper's own searches decide, as without the test
+        print(f"ddl_jax: initial-pair test failed ({type(e).__name__}: {e}); mapping", flush=True)
+        search = {"possible": True}
       if not search["possible"]:
         print(
           f"ddl_jax: no image pair passes COLMAP's initial-pair test at its most relaxed "

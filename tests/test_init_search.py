@@ -116,3 +116,25 @@ def test_init_search_benchmark_maps_with_and_without(oracle_run, tmp_path):
   assert r["without_vs_with"]["same_images"] and r["without_vs_with"]["max_rotation_deg"] < 0.5
   with pytest.raises(SystemExit, match="no mapping stamp"):
     bench.main([str(tmp_path), "--out", str(res)])
+
+
+def test_a_failing_test_leaves_the_decision_to_the_mapper(
+  oracle_run, toy_seq, tmp_path, monkeypatch, capfd
+):
+  """The initial-pair test raising (not expected) is reported and the mapper runs."""
+  from ddl_jax import colmap_child
+
+  def broken(*args, **kwargs):
+    raise ValueError("broken")
+
+  monkeypatch.setattr(colmap_child, "initial_pair_search", broken)
+  run, _ = oracle_run
+  models = tmp_path / "models"
+  models.mkdir()
+  options = _run_options(run)["options"]
+  db, images = str(run / "database.db"), str(toy_seq / "images")
+  colmap_child.map_worker(
+    "incremental", db, images, str(models), 0, 1, True, options, skip_hopeless=True
+  )
+  assert (models / "0" / "points3D.bin").exists()
+  assert "initial-pair test failed (ValueError: broken); mapping" in capfd.readouterr().out
