@@ -267,10 +267,16 @@ def test_pipeline_input_errors(built, memory_seqs, tmp_path):
     load_tfds_sequences(root / "out", "train", config_name="nope")
 
 
-def test_build_cli_bad_sequence_is_a_clear_error_and_leaves_nothing(built, tmp_path, capsys):
+def test_build_cli_bad_sequence_is_a_clear_error_and_leaves_nothing(
+  built, tmp_path, capsys, monkeypatch
+):
   import shutil
+  import tempfile
 
   root, _ = built
+  scratch = tmp_path / "scratch"  # the process's temporary folder: nothing may stay there
+  scratch.mkdir()
+  monkeypatch.setattr(tempfile, "tempdir", str(scratch))
   seqs = tmp_path / "seqs"
   shutil.copytree(root / "seqs", seqs)
   frame = sorted((seqs / "gamma" / "images").iterdir())[1]
@@ -290,3 +296,4 @@ def test_build_cli_bad_sequence_is_a_clear_error_and_leaves_nothing(built, tmp_p
   )
   assert sorted(p.relative_to(root / "out") for p in (root / "out").rglob("*")) == before
   assert [s.name for s in load_tfds_sequences(root / "out", "train")] == ["alpha", "gamma"]
+  assert list(scratch.iterdir()) == []

@@ -206,6 +206,18 @@ def split_sequences(dirs: Sequence[Path], config: SfmPairsConfig) -> dict[str, l
   return {k: v for k, v in (("train", train), ("validation", val)) if v}
 
 
+class _LocalDatasetInfo(tfds.core.DatasetInfo):
+  """DatasetInfo of a dataset that exists only where it is built.
+
+  A builder without a finished build asks its info to load TFDS's published metadata
+  from GCS, which makes an empty temporary folder before finding that GCS is off, and
+  leaves it: one per build. This dataset is never published, so there is nothing to load.
+  """
+
+  def initialize_from_bucket(self) -> None:
+    return None
+
+
 class SfmPairs(tfds.core.GeneratorBasedBuilder):
   """Self-supervised dense-descriptor training data from COLMAP sequence folders."""
 
@@ -220,7 +232,7 @@ class SfmPairs(tfds.core.GeneratorBasedBuilder):
 
   def _info(self) -> tfds.core.DatasetInfo:
     cfg = self.builder_config
-    return tfds.core.DatasetInfo(
+    return _LocalDatasetInfo(
       builder=self,
       description=config_description(cfg),
       features=_features(),
