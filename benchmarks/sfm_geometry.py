@@ -34,7 +34,9 @@ _GRID4 = dict(keypoints="grid", grid_step=4)
 #: (`RefineConf`; the matches and verified database are the run's without it, when that ran
 #: first); "+tracks": the model of the run without it, adjusted after mapping on its tracks and
 #: bundle-adjusted (`ddl_jax.sfm.refine_model.adjust_model`); "s0": over-exposed pixels matched too
-#: (`MatchConf.saturation` 0). "w19g2f6bi" is `SfMConf.named("video")`.
+#: (`MatchConf.saturation` 0); "-nocam": the intrinsics unknown to COLMAP, which estimates the
+#: focal length from its guess, as `ddl_jax.reconstruct` without `--camera` (the matches are the
+#: run's with them). "w19g2f6bi" is `SfMConf.named("video")`.
 CANDIDATES = {
   "w3g2bi": dict(_GRID2, window=3, bidirectional=True),
   "w3g2bi+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
@@ -47,12 +49,27 @@ CANDIDATES = {
   "w10g2f6bi+ref": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True, refine=True),
   "w19g2f6bi+ref": dict(_GRID2, window=19, window_falloff=0.6, bidirectional=True, refine=True),
   "w10g2f6bis0": dict(_GRID2, window=10, window_falloff=0.6, bidirectional=True, saturation=0),
+  "w19g2f6bi-nocam": dict(
+    _GRID2, window=19, window_falloff=0.6, bidirectional=True, intrinsics="none"
+  ),
   "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
   "colmap": None,
 }
 # "+tracks": the base run's model, adjusted after mapping
 for _base in ("w10g2f6bi", "w10g2f6bi+ref", "w19g2f6bi", "w19g2f6bi+ref"):
   CANDIDATES[_base + "+tracks"] = CANDIDATES[_base]
+
+
+#: stage files a "-nocam" run takes over from the run with known intrinsics (its database and
+#: verification differ: COLMAP verifies uncalibrated pairs otherwise)
+MATCHES_SHARED = (
+  "keypoints.h5",
+  "pairs.txt",
+  "motion_probe.json",
+  "dense_matches.h5",
+  "features.h5",
+  "matches.h5",
+)
 
 
 def candidate_conf(name: str):
@@ -148,6 +165,8 @@ def run_one(seq: Path, name: str, describe_fn, tag) -> dict:
     conf = candidate_conf(name)
     if name.endswith("+ref"):
       C.share_stage_files(seq / "runs" / name[: -len("+ref")], run)
+    if name.endswith("-nocam"):
+      C.share_stage_files(seq / "runs" / name[: -len("-nocam")], run, MATCHES_SHARED)
     t0 = time.perf_counter()
     st = run_sfm(
       seq,

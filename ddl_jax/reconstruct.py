@@ -76,6 +76,43 @@ def _frame_conf(args, stride: int):
   return conf
 
 
+def _input_camera(input_path, camera, fov):
+  """The `CameraSpec` of the input frames from `--camera` / `--fov`, or None (COLMAP's guess)."""
+  if camera is None and fov is None:
+    return None
+  if camera is not None and fov is not None:
+    raise SequenceError("--camera and --fov: give one of them")
+  from ddl_jax import intrinsics, video
+  from ddl_jax.geometry import CameraSpec
+
+  if isinstance(camera, CameraSpec):
+    return camera
+  src = Path(input_path)
+  if not src.exists():
+    raise SequenceError(f"{src}: no such video file or frames folder")
+  shape = next(video.iter_frames(src, 1, 1)).shape[:2]
+  return (
+    intrinsics.fov_camera(fov, shape) if fov is not None else intrinsics.read_camera(camera, shape)
+  )
+
+
+def _camera_summary(stats: dict, given: str, sparse: str | None) -> dict:
+  """summary.json's camera: the kept model's intrinsics (else those given), where they came
+  from (`given`), whether they were held fixed, the horizontal field of view."""
+  import math
+
+  cam = (stats.get("params") or {}).get("camera") or {}
+  out = {"source": given, "fixed": bool((stats.get("params") or {}).get("intrinsics_fixed"))}
+  if sparse:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(sparse)
+    c = rec.cameras[sorted(rec.cameras)[0]]
+    cam = {"model": c.model_name, "params": [float(v) for v in c.params]}
+    out["fov_deg"] = round(math.degrees(2 * math.atan(0.5 * c.width / c.focal_length_x)), 2)
+  return {**cam, **out}
+
+
 def _copy_outputs(stats: dict, sfm_dir: Path, out: Path) -> dict:
   """OUT/sparse/0, points.ply, reprojection.png and trajectory.png from the pipeline's folder."""
   paths = {}
@@ -133,15 +170,21 @@ def reconstruct(
   sfm_conf=None,
   verbose: bool = False,
   progress: bool = True,
+  camera=None,
+  fov: float | None = None,
 ) -> dict:
   """Frames -> dense SfM -> `OUT/summary.json`; returns the summary dict.
 
   `frames`: a `ddl_jax.video.FrameConf` (None: every frame at the input's size rounded to
   the network stride). `sfm_conf`: a `ddl_jax.sfm.SfMConf` (None: `SfMConf.named("video")`).
+  `camera`: the input's intrinsics, held fixed: a `--camera` value (`ddl_jax.intrinsics`)
+  or a `ddl_jax.geometry.CameraSpec` of the input's size; `fov`: the horizontal field of
+  view (deg) of a pinhole camera centred on the frames, held fixed. Neither: COLMAP
+  estimates the focal length from its guess (about 45 deg across).
   SequenceError / CheckpointError naming the input on bad input; SequenceError when COLMAP
   registers no view (summary.json is written all the same).
   """
-  from ddl_jax import checkpoints, describers, video
+  from ddl_jax import checkpoints, describers, intrinsics, video
   from ddl_jax.sfm import SfMConf, run_sfm
   from ddl_jax.sfm.common import remove_output
 
@@ -149,6 +192,7 @@ def reconstruct(
   if out.exists() and not out.is_dir():
     raise SequenceError(f"{out_dir}: exists and is not a folder (OUT must be a folder)")
   loaded = checkpoints.load(model)  # a bad model spec fails before any work
+  input_camera = _input_camera(input_path, camera, fov)  # so does a bad camera
   stride = 2 ** len(loaded[0].down_blocks)
   frames = frames or video.FrameConf(stride=stride)
   timings = {}
@@ -169,12 +213,19 @@ def reconstruct(
     remove_output(out / name)
   timings["frames"] = round(time.perf_counter() - t0, 3)
   describe_fn = describers.model_describe_fn(*loaded, name=model)
+  sfm_conf = sfm_conf or SfMConf.named("video")
+  frames_cam = None
+  if input_camera is not None:
+    stamp = json.loads((frames_dir / video.STAMP).read_text())
+    t = video.fit_transform(tuple(stamp["input_size"]), tuple(stamp["size"]))
+    frames_cam = intrinsics.frames_camera(input_camera, t).to_pycolmap()
   stats = run_sfm(
     frames_dir,
     out / "sfm",
     method="dense",
-    conf=sfm_conf or SfMConf.named("video"),
+    conf=sfm_conf,
     describe_fn=describe_fn,
+    camera=frames_cam,
     log_file=out / "colmap.log",
     verbose=verbose,
     progress=progress,
@@ -197,6 +248,11 @@ def reconstruct(
     "motion_probe": stats.get("motion_probe"),
     "mapping_crashes": list(stats.get("mapping_crashes", [])),
     "models": list(stats.get("models", [])),
+    "camera": _camera_summary(
+      stats,
+      "--camera" if camera is not None else "--fov" if fov is not None else "estimated",
+      paths.get("sparse"),
+    ),
     "unregistered": _unregistered(frames_dir, paths.get("sparse")),
     "seconds": timings,
     "total_seconds": round(time.perf_counter() - t0, 1),
@@ -312,6 +368,21 @@ def main(argv=None) -> int:
     help="pixels whose every channel reaches this value (over-exposed: highlights, glare) are "
     "not matched (default 250; 0: match them)",
   )
+  p.add_argument(
+    "--camera",
+    default=None,
+    help="the input's calibration, held fixed: an OpenCV calibration file (.yml/.xml/.json: "
+    "camera_matrix, distortion_coefficients, image_width/height), a COLMAP model folder or "
+    "cameras.txt, or 'MODEL WIDTH HEIGHT PARAMS...' (COLMAP's text form; default: COLMAP "
+    "estimates the focal length)",
+  )
+  p.add_argument(
+    "--fov",
+    type=float,
+    default=None,
+    help="the horizontal field of view in degrees, when that is all that is known (a pinhole "
+    "camera centred on the frames, held fixed)",
+  )
   p.add_argument("-v", "--verbose", action="store_true", help="show COLMAP's messages")
   args = p.parse_args(argv)
   try:
@@ -320,7 +391,14 @@ def main(argv=None) -> int:
     model, _ = checkpoints.load(args.model)
     conf = _frame_conf(args, 2 ** len(model.down_blocks))
     summary = reconstruct(
-      args.input, args.out, args.model, conf, _sfm_conf(args), verbose=args.verbose
+      args.input,
+      args.out,
+      args.model,
+      conf,
+      _sfm_conf(args),
+      verbose=args.verbose,
+      camera=args.camera,
+      fov=args.fov,
     )
   except (DDLError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)

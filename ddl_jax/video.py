@@ -168,18 +168,26 @@ def default_size(shape: tuple[int, int], stride: int, area: int | None = None) -
   return min(sizes, key=lambda s: (crop(s), -s[0] * s[1]))
 
 
+def fit_transform(shape: tuple[int, int], size: tuple[int, int]):
+  """The `ddl_jax.geometry.FrameTransform` of `fit_frame` from `(h, w)` `shape` to `size`."""
+  from ddl_jax.geometry import FrameTransform
+
+  h, w = shape
+  H, W = size
+  s = max(H / h, W / w)
+  hh, ww = max(H, int(round(h * s))), max(W, int(round(w * s)))
+  return FrameTransform((h, w), (hh, ww), ((hh - H) // 2, (ww - W) // 2, H, W))
+
+
 def fit_frame(img: np.ndarray, size: tuple[int, int], nearest: bool = False) -> np.ndarray:
   """`img` `(h, w, ...)` scaled by one factor to cover `size` `(H, W)`, then centre-cropped to it
   (the aspect ratio and square pixels kept; what does not fit is cut off equally each side)."""
-  h, w = img.shape[:2]
-  H, W = size
-  if (h, w) == (H, W):
+  if img.shape[:2] == tuple(size):
     return img
-  s = max(H / h, W / w)
-  hh, ww = max(H, int(round(h * s))), max(W, int(round(w * s)))
-  interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
-  img = cv2.resize(img, (ww, hh), interpolation=interp)
-  y0, x0 = (hh - H) // 2, (ww - W) // 2
+  t = fit_transform(img.shape[:2], size)
+  (hh, ww), (y0, x0, H, W) = t.scaled_size, t.crop
+  interp = cv2.INTER_AREA if max(H / img.shape[0], W / img.shape[1]) < 1 else cv2.INTER_LINEAR
+  img = cv2.resize(img, (ww, hh), interpolation=cv2.INTER_NEAREST if nearest else interp)
   return img[y0 : y0 + H, x0 : x0 + W]
 
 
@@ -289,7 +297,13 @@ def extract_frames(input_path, out_dir, conf: FrameConf = FrameConf(), progress=
       cv2.imwrite(str(tmp / "mask.png"), mask)
     (tmp / STAMP).write_text(
       json.dumps(
-        {**want, "frames": n, "size": list(size), "mask": mask is not None},
+        {
+          **want,
+          "frames": n,
+          "size": list(size),
+          "input_size": list(first_shape),
+          "mask": mask is not None,
+        },
         indent=1,
       )
     )

@@ -74,6 +74,21 @@ def test_video_to_model_and_resume(synth_video, tmp_path, capfd):
   assert [p.stat().st_mtime_ns for p in stage_files] == mtimes
   again = json.loads((out / "summary.json").read_text())
   assert (again["registered"], again["points"]) == (summary["registered"], summary["points"])
+  assert again["camera"]["source"] == "estimated" and not again["camera"]["fixed"]
+  assert again["camera"]["model"] == "SIMPLE_RADIAL" and 0 < again["camera"]["fov_deg"] < 180
+  # the true camera (COLMAP's text form): the frames and matches are kept, the camera is fixed
+  import numpy as np
+
+  K = np.load(synth_video.parent / "seq" / "ground_truth.npz")["K"]
+  fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5
+  assert reconstruct.main(argv + ["--camera", f"PINHOLE 128 96 {fx} {fy} {cx} {cy}"]) == 0
+  assert [p.stat().st_mtime_ns for p in stage_files] == mtimes
+  cam = json.loads((out / "summary.json").read_text())["camera"]
+  assert cam["source"] == "--camera" and cam["fixed"] and cam["model"] == "PINHOLE"
+  np.testing.assert_allclose(cam["params"], [fx, fy, cx, cy], rtol=1e-9)
+  rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+  np.testing.assert_allclose(rec.cameras[1].params, [fx, fy, cx, cy], rtol=1e-9)
+  assert len(_registered_names(out / "sparse" / "0")) >= 7
 
 
 def test_errors_are_one_line_naming_the_input(synth_video, tmp_path, capfd):
@@ -85,6 +100,19 @@ def test_errors_are_one_line_naming_the_input(synth_video, tmp_path, capfd):
     ([str(synth_video), str(tmp_path / "o2"), "--size", "100x64"], r"--size 100x64"),
     ([str(synth_video), str(tmp_path / "o3"), "--model", str(bad_model)], r"broken\.msgpack"),
     ([str(synth_video), str(tmp_path / "o4"), "--every", "0"], r"--every must be >= 1"),
+    (
+      [str(synth_video), str(tmp_path / "o9"), "--camera", "PINHOLE 128 96 100 100 64"],
+      r"--camera 'PINHOLE 128 96 100 100 64': PINHOLE takes 4 parameters, got 3",
+    ),
+    (
+      [str(synth_video), str(tmp_path / "o10"), "--camera", "PINHOLE 160 96 1 1 1 1"],
+      r"calibrated at 160x96, the input is 128x96",
+    ),
+    ([str(synth_video), str(tmp_path / "o11"), "--fov", "180"], r"--fov 180.0: .* \(0, 180\)"),
+    (
+      [str(synth_video), str(tmp_path / "o12"), "--fov", "90", "--camera", "x.yml"],
+      r"--camera and --fov: give one",
+    ),
   ]
   # folders that fail while their frames are read, after OUT was made: no empty OUT is left
   frame = cv2.VideoCapture(str(synth_video)).read()[1]
@@ -109,7 +137,7 @@ def test_errors_are_one_line_naming_the_input(synth_video, tmp_path, capfd):
     assert reconstruct.main(argv) == 2
     err = _lines(capfd.readouterr().err)
     assert len(err) == 1 and err[0].startswith("error: ") and re.search(pattern, err[0]), err
-  assert not any((tmp_path / f"o{k}").exists() for k in range(1, 9))  # nothing written
+  assert not any((tmp_path / f"o{k}").exists() for k in range(1, 13))  # nothing written
   assert (tmp_path / "afile").read_text() == "keep"
 
 
