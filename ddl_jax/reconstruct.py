@@ -1,7 +1,8 @@
 r"""Reconstruct a video (or a folder of frames) in one command: dense matches -> COLMAP model.
 
   python -m ddl_jax.reconstruct INPUT OUT [--model SPEC] [--every K] [--max-frames N]
-                                [--size HxW] [--mask auto|none|PATH] [--refine|--no-refine] [-v]
+                                [--size HxW] [--mask auto|none|PATH] [--refine|--no-refine]
+                                [--camera CALIBRATION | --fov DEG] [-v]
 
 INPUT: a video file OpenCV reads (mp4, avi, mov, ...) or a folder of frames. OUT gets:
 
@@ -18,7 +19,9 @@ INPUT: a video file OpenCV reads (mp4, avi, mov, ...) or a folder of frames. OUT
                    pair's median match displacement over the image diagonal; a camera
                    that does not move stops the run before mapping), motion_probe (the same
                    measured on a few frame pairs before matching; it stops a static camera
-                   sooner), stationary_filtered (COLMAP's
+                   sooner), camera (the model's intrinsics, their source: --camera,
+                   --fov or estimated by COLMAP, whether held fixed, the horizontal
+                   field of view), stationary_filtered (COLMAP's
                    verification crashed on matches that do not move, e.g. a static camera,
                    and ran again without them)
   colmap.log       COLMAP's own messages (shown in the terminal with -v)
@@ -292,6 +295,11 @@ def format_summary(s: dict) -> str:
     lines.append(
       f"  {'unregistered:':<14} frame(s) {_ranges(missing)} of {Path(p['frames']) / 'images'}"
     )
+  cam = s.get("camera") or {}
+  if cam.get("fov_deg") is not None:
+    how = "estimated by COLMAP" if cam["source"] == "estimated" else f"{cam['source']}, fixed"
+    hint = "; known? --camera or --fov" if missing and cam["source"] == "estimated" else ""
+    lines.append(f"  {'camera:':<14} {cam['model']}, {cam['fov_deg']:.1f} deg across ({how}){hint}")
   others = s.get("models", [])[1:]
   if others:  # frames that did not connect to the kept model: reconstructed apart, not lost
     sizes = ", ".join(str(n) for n in others)

@@ -189,6 +189,15 @@ def test_the_summary_names_the_models_not_kept(tmp_path):
     f"  unregistered:  frame(s) 0, 3-5, 9, 11-12 of {tmp_path / 'f' / 'images'}"
   ]
   assert not any("unregistered" in ln for ln in reconstruct.format_summary(s).splitlines())
+  cam = dict(model="SIMPLE_RADIAL", fov_deg=47.25, source="estimated", fixed=False)
+  lines = reconstruct.format_summary({**s, "camera": cam, "unregistered": names}).splitlines()
+  assert "  camera:        SIMPLE_RADIAL, 47.2 deg across (estimated by COLMAP); known? " in (
+    "\n".join(lines)
+  )
+  fixed = dict(cam, model="PINHOLE", fov_deg=100.0, source="--camera", fixed=True)
+  assert "  camera:        PINHOLE, 100.0 deg across (--camera, fixed)" in (
+    reconstruct.format_summary({**s, "camera": fixed, "unregistered": names}).splitlines()
+  )
 
 
 def test_a_video_with_a_cut_gives_two_models_and_says_so(tmp_path, capfd):
