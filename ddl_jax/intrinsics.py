@@ -125,16 +125,21 @@ def read_camera(spec: str, input_shape: tuple[int, int]) -> CameraSpec:
       cam = _from_colmap(path)
   else:
     cam = _from_text(spec)
-  h, w = input_shape
+  return at_size(cam, input_shape, spec)
+
+
+def at_size(cam: CameraSpec, shape: tuple[int, int], name) -> CameraSpec:
+  """`cam` scaled to images of `(H, W)` `shape` of its aspect ratio (SequenceError naming
+  `name` for another aspect ratio)."""
+  h, w = shape
   if (cam.height, cam.width) == (h, w):
     return cam
   if abs(cam.width / cam.height - w / h) > _ASPECT_TOL * (w / h):
     raise SequenceError(
-      f"--camera {spec}: calibrated at {cam.width}x{cam.height}, the input is {w}x{h} "
+      f"--camera {name}: calibrated at {cam.width}x{cam.height}, the input is {w}x{h} "
       "(another aspect ratio: calibrate at the input's size)"
     )
-  t = FrameTransform((cam.height, cam.width), (h, w), (0, 0, h, w))
-  return cam.transformed(t)
+  return cam.transformed(FrameTransform((cam.height, cam.width), (h, w), (0, 0, h, w)))
 
 
 def fov_camera(fov_deg: float, input_shape: tuple[int, int]) -> CameraSpec:

@@ -88,15 +88,15 @@ def _input_camera(input_path, camera, fov):
   from ddl_jax import intrinsics, video
   from ddl_jax.geometry import CameraSpec
 
-  if isinstance(camera, CameraSpec):
-    return camera
   src = Path(input_path)
   if not src.exists():
     raise SequenceError(f"{src}: no such video file or frames folder")
   shape = next(video.iter_frames(src, 1, 1)).shape[:2]
-  return (
-    intrinsics.fov_camera(fov, shape) if fov is not None else intrinsics.read_camera(camera, shape)
-  )
+  if isinstance(camera, CameraSpec):
+    return intrinsics.at_size(camera, shape, f"{camera.model} {camera.width}x{camera.height}")
+  if fov is not None:
+    return intrinsics.fov_camera(fov, shape)
+  return intrinsics.read_camera(camera, shape)
 
 
 def _camera_summary(stats: dict, given: str, sparse: str | None) -> dict:
@@ -219,8 +219,8 @@ def reconstruct(
   sfm_conf = sfm_conf or SfMConf.named("video")
   frames_cam = None
   if input_camera is not None:
-    stamp = json.loads((frames_dir / video.STAMP).read_text())
-    t = video.fit_transform(tuple(stamp["input_size"]), tuple(stamp["size"]))
+    size = json.loads((frames_dir / video.STAMP).read_text())["size"]
+    t = video.fit_transform((input_camera.height, input_camera.width), tuple(size))
     frames_cam = intrinsics.frames_camera(input_camera, t).to_pycolmap()
   stats = run_sfm(
     frames_dir,

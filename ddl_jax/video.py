@@ -301,7 +301,6 @@ def extract_frames(input_path, out_dir, conf: FrameConf = FrameConf(), progress=
           **want,
           "frames": n,
           "size": list(size),
-          "input_size": list(first_shape),
           "mask": mask is not None,
         },
         indent=1,
