@@ -29,8 +29,7 @@ from ddl_jax.errors import SequenceError
 from ddl_jax.geometry import CameraSpec, FrameTransform
 
 _OPENCV_SUFFIXES = (".yml", ".yaml", ".xml", ".json")
-#: OpenCV distortion vector length -> (COLMAP model, how many of its values COLMAP keeps)
-_OPENCV_MODELS = {4: "OPENCV", 5: "FULL_OPENCV", 8: "FULL_OPENCV"}
+_OPENCV_LENGTHS = (4, 5, 8)  # distortion vectors: k1 k2 p1 p2 [k3 [k4 k5 k6]]
 _ASPECT_TOL = 0.01  # a calibration's aspect ratio may differ from the input's by this share
 
 
@@ -55,6 +54,8 @@ def _from_text(text: str, name: str | None = None) -> CameraSpec:
     params = np.array([float(p) for p in parts[3:]], np.float64)
   except ValueError:
     raise SequenceError(f"--camera {name!r}: not a camera ({usage})") from None
+  if width <= 0 or height <= 0:
+    raise SequenceError(f"--camera {name!r}: width and height must be positive")
   want = _model_params(model, name)
   if len(params) != want:
     raise SequenceError(f"--camera {name!r}: {model} takes {want} parameters, got {len(params)}")
@@ -80,7 +81,7 @@ def _from_opencv(path: Path, input_shape) -> CameraSpec:
   dist = np.zeros(0) if d is None else np.asarray(d, np.float64).ravel()
   if not np.any(dist):
     return CameraSpec("PINHOLE", width, height, np.array([fx, fy, cx, cy]))
-  if dist.size not in _OPENCV_MODELS:
+  if dist.size not in _OPENCV_LENGTHS:
     raise SequenceError(
       f"--camera {path}: distortion_coefficients has {dist.size} values (4, 5 or 8 expected)"
     )

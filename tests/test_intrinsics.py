@@ -79,6 +79,7 @@ def test_bad_cameras_are_one_line_errors_naming_them(tmp_path):
   cases = [
     ("PINHOLE 640 480 1 2 3", r"'PINHOLE 640 480 1 2 3': PINHOLE takes 4 parameters, got 3"),
     ("FISH 640 480 1 2 3", r"unknown COLMAP camera model 'FISH'"),
+    ("PINHOLE 0 480 1 2 3 4", r"width and height must be positive"),
     ("PINHOLE 640 480 a b c d", r"not a camera \(expected MODEL WIDTH HEIGHT"),
     ("missing.yml", r"'missing.yml': no such file, and not a camera"),
     (str(tmp_path / "bad.yml"), r"bad.yml: no 3x3 camera_matrix"),
