@@ -36,7 +36,8 @@ _GRID4 = dict(keypoints="grid", grid_step=4)
 #: bundle-adjusted (`ddl_jax.sfm.refine_model.adjust_model`); "s0": over-exposed pixels matched too
 #: (`MatchConf.saturation` 0); "-nocam": the intrinsics unknown to COLMAP, which estimates the
 #: focal length from its guess, as `ddl_jax.reconstruct` without `--camera` (the matches are the
-#: run's with them). "w19g2f6bi" is `SfMConf.named("video")`.
+#: run's with them); "-gray": the sequence's frames in grey (each channel the luminance), as a
+#: grayscale camera gives them. "w19g2f6bi" is `SfMConf.named("video")`.
 CANDIDATES = {
   "w3g2bi": dict(_GRID2, window=3, bidirectional=True),
   "w3g2bi+kf": dict(_GRID2, window=3, bidirectional=True, keyframes=True),
@@ -52,6 +53,7 @@ CANDIDATES = {
   "w19g2f6bi-nocam": dict(
     _GRID2, window=19, window_falloff=0.6, bidirectional=True, intrinsics="none"
   ),
+  "w19g2f6bi-gray": dict(_GRID2, window=19, window_falloff=0.6, bidirectional=True),
   "kf5g4": dict(_GRID4, window=3, bidirectional=True, keyframes=True, keyframe_motion=0.05),
   "colmap": None,
 }
@@ -70,6 +72,27 @@ MATCHES_SHARED = (
   "features.h5",
   "matches.h5",
 )
+
+
+def grey_sequence(seq: Path, out: Path) -> Path:
+  """A copy of SEQ (frames, mask, ground truth) with its frames in grey; reused when made."""
+  import shutil
+
+  import cv2
+
+  if (out / "ground_truth.npz").is_file():
+    return out
+  tmp = out.with_name(out.name + ".tmp")
+  shutil.rmtree(tmp, ignore_errors=True)
+  (tmp / "images").mkdir(parents=True)
+  for f in sorted((seq / "images").iterdir()):
+    grey = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2GRAY)
+    cv2.imwrite(str(tmp / "images" / f.name), cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR))
+  for name in ("mask.png", "ground_truth.npz"):
+    if (seq / name).is_file():
+      shutil.copy2(seq / name, tmp / name)
+  tmp.rename(out)
+  return out
 
 
 def candidate_conf(name: str):
@@ -169,7 +192,7 @@ def run_one(seq: Path, name: str, describe_fn, tag) -> dict:
       C.share_stage_files(seq / "runs" / name[: -len("-nocam")], run, MATCHES_SHARED)
     t0 = time.perf_counter()
     st = run_sfm(
-      seq,
+      grey_sequence(seq, seq.parent / f"{seq.name}_gray") if name.endswith("-gray") else seq,
       run,
       method="colmap_sift" if CANDIDATES[name] is None else "dense",
       conf=conf,
