@@ -68,11 +68,8 @@ def _frame_conf(args, stride: int):
   )
   conf.check()
   if size is None:  # the model's training resolution (aspect kept), or the input's own
-    src = Path(args.input)
-    if not src.exists():
-      raise SequenceError(f"{src}: no such video file or frames folder")
-    first = next(video.iter_frames(src, 1, 1))
-    size = video.default_size(first.shape[:2], stride, _trained_area(args.model))
+    shape = video.first_frame_shape(args.input)
+    size = video.default_size(shape, stride, _trained_area(args.model))
     conf = video.FrameConf(
       every=args.every, max_frames=args.max_frames, size=size, mask=args.mask, stride=stride
     )
@@ -88,10 +85,7 @@ def _input_camera(input_path, camera, fov):
   from ddl_jax import intrinsics, video
   from ddl_jax.geometry import CameraSpec
 
-  src = Path(input_path)
-  if not src.exists():
-    raise SequenceError(f"{src}: no such video file or frames folder")
-  shape = next(video.iter_frames(src, 1, 1)).shape[:2]
+  shape = video.first_frame_shape(input_path)
   if isinstance(camera, CameraSpec):
     return intrinsics.at_size(camera, shape, f"{camera.model} {camera.width}x{camera.height}")
   if fov is not None:
@@ -99,17 +93,15 @@ def _input_camera(input_path, camera, fov):
   return intrinsics.read_camera(camera, shape)
 
 
-def _camera_summary(stats: dict, given: str, sparse: str | None) -> dict:
-  """summary.json's camera: the kept model's intrinsics (else those given), where they came
-  from (`given`), whether they were held fixed, the horizontal field of view."""
+def _camera_summary(stats: dict, given: str, rec) -> dict:
+  """summary.json's camera: the kept model's (`rec`, a pycolmap.Reconstruction or None)
+  intrinsics (else those given), where they came from (`given`), whether they were held
+  fixed, the horizontal field of view."""
   import math
 
   cam = (stats.get("params") or {}).get("camera") or {}
   out = {"source": given, "fixed": bool((stats.get("params") or {}).get("intrinsics_fixed"))}
-  if sparse:
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(sparse)
+  if rec is not None:
     c = rec.cameras[sorted(rec.cameras)[0]]
     cam = {"model": c.model_name, "params": [float(v) for v in c.params]}
     out["fov_deg"] = round(math.degrees(2 * math.atan(0.5 * c.width / c.focal_length_x)), 2)
@@ -139,16 +131,13 @@ def _copy_outputs(stats: dict, sfm_dir: Path, out: Path) -> dict:
   return paths
 
 
-def _unregistered(frames_dir: Path, sparse: str | None) -> list[str]:
-  """The frames (names in frames_dir/images) the kept model did not register."""
-  import pycolmap
-
+def _unregistered(frames_dir: Path, rec) -> list[str]:
+  """The frames (names in frames_dir/images) the kept model `rec` (or None) did not register."""
   from ddl_jax.sequences import list_images
 
   names = list_images(frames_dir)
-  if sparse is None:
+  if rec is None:
     return names
-  rec = pycolmap.Reconstruction(sparse)
   registered = {rec.images[i].name for i in rec.reg_image_ids()}
   return [n for n in names if n not in registered]
 
@@ -235,6 +224,9 @@ def reconstruct(
   )
   timings.update(stats.get("timings", {}))
   paths = _copy_outputs(stats, out / "sfm", out)
+  import pycolmap  # (here, as in the helpers: after ddl_jax.sfm, which orders its loading)
+
+  kept = pycolmap.Reconstruction(paths["sparse"]) if paths.get("sparse") else None
   summary = {
     "format_version": FORMAT_VERSION,
     "input": str(Path(input_path).absolute()),
@@ -254,9 +246,9 @@ def reconstruct(
     "camera": _camera_summary(
       stats,
       "--camera" if camera is not None else "--fov" if fov is not None else "estimated",
-      paths.get("sparse"),
+      kept,
     ),
-    "unregistered": _unregistered(frames_dir, paths.get("sparse")),
+    "unregistered": _unregistered(frames_dir, kept),
     "seconds": timings,
     "total_seconds": round(time.perf_counter() - t0, 1),
     "paths": {"frames": str(frames_dir), **paths, "colmap_log": str(out / "colmap.log")},

@@ -95,6 +95,15 @@ def _folder_frames(folder: Path) -> list[Path]:
   return [folder / n for n in sorted(names, key=sequences.natural_sort_key)]
 
 
+def first_frame_shape(path) -> tuple[int, int]:
+  """`(H, W)` of the first frame of a video file or folder of images (SequenceError naming a
+  missing, empty or unreadable input)."""
+  path = Path(path)
+  if not path.exists():
+    raise SequenceError(f"{path}: no such video file or frames folder")
+  return next(iter_frames(path, 1, 1)).shape[:2]
+
+
 def iter_frames(path, every: int = 1, max_frames: int = 0) -> Iterator[np.ndarray]:
   """RGB uint8 frames `(H, W, 3)` of a video file or a folder of images, every `every`-th."""
   path = Path(path)
@@ -297,12 +306,7 @@ def extract_frames(input_path, out_dir, conf: FrameConf = FrameConf(), progress=
       cv2.imwrite(str(tmp / "mask.png"), mask)
     (tmp / STAMP).write_text(
       json.dumps(
-        {
-          **want,
-          "frames": n,
-          "size": list(size),
-          "mask": mask is not None,
-        },
+        {**want, "frames": n, "size": list(size), "mask": mask is not None},
         indent=1,
       )
     )
